@@ -1,0 +1,5 @@
+import sys
+
+from torchrl_mgspa.cli import main
+
+sys.exit(main())
