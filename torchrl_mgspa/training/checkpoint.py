@@ -1,0 +1,111 @@
+"""Atomic checkpoints: a crash while writing never corrupts the latest good checkpoint.
+
+A checkpoint is one ``torch.save`` file written to a temporary name in the same directory, fsynced,
+then ``os.replace``d over the target (atomic on POSIX). The replay buffer, when saved, goes to its own
+directory with the same write-then-rename discipline, and the checkpoint names the buffer directory it
+belongs to, so a kill between the two writes leaves the previous pair intact.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import random
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["CHECKPOINT_FORMAT", "atomic_torch_save", "capture_rng", "load_checkpoint", "restore_rng"]
+
+#: bumped whenever the checkpoint layout changes; older files are refused with a clear message.
+CHECKPOINT_FORMAT = 1
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    """``torch.save`` to ``path`` atomically (temp file in the same directory + fsync + rename)."""
+    path = Path(path)
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.getbuffer())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_replace_dir(tmp_dir: Path, final_dir: Path) -> None:
+    """Moves a fully written ``tmp_dir`` to ``final_dir``, removing what was there before."""
+    old = final_dir.with_name(final_dir.name + ".old")
+    if old.exists():
+        shutil.rmtree(old)
+    if final_dir.exists():
+        os.replace(final_dir, old)
+    os.replace(tmp_dir, final_dir)
+    _fsync_dir(final_dir.parent)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def load_checkpoint(path: str | Path, *, expected: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Loads a checkpoint written by the trainer, refusing truncated, foreign or mismatched files.
+
+    Args:
+        path: the checkpoint file.
+        expected: config entries that must match (e.g. ``{"algo": "rmaac", "scenario": "cn"}``).
+
+    Raises:
+        ValueError: with a one-line message naming the problem.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # torch raises several types for truncated or foreign files
+        raise ValueError(f"checkpoint {path} is truncated or not a torchrl_mgspa checkpoint ({type(err).__name__})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "config" not in ckpt:
+        raise ValueError(f"checkpoint {path} is not a torchrl_mgspa checkpoint of format {CHECKPOINT_FORMAT}")
+    for key, value in (expected or {}).items():
+        have = ckpt["config"].get(key)
+        if have != value:
+            raise ValueError(f"checkpoint {path} was trained with {key}={have!r}, but {key}={value!r} was asked for")
+    return ckpt
+
+
+def capture_rng() -> dict[str, Any]:
+    """The state of every global RNG the training loop draws from."""
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+
+
+def restore_rng(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
