@@ -1,0 +1,133 @@
+"""The scenario table: the paper's short names mapped to mpe2 modules and their VMAS ports.
+
+The paper (He et al., TMLR 2023, experiment sections) names its multi-agent particle environments by
+short codes. Each code resolves to one mpe2 module with keyword arguments and, where VMAS ports the
+same task, to the VMAS scenario name with the keyword arguments that give the same team sizes.
+
+Any mpe2 module name (``"simple_crypto_v3"``, ``"simple_world_comm_v3"``, ...) is accepted as well;
+its keyword arguments are then the module's own.
+
+Naming: the groups these environments create (``"adversary"``, ``"agent"``, ...) are mpe2's own
+teams. MPE's "adversary" agents (predators, the deceiving team) are NOT the paper's state adversaries;
+every MPE agent of every group gets its own state adversary elsewhere in this package.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import re
+from types import MappingProxyType
+from typing import Any, Mapping
+
+__all__ = ["ScenarioSpec", "SCENARIOS", "list_scenarios", "resolve_scenario"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioSpec:
+    """One named scenario.
+
+    Args:
+        name: the short name (``"cn"``) or, for a scenario built from a bare module name, that name.
+        description: what the task is, in a few words.
+        mpe2_module: the module providing ``parallel_env``; a bare name is looked up under ``mpe2.``,
+            a dotted name is imported as is (used for ``ka+``, which mpe2 cannot size).
+        mpe2_kwargs: keyword arguments of ``parallel_env`` (besides ``continuous_actions`` and
+            ``max_cycles``, which :func:`~torchrl_mgspa.envs.make_env` sets).
+        vmas_scenario: the VMAS scenario (a name under ``vmas.scenarios``, or a dotted
+            ``"module:factory"`` path to a callable returning a
+            :class:`vmas.simulator.scenario.BaseScenario`), or ``None``
+            when VMAS has no port.
+        vmas_kwargs: the VMAS scenario's keyword arguments giving the same team sizes.
+    """
+
+    name: str
+    description: str
+    mpe2_module: str
+    mpe2_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    vmas_scenario: str | None = None
+    vmas_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def mpe2_module_path(self) -> str:
+        """The importable module path of :attr:`mpe2_module`."""
+        return self.mpe2_module if "." in self.mpe2_module else f"mpe2.{self.mpe2_module}"
+
+
+_SIZED_PUSH = "torchrl_mgspa.envs._sized_push"
+
+# Team sizes of the "+" variants: roughly double the paper's version of each task. For cn+ and pd+
+# mpe2's own size argument N does it; simple_push has no size argument in mpe2 or VMAS, so ka+ uses
+# the small subclass in envs/_sized_push.py (same observations and rewards, more agents per team).
+_TABLE = (
+    ScenarioSpec("cc", "cooperative communication (each agent's goal is known only by the other)",
+                 "simple_reference_v3", {}, "simple_reference", {}),
+    ScenarioSpec("nc", "navigate communication (speaker-listener)",
+                 "simple_speaker_listener_v4", {}, "simple_speaker_listener", {}),
+    ScenarioSpec("cn", "cooperative navigation, 3 agents, 3 landmarks",
+                 "simple_spread_v3", {"N": 3}, "simple_spread", {"n_agents": 3}),
+    ScenarioSpec("cn+", "cooperative navigation, 6 agents, 6 landmarks",
+                 "simple_spread_v3", {"N": 6}, "simple_spread", {"n_agents": 6}),
+    # mpe2's N counts the good agents (one MPE adversary agent is added); VMAS's n_agents counts all.
+    ScenarioSpec("pd", "physical deception, 1 MPE adversary agent, 2 good agents",
+                 "simple_adversary_v3", {"N": 2}, "simple_adversary", {"n_agents": 3, "n_adversaries": 1}),
+    ScenarioSpec("pd+", "physical deception, 1 MPE adversary agent, 4 good agents, 4 landmarks",
+                 "simple_adversary_v3", {"N": 4}, "simple_adversary", {"n_agents": 5, "n_adversaries": 1}),
+    ScenarioSpec("ka", "keep away, 1 MPE adversary agent, 1 good agent",
+                 "simple_push_v3", {}, "simple_push", {}),
+    ScenarioSpec("ka+", "keep away, 2 MPE adversary agents, 2 good agents",
+                 _SIZED_PUSH, {"num_good": 2, "num_adversaries": 2},
+                 f"{_SIZED_PUSH}:make_vmas_scenario", {"num_good": 2, "num_adversaries": 2}),
+    ScenarioSpec("pp", "predator prey, 3 predators (MPE adversary agents), 1 prey, 2 obstacles",
+                 "simple_tag_v3", {}, "simple_tag", {}),
+    ScenarioSpec("pp+", "predator prey, 6 predators (MPE adversary agents), 2 prey, 4 obstacles",
+                 "simple_tag_v3", {"num_good": 2, "num_adversaries": 6, "num_obstacles": 4},
+                 "simple_tag", {"num_good_agents": 2, "num_adversaries": 6, "num_landmarks": 4}),
+)
+
+#: short name -> :class:`ScenarioSpec` (read-only)
+SCENARIOS: Mapping[str, ScenarioSpec] = MappingProxyType({s.name: s for s in _TABLE})
+
+# mpe2 modules that VMAS ports under the name without the version suffix.
+_VMAS_PORTS = frozenset({
+    "simple", "simple_adversary", "simple_crypto", "simple_push", "simple_reference",
+    "simple_speaker_listener", "simple_spread", "simple_tag", "simple_world_comm",
+})
+
+_MODULE_RE = re.compile(r"^[a-z][a-z0-9_]*_v[0-9]+$")
+
+
+def list_scenarios() -> list[str]:
+    """The short names of the named scenarios, in table order."""
+    return list(SCENARIOS)
+
+
+def resolve_scenario(scenario: str) -> ScenarioSpec:
+    """Resolve a short name or an mpe2 module name to a :class:`ScenarioSpec`.
+
+    Args:
+        scenario: a short name from :data:`SCENARIOS` (``"cn"``, ``"pp+"``, ...; case-insensitive)
+            or an mpe2 module name such as ``"simple_crypto_v3"``.
+
+    Raises:
+        ValueError: ``scenario`` is neither.
+
+    Examples:
+        >>> resolve_scenario("cn").mpe2_module
+        'simple_spread_v3'
+        >>> resolve_scenario("simple_crypto_v3").vmas_scenario
+        'simple_crypto'
+    """
+    if not isinstance(scenario, str):
+        raise ValueError(f"scenario must be a string, got {type(scenario).__name__}")
+    key = scenario.strip().lower()
+    if key in SCENARIOS:
+        return SCENARIOS[key]
+    if _MODULE_RE.match(key) and importlib.util.find_spec(f"mpe2.{key}") is not None:
+        base = key.rsplit("_v", 1)[0]
+        return ScenarioSpec(key, f"mpe2 module {key}", key, {},
+                            base if base in _VMAS_PORTS else None, {})
+    raise ValueError(
+        f"unknown scenario {scenario!r}: allowed short names are {', '.join(SCENARIOS)}; "
+        "any mpe2 module name (e.g. 'simple_crypto_v3', 'simple_world_comm_v3') is accepted too"
+    )
