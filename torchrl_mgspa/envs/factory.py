@@ -40,6 +40,10 @@ __all__ = ["BACKENDS", "make_env", "group_map_from_names"]
 #: accepted values of ``backend``
 BACKENDS = ("mpe2", "vmas")
 
+# VMAS names simple_world_comm's leader "lead_adversary_0", mpe2 "leadadversary_0"; the group is
+# named as on mpe2 so that both backends show the same groups.
+_VMAS_GROUP_RENAME = {"lead_adversary": "leadadversary"}
+
 # Set by make_env itself; a scenario keyword of the same name would silently fight it.
 _RESERVED_MPE2 = frozenset({"continuous_actions", "max_cycles", "render_mode"})
 _RESERVED_VMAS = frozenset({"num_envs", "continuous_actions", "max_steps", "seed", "device", "wrapper"})
@@ -145,7 +149,8 @@ def _make_vmas(spec, *, num_envs, seed, max_steps, device, scenario_kwargs) -> E
                                  max_steps=None, seed=seed, **kwargs)
         except (UserWarning, TypeError, AssertionError) as err:
             raise ValueError(f"invalid scenario keywords {kwargs} for VMAS {spec.vmas_scenario}: {err}") from err
-    group_map = group_map_from_names([a.name for a in venv.agents])
+    group_map = {_VMAS_GROUP_RENAME.get(g, g): names
+                 for g, names in group_map_from_names([a.name for a in venv.agents]).items()}
     base = VmasWrapper(venv, categorical_actions=False, group_map=group_map)
     group_sizes = {g: len(names) for g, names in group_map.items()}
     # VMAS would report its horizon as termination; count steps ourselves so that the horizon is a

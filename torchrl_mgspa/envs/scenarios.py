@@ -39,6 +39,7 @@ class ScenarioSpec:
             :class:`vmas.simulator.scenario.BaseScenario`), or ``None``
             when VMAS has no port.
         vmas_kwargs: the VMAS scenario's keyword arguments giving the same team sizes.
+        based_on: for a scenario built from a subclass (``ka+``), the mpe2 module it extends.
     """
 
     name: str
@@ -47,6 +48,7 @@ class ScenarioSpec:
     mpe2_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     vmas_scenario: str | None = None
     vmas_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    based_on: str | None = None
 
     @property
     def mpe2_module_path(self) -> str:
@@ -77,7 +79,8 @@ _TABLE = (
                  "simple_push_v3", {}, "simple_push", {}),
     ScenarioSpec("ka+", "keep away, 2 MPE adversary agents, 2 good agents",
                  _SIZED_PUSH, {"num_good": 2, "num_adversaries": 2},
-                 f"{_SIZED_PUSH}:make_vmas_scenario", {"num_good": 2, "num_adversaries": 2}),
+                 f"{_SIZED_PUSH}:make_vmas_scenario", {"num_good": 2, "num_adversaries": 2},
+                 based_on="simple_push_v3"),
     ScenarioSpec("pp", "predator prey, 3 predators (MPE adversary agents), 1 prey, 2 obstacles",
                  "simple_tag_v3", {}, "simple_tag", {}),
     ScenarioSpec("pp+", "predator prey, 6 predators (MPE adversary agents), 2 prey, 4 obstacles",
