@@ -33,7 +33,10 @@ class GroupInfo:
     action_high: tuple[float, ...]
 
     def as_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """A JSON-ready dict (bounds as lists)."""
+        d = dataclasses.asdict(self)
+        d["action_low"], d["action_high"] = list(self.action_low), list(self.action_high)
+        return d
 
 
 def groups_of(env: EnvBase) -> dict[str, GroupInfo]:
