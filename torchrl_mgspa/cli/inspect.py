@@ -1,12 +1,238 @@
-"""`mgspa inspect`: NOT IMPLEMENTED YET (placeholder so the CLI parser builds while work is in progress)."""
+"""`mgspa inspect FILE.mcap|RUN_DIR`: summary, JSON, CSV export and learning-curve plot of an MCAP log."""
 
 from __future__ import annotations
 
+import argparse
+import json
+from typing import Any
+
+__all__ = ["register", "summarize", "flatten"]
+
 
 def register(subparsers, name: str) -> None:
-    p = subparsers.add_parser(name, help="(not implemented yet)")
+    p = subparsers.add_parser(
+        name,
+        help="summarise, export or plot an MCAP run log (clean or truncated)",
+        description="Read an MCAP log written by MCAPLogger (a file, a run directory of log*.mcap segments, "
+        "or several files) and print a summary; a truncated file is read up to its last complete chunk.",
+    )
+    p.add_argument("paths", nargs="+", metavar="FILE.mcap|RUN_DIR", help="an MCAP file, a run directory, or several segment files")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--csv", metavar="OUT", help="export one channel (--topic) as a CSV table, nested fields flattened")
+    p.add_argument("--topic", default="/train/episode", help="channel for --csv (default: /train/episode)")
+    p.add_argument("--plot", metavar="OUT.png", help="learning curves: team reward against frames, perturbation size below")
     p.set_defaults(func=_run)
 
 
-def _run(args) -> int:
-    raise NotImplementedError("mgspa inspect is not implemented yet")
+def flatten(record: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested dicts -> one level with dotted keys; lists become JSON strings."""
+    out: dict[str, Any] = {}
+    if isinstance(record, dict):
+        for k, v in record.items():
+            key = f"{prefix}.{k}" if prefix else str(k)
+            if isinstance(v, dict):
+                out.update(flatten(v, key))
+            elif isinstance(v, list):
+                out[key] = json.dumps(v)
+            else:
+                out[key] = v
+    else:
+        out[prefix or "value"] = record
+    return out
+
+
+def _reward_stats(records: list[dict]) -> dict[str, Any]:
+    if not records:
+        return {"count": 0, "final_team_reward": None, "best_team_reward": None, "final_frames": None}
+    final = records[-1].get("team_reward", {})
+    best: dict[str, float] = {}
+    for r in records:
+        for g, v in r.get("team_reward", {}).items():
+            if v is not None and (g not in best or v > best[g]):
+                best[g] = v
+    return {"count": len(records), "final_team_reward": final, "best_team_reward": best,
+            "final_frames": records[-1].get("frames")}
+
+
+def summarize(run) -> dict[str, Any]:
+    """The machine-readable summary printed by ``--json``."""
+    from dataclasses import asdict
+
+    train = _reward_stats(run.records("/train/episode"))
+    ev = _reward_stats(run.records("/eval/episode"))
+    return {
+        "paths": [s.path for s in run.segments],
+        "clean_close": run.clean_close,
+        "end_status": run.end_status,
+        "bytes_total": run.bytes_total,
+        "bytes_read": run.bytes_read,
+        "message_count": run.message_count,
+        "duration_s": run.duration_s,
+        "channels": run.channels,
+        "episode_count": train["count"],
+        "eval_episode_count": ev["count"],
+        "update_count": len(run.records("/train/update")),
+        "final_frames": train["final_frames"],
+        "final_team_reward": train["final_team_reward"],
+        "best_team_reward": train["best_team_reward"],
+        "eval_final_team_reward": ev["final_team_reward"],
+        "eval_best_team_reward": ev["best_team_reward"],
+        "config": run.config,
+        "versions": run.versions,
+        "segments": [asdict(s) for s in run.segments],
+    }
+
+
+def _fmt_rewards(d: dict | None) -> str:
+    if not d:
+        return "-"
+    return ", ".join(f"{g}={v:.3f}" if isinstance(v, (int, float)) else f"{g}={v}" for g, v in d.items())
+
+
+def _print_text(s: dict[str, Any]) -> None:
+    print(f"log: {', '.join(s['paths'])}")
+    if s["clean_close"]:
+        print(f"state: closed cleanly ({s['end_status'] or 'no run_end record'}), {s['message_count']} messages, {s['bytes_total']} bytes")
+    else:
+        pct = 100.0 * s["bytes_read"] / s["bytes_total"] if s["bytes_total"] else 0.0
+        print(f"state: NOT closed cleanly; recovered {s['message_count']} messages, read {s['bytes_read']} of "
+              f"{s['bytes_total']} bytes ({pct:.1f}%)")
+        for seg in s["segments"]:
+            if seg["error"]:
+                print(f"  {seg['path']}: {seg['error']}")
+    print(f"duration: {s['duration_s']:.1f} s")
+    print("channels:")
+    width = max((len(t) for t in s["channels"]), default=0)
+    for t, n in s["channels"].items():
+        print(f"  {t:<{width}}  {n}")
+    print(f"train episodes: {s['episode_count']} (frames {s['final_frames']}), updates: {s['update_count']}")
+    print(f"  final team reward: {_fmt_rewards(s['final_team_reward'])}")
+    print(f"  best team reward:  {_fmt_rewards(s['best_team_reward'])}")
+    if s["eval_episode_count"]:
+        print(f"eval episodes: {s['eval_episode_count']}; final: {_fmt_rewards(s['eval_final_team_reward'])}; "
+              f"best: {_fmt_rewards(s['eval_best_team_reward'])}")
+    print(f"config: {json.dumps(s['config'], sort_keys=True) if s['config'] is not None else '-'}")
+    if s["versions"]:
+        print("versions: " + ", ".join(f"{k} {v}" for k, v in s["versions"].items()))
+
+
+def _write_csv(run, topic: str, out: str) -> int:
+    import csv
+
+    records = run.messages.get(topic)
+    if not records:
+        raise ValueError(f"--topic {topic!r} has no messages; topics in this log: {sorted(run.channels)}")
+    rows, columns = [], ["log_time_ns"]
+    seen = set(columns)
+    for t, rec in records:
+        row = {"log_time_ns": t, **flatten(rec)}
+        for k in row:
+            if k not in seen:
+                seen.add(k)
+                columns.append(k)
+        rows.append(row)
+    with open(out, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns)
+        w.writeheader()
+        w.writerows(rows)
+    return len(rows)
+
+
+def _smooth(y: list[float]) -> list[float]:
+    win = max(1, len(y) // 50)
+    out, acc, q = [], 0.0, []
+    for v in y:
+        q.append(v)
+        acc += v
+        if len(q) > win:
+            acc -= q.pop(0)
+        out.append(acc / len(q))
+    return out
+
+
+def _plot(run, out: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train, ev = run.records("/train/episode"), run.records("/eval/episode")
+    if not train and not ev:
+        raise ValueError(f"nothing to plot: the log has no /train/episode or /eval/episode messages (topics: {sorted(run.channels)})")
+    fig, (ax_r, ax_p) = plt.subplots(2, 1, figsize=(9, 7), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    teams = list(dict.fromkeys(g for r in train + ev for g in r.get("team_reward", {})))
+    for i, g in enumerate(teams):
+        c = colors[i % len(colors)]
+        pts = [(r["frames"], r["team_reward"][g]) for r in train if r.get("team_reward", {}).get(g) is not None]
+        if pts:
+            x, y = zip(*pts)
+            ax_r.plot(x, y, color=c, alpha=0.25, linewidth=0.8)
+            ax_r.plot(x, _smooth(list(y)), color=c, linewidth=2, label=f"{g} (train, smoothed)")
+        pts = [(r["frames"], r["team_reward"][g]) for r in ev if r.get("team_reward", {}).get(g) is not None]
+        if pts:
+            x, y = zip(*pts)
+            ax_r.plot(x, y, "o--", color=c, markersize=4, label=f"{g} (eval)")
+    ax_r.set_ylabel("episode reward (mean over team's agents)")
+    ax_r.legend(loc="best", fontsize=8)
+    ax_r.grid(alpha=0.3)
+
+    drawn = False
+    for src, style in ((train, "-"), (ev, "o--")):
+        by_team: dict[str, list[tuple[int, float, float]]] = {}
+        for r in src:
+            pert = r.get("perturbation")
+            if not pert:
+                continue
+            groups: dict[str, list[dict]] = {}
+            for agent, v in pert.items():
+                team = agent.rsplit("_", 1)[0] if agent.rsplit("_", 1)[0] in r.get("team_reward", {}) else "all agents"
+                groups.setdefault(team, []).append(v)
+            for team, vs in groups.items():
+                means = [v["mean"] for v in vs if v["mean"] is not None]
+                maxes = [v["max"] for v in vs if v["max"] is not None]
+                if means:
+                    by_team.setdefault(team, []).append((r["frames"], sum(means) / len(means), max(maxes)))
+        for team, pts in by_team.items():
+            c = colors[(teams.index(team) if team in teams else len(teams)) % len(colors)]
+            x, m, mx = zip(*pts)
+            kind = "train" if src is train else "eval"
+            ax_p.plot(x, m, style, color=c, markersize=4, label=f"{team} mean ({kind})")
+            ax_p.plot(x, mx, ":", color=c, alpha=0.7, label=f"{team} max ({kind})")
+            drawn = True
+    norm = next((r.get("perturbation_norm") for r in train + ev if r.get("perturbation_norm")), "l2")
+    ax_p.set_ylabel(f"‖s̃ − s‖ ({norm})")
+    ax_p.set_xlabel("env frames")
+    ax_p.grid(alpha=0.3)
+    if drawn:
+        ax_p.legend(loc="best", fontsize=8)
+    else:
+        ax_p.text(0.5, 0.5, "no perturbation recorded", ha="center", va="center", transform=ax_p.transAxes)
+    cfg = run.config or {}
+    exp = next((m.get("exp_name") for m in run.metadata.get("run", [])), None)
+    title = " / ".join(str(x) for x in (exp, cfg.get("algorithm") or cfg.get("algo"), cfg.get("scenario") or cfg.get("env")) if x)
+    status = "" if run.clean_close else " (recovered from a truncated log)"
+    fig.suptitle(f"{title or 'run'}: reward per team and perturbation size{status}")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from torchrl_mgspa.loggers.reader import read_mcap
+
+    run = read_mcap(args.paths[0] if len(args.paths) == 1 else args.paths)
+    s = summarize(run)
+    if args.csv:
+        n = _write_csv(run, args.topic, args.csv)
+        if not args.json:
+            print(f"wrote {n} rows of {args.topic} to {args.csv}")
+    if args.plot:
+        _plot(run, args.plot)
+        if not args.json:
+            print(f"wrote plot to {args.plot}")
+    if args.json:
+        print(json.dumps(s, indent=2, default=str))
+    elif not (args.csv or args.plot):
+        _print_text(s)
+    return 0
