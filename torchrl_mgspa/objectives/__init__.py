@@ -1,0 +1,12 @@
+"""TorchRL loss modules of the paper's algorithms: RMAAC and the baselines MADDPG and M3DDPG.
+
+All three share the per-group machinery of :mod:`torchrl_mgspa.objectives.common`: centralised
+critics over every group, functional target networks for :class:`~torchrl.objectives.SoftUpdate`,
+one TD(0) estimator per group.
+"""
+
+from __future__ import annotations
+
+from torchrl_mgspa.objectives.maddpg import MADDPGLoss
+
+__all__ = ["MADDPGLoss"]

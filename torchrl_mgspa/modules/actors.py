@@ -1,0 +1,260 @@
+"""Deterministic agent actors π^i(s̃^i), one tensordict module per group, and the collector policy.
+
+Each group's actor is a torchrl :class:`~torchrl.modules.MultiAgentMLP` (decentralised: agent i reads
+only its own ``(group, "observation")``, which is the PERTURBED s̃ when a ``StatePerturbation``
+transform is appended) followed by torchrl's :class:`~torchrl.modules.TanhModule`, which maps the
+network output into the action spec's box (mpe2: [0, 1]^5, VMAS: [-1, 1]^d).
+
+Exploration is separate (torchrl's :class:`~torchrl.modules.AdditiveGaussianModule`, active only in
+``ExplorationType.RANDOM``): the loss modules use the bare actors, the collector uses
+:func:`make_collector_policy`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import Bounded, Composite
+from torchrl.envs import EnvBase
+from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
+
+__all__ = ["GroupSpec", "group_specs", "make_actors", "make_collector_policy", "make_exploration"]
+
+
+@dataclass(frozen=True)
+class GroupSpec:
+    """What the module factories need to know about one group of agents.
+
+    Attributes:
+        n_agents: number of agents in the group.
+        obs_dim: size of one agent's observation.
+        action_spec: the group's action spec, a :class:`~torchrl.data.Bounded` of shape
+            ``(n_agents, action_dim)``.
+    """
+
+    n_agents: int
+    obs_dim: int
+    action_spec: Bounded
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.action_spec.shape[-1])
+
+
+def _check_group_spec(group: str, spec: GroupSpec) -> None:
+    if not isinstance(spec, GroupSpec):
+        raise ValueError(f"group {group!r}: expected a GroupSpec, got {type(spec).__name__}")
+    if not isinstance(spec.action_spec, Bounded):
+        raise ValueError(
+            f"group {group!r}: deterministic actors need a Bounded (continuous box) action spec, "
+            f"got {type(spec.action_spec).__name__}; use continuous actions"
+        )
+    if tuple(spec.action_spec.shape[:-1]) != (spec.n_agents,):
+        raise ValueError(
+            f"group {group!r}: action spec shape {tuple(spec.action_spec.shape)} does not start with "
+            f"n_agents={spec.n_agents}"
+        )
+
+
+def group_specs(
+    env_or_specs: EnvBase | Mapping[str, GroupSpec],
+    *,
+    obs_key: str = "observation",
+    action_key: str = "action",
+) -> dict[str, GroupSpec]:
+    """Per-group sizes and action specs, read from a multi-agent torchrl env or given directly.
+
+    Args:
+        env_or_specs: a torchrl env with a ``group_map`` (PettingZooWrapper, VmasEnv, or either
+            wrapped in transforms), or a mapping ``group -> GroupSpec`` (returned checked, as a dict).
+
+    Keyword Args:
+        obs_key: leaf name of the observation read per group (default ``"observation"``).
+        action_key: leaf name of the action per group (default ``"action"``).
+
+    Returns:
+        ``dict[group, GroupSpec]`` in the env's group order (the order joint vectors use).
+
+    Raises:
+        ValueError: on an env without groups, or a group without a bounded action / observation.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> specs = group_specs({"agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5)))})
+        >>> specs["agent"].action_dim
+        5
+    """
+    if isinstance(env_or_specs, Mapping):
+        out = dict(env_or_specs)
+        if not out:
+            raise ValueError("env_or_specs must name at least one group")
+        for g, spec in out.items():
+            _check_group_spec(g, spec)
+        return out
+    group_map = getattr(env_or_specs, "group_map", None)
+    if not group_map:
+        raise ValueError(
+            "env_or_specs must be a multi-agent torchrl env with a group_map (PettingZooWrapper, VmasEnv) "
+            f"or a mapping group -> GroupSpec, got {type(env_or_specs).__name__}"
+        )
+    action_spec = env_or_specs.full_action_spec_unbatched
+    obs_spec = env_or_specs.full_observation_spec_unbatched
+    out = {}
+    for g, agents in group_map.items():
+        if (g, action_key) not in action_spec.keys(True, True):
+            raise ValueError(f"group {g!r} has no ({g!r}, {action_key!r}) action in the env's action spec")
+        if (g, obs_key) not in obs_spec.keys(True, True):
+            raise ValueError(f"group {g!r} has no ({g!r}, {obs_key!r}) observation in the env's observation spec")
+        obs = obs_spec[g, obs_key]
+        if len(obs.shape) != 2:
+            raise ValueError(f"group {g!r}: observation must be (n_agents, obs_dim), got shape {tuple(obs.shape)}")
+        spec = GroupSpec(n_agents=len(agents), obs_dim=int(obs.shape[-1]), action_spec=action_spec[g, action_key])
+        _check_group_spec(g, spec)
+        out[g] = spec
+    return out
+
+
+def make_actors(
+    env_or_specs: EnvBase | Mapping[str, GroupSpec],
+    *,
+    share_params: bool = False,
+    num_cells: Sequence[int] = (64, 64),
+    activation_class: type[nn.Module] = nn.ReLU,
+    obs_key: str = "observation",
+    action_key: str = "action",
+    device: torch.device | str | None = None,
+) -> dict[str, TensorDictSequential]:
+    """One deterministic actor per group: ``(g, obs_key)`` → MultiAgentMLP → tanh into the box → ``(g, action_key)``.
+
+    Args:
+        env_or_specs: see :func:`group_specs`.
+
+    Keyword Args:
+        share_params: one network for all agents of a group (default: one per agent, as in MADDPG).
+        num_cells: hidden layer sizes (default 2×64, the paper's Table tab_para).
+        activation_class: hidden activation (default ReLU, the paper's).
+        obs_key: leaf name of the observation the actor reads.
+        action_key: leaf name of the action it writes (the pre-squash output goes to
+            ``(g, action_key + "_param")``).
+        device: device of the parameters.
+
+    Returns:
+        ``dict[group, TensorDictSequential]`` in group order.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> from tensordict import TensorDict
+        >>> actors = make_actors({"agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5)))})
+        >>> td = actors["agent"](TensorDict({("agent", "observation"): torch.randn(4, 2, 10)}, [4]))
+        >>> a = td["agent", "action"]
+        >>> a.shape, bool(((a >= 0) & (a <= 1)).all())
+        (torch.Size([4, 2, 5]), True)
+    """
+    specs = group_specs(env_or_specs, obs_key=obs_key, action_key=action_key)
+    num_cells = list(num_cells)
+    if not num_cells or any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in num_cells):
+        raise ValueError(f"num_cells must be a non-empty sequence of positive integers, got {num_cells!r}")
+    actors = {}
+    for g, spec in specs.items():
+        net = MultiAgentMLP(
+            n_agent_inputs=spec.obs_dim,
+            n_agent_outputs=spec.action_dim,
+            n_agents=spec.n_agents,
+            centralized=False,
+            share_params=share_params,
+            depth=len(num_cells),
+            num_cells=num_cells,
+            activation_class=activation_class,
+            device=device,
+        )
+        param_key = (g, action_key + "_param")
+        actors[g] = TensorDictSequential(
+            TensorDictModule(net, in_keys=[(g, obs_key)], out_keys=[param_key]),
+            TanhModule(in_keys=[param_key], out_keys=[(g, action_key)], spec=spec.action_spec.to(device or "cpu")),
+        )
+    return actors
+
+
+def make_exploration(
+    env_or_specs: EnvBase | Mapping[str, GroupSpec],
+    *,
+    sigma_init: float = 0.1,
+    sigma_end: float | None = None,
+    annealing_num_steps: int = 1,
+    action_key: str = "action",
+    device: torch.device | str | None = None,
+) -> dict[str, AdditiveGaussianModule]:
+    """Additive Gaussian exploration per group, projected back into the action box.
+
+    torchrl adds ``sigma · N(0, 1)`` to the action (an absolute scale, not relative to the box), so for
+    mpe2's [0, 1] box ``sigma_init=0.1`` is 10 % of the range. Call ``module.step(frames)`` to anneal
+    towards ``sigma_end`` (constant by default).
+
+    Args:
+        env_or_specs: see :func:`group_specs`.
+
+    Keyword Args:
+        sigma_init: initial noise scale.
+        sigma_end: final noise scale (default: ``sigma_init``, no annealing).
+        annealing_num_steps: steps from ``sigma_init`` to ``sigma_end``.
+        action_key: leaf name of the action.
+        device: device of the buffers.
+
+    Returns:
+        ``dict[group, AdditiveGaussianModule]``.
+    """
+    specs = group_specs(env_or_specs, action_key=action_key)
+    sigma_end = sigma_init if sigma_end is None else sigma_end
+    for name, v in (("sigma_init", sigma_init), ("sigma_end", sigma_end)):
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
+            raise ValueError(f"{name} must be a number >= 0, got {v!r}")
+    if sigma_end > sigma_init:
+        raise ValueError(f"sigma_end ({sigma_end}) must be <= sigma_init ({sigma_init})")
+    if isinstance(annealing_num_steps, bool) or not isinstance(annealing_num_steps, int) or annealing_num_steps < 1:
+        raise ValueError(f"annealing_num_steps must be a positive integer, got {annealing_num_steps!r}")
+    out = {}
+    for g, spec in specs.items():
+        full = Composite({g: Composite({action_key: spec.action_spec}, shape=(spec.n_agents,))})
+        out[g] = AdditiveGaussianModule(
+            spec=full,
+            sigma_init=float(sigma_init),
+            sigma_end=float(sigma_end),
+            annealing_num_steps=annealing_num_steps,
+            action_key=(g, action_key),
+            device=device,
+        )
+    return out
+
+
+def make_collector_policy(
+    actors: Mapping[str, TensorDictModule],
+    exploration: Mapping[str, Any] | None = None,
+) -> TensorDictSequential:
+    """The policy a collector runs: every group's actor, then every group's exploration module.
+
+    Under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the exploration modules are
+    no-ops, so the same object serves for evaluation.
+
+    Args:
+        actors: ``dict[group, actor]`` from :func:`make_actors` (their parameters are shared, not copied:
+            optimiser steps on the loss's actor parameters reach this policy).
+        exploration: ``dict[group, module]`` from :func:`make_exploration`, or ``None`` for a purely
+            deterministic policy.
+
+    Returns:
+        a :class:`~tensordict.nn.TensorDictSequential` over all groups.
+    """
+    if not actors:
+        raise ValueError("actors must contain at least one group")
+    modules = list(actors.values())
+    if exploration is not None:
+        unknown = set(exploration) - set(actors)
+        if unknown:
+            raise ValueError(f"exploration has groups {sorted(unknown)} that have no actor; actors: {sorted(actors)}")
+        modules += [exploration[g] for g in actors if g in exploration]
+    return TensorDictSequential(*modules)

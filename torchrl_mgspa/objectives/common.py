@@ -1,0 +1,380 @@
+"""Machinery shared by the three losses: many groups, centralised critics, per-agent joint inputs.
+
+torchrl's DDPGLoss handles one group whose critic sees only that group (REFERENCE.md §5). Here the
+critic of every agent of every group reads all groups' states and actions, so the losses hold
+``nn.ModuleDict``s of per-group modules, made functional with ``convert_to_functional`` so that
+:class:`~torchrl.objectives.SoftUpdate` finds ``target_actor_network_params`` and
+``target_value_network_params`` (and RMAAC's ``target_adversary_network_params``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import nn
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import ValueEstimators, _cache_values, distance_loss
+from torchrl.objectives.value import TD0Estimator
+
+__all__ = ["MultiGroupLoss"]
+
+LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
+#: γ of the paper's Table tab_para; torchrl's generic TD(0) default (0.99) is not the paper's.
+DEFAULT_GAMMA = 0.95
+
+
+def _is_value_type(value_type, member: ValueEstimators) -> bool:
+    return value_type is member or (isinstance(value_type, str) and value_type.upper() == member.name)
+
+
+def replace_own(rows: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
+    """Row i, slot i of ``rows`` ``(*B, n, n, d)`` := ``own[..., i, :]`` (``own``: ``(*B, n, d)``).
+
+    Gives each agent i a joint action where only its own entry is replaced (MADDPG's actor update:
+    a_i = π_i(o_i), the others from the buffer). Gradients flow into ``own`` at the diagonal only.
+    """
+    n = own.shape[-2]
+    eye = torch.eye(n, dtype=torch.bool, device=own.device).unsqueeze(-1)
+    return torch.where(eye, own.unsqueeze(-3), rows)
+
+
+def as_rows(x: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """``(*B, n_h, d)`` -> ``(*B, n_rows, n_h, d)``: the same joint entry for every critic agent."""
+    return x.unsqueeze(-3).expand(*x.shape[:-2], n_rows, *x.shape[-2:])
+
+
+class MultiGroupLoss(LossModule):
+    """Base of :class:`MADDPGLoss`, :class:`M3DDPGLoss` and :class:`RMAACLoss` (not used directly).
+
+    Keys in ``_AcceptedKeys`` are LEAF names applied under every group: ``reward="reward"`` means
+    ``("next", g, "reward")`` for every group ``g``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Leaf names of the per-group entries, the same under every group.
+
+        Attributes:
+            observation: what the actors read (the perturbed s̃ under a ``StatePerturbation``).
+            true_observation: the clean s (RMAAC: the adversaries' input and the s of f(s, b)).
+            action: the agents' actions a.
+            reward: ``("next", g, reward)``, shape ``(*B, n_g, 1)``.
+            done: ``("next", g, done)``.
+            terminated: ``("next", g, terminated)``; only termination stops bootstrapping
+                (truncation does not). If the group has none, the root ``("next", terminated)`` is
+                expanded to the group (VMAS puts done flags at the root).
+            state_action_value: the critics' output leaf.
+        """
+
+        observation: NestedKey = "observation"
+        true_observation: NestedKey = "true_observation"
+        action: NestedKey = "action"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        state_action_value: NestedKey = "state_action_value"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator: ValueEstimators = ValueEstimators.TD0
+
+    actor_network: nn.ModuleDict
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    value_network: nn.ModuleDict
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actors: Mapping[str, TensorDictModuleBase],
+        critics: Mapping[str, TensorDictModuleBase],
+        *,
+        loss_function: str = "l2",
+    ) -> None:
+        super().__init__()
+        if not isinstance(actors, Mapping) or not actors:
+            raise ValueError("actors must be a non-empty mapping group -> actor module")
+        if not isinstance(critics, Mapping) or set(critics) != set(actors):
+            got = sorted(critics) if isinstance(critics, Mapping) else type(critics).__name__
+            raise ValueError(f"critics must map the same groups as actors ({sorted(actors)}), got {got}")
+        if loss_function not in LOSS_FUNCTIONS:
+            raise ValueError(f"loss_function must be one of {LOSS_FUNCTIONS}, got {loss_function!r}")
+        self.groups = list(actors)
+        self.loss_function = loss_function
+        self.convert_to_functional(nn.ModuleDict(dict(actors)), "actor_network", create_target_params=True)
+        self.convert_to_functional(
+            nn.ModuleDict({g: critics[g] for g in self.groups}), "value_network", create_target_params=True
+        )
+        self._layout_checked = False
+        self._in_keys = None
+
+    # ------------------------------------------------------------------ keys and layout
+    def _gk(self, group: str, leaf: NestedKey) -> NestedKey:
+        return unravel_key((group, leaf))
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._layout_checked = False
+        self._in_keys = None
+        if self._value_estimator is not None:
+            for g, est in self._value_estimator.items():
+                est.set_keys(**self._estimator_keys(g))
+
+    def _estimator_keys(self, g: str) -> dict[str, NestedKey]:
+        k = self.tensor_keys
+        return {
+            "value": self._gk(g, k.state_action_value),
+            "reward": self._gk(g, k.reward),
+            "done": self._gk(g, k.done),
+            "terminated": self._gk(g, k.terminated),
+        }
+
+    def _check_layout(self) -> None:
+        """Raises ValueError when the modules' keys do not fit the tensordict layout (docs/design.md)."""
+        if self._layout_checked:
+            return
+        k = self.tensor_keys
+        for g in self.groups:
+            actor, critic = self.actor_network[g], self.value_network[g]
+            if self._gk(g, k.action) not in [unravel_key(o) for o in actor.out_keys]:
+                raise ValueError(f"actor of group {g!r} must write {self._gk(g, k.action)}, its out_keys are {actor.out_keys}")
+            if self._gk(g, k.state_action_value) not in [unravel_key(o) for o in critic.out_keys]:
+                raise ValueError(
+                    f"critic of group {g!r} must write {self._gk(g, k.state_action_value)}, its out_keys are {critic.out_keys}"
+                )
+            critic_in = {unravel_key(i) for i in critic.in_keys}
+            for key in self._required_critic_inputs():
+                if key not in critic_in:
+                    raise ValueError(
+                        f"critic of group {g!r} must be centralised over all groups and read {key}; "
+                        f"its in_keys are {critic.in_keys} (use torchrl_mgspa.modules.critics.make_critics)"
+                    )
+        self._layout_checked = True
+
+    def _required_critic_inputs(self) -> list[NestedKey]:
+        return [self._gk(h, self.tensor_keys.action) for h in self.groups]
+
+    def _action_key_groups(self) -> dict[NestedKey, str]:
+        """critic in_key -> group, for the keys that hold actions (replaced by π in the losses)."""
+        return {self._gk(h, self.tensor_keys.action): h for h in self.groups}
+
+    def _set_in_keys(self) -> None:
+        keys = set()
+        for g in self.groups:
+            for key in self.actor_network[g].in_keys:
+                keys.add(unravel_key(key))
+                keys.add(unravel_key(("next", key)))
+            for key in self.value_network[g].in_keys:
+                keys.add(unravel_key(key))
+                keys.add(unravel_key(("next", key)))
+            for leaf in (self.tensor_keys.reward, self.tensor_keys.done, self.tensor_keys.terminated):
+                keys.add(unravel_key(("next", g, leaf)))
+        self._in_keys = sorted(keys, key=str)
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    # ------------------------------------------------------------------ parameter groups
+    @staticmethod
+    def _trainable(params: TensorDictParams) -> list[nn.Parameter]:
+        return [p for p in params.values(True, True) if isinstance(p, nn.Parameter)]
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        """The agents' policy parameters θ (one optimiser, the paper's lr 0.01)."""
+        return self._trainable(self.actor_network_params)
+
+    def critic_parameters(self) -> list[nn.Parameter]:
+        """The critics' parameters (one optimiser, lr 0.01)."""
+        return self._trainable(self.value_network_params)
+
+    # ------------------------------------------------------------------ value estimator
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
+
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
+        """Builds one TD(0) estimator per group (``self.value_estimator[g]``).
+
+        Only TD(0) is supported: replay-buffer samples are single transitions, and the next value is
+        computed by the loss (target actors, all groups' actions, M3DDPG's minimax step), then passed
+        to ``value_estimate(..., next_value=...)`` as in torchrl's TD3 loss.
+
+        Args:
+            value_type: ``ValueEstimators.TD0`` (default) or ``"TD0"``.
+            **hyperparams: forwarded to :class:`~torchrl.objectives.value.TD0Estimator`;
+                ``gamma`` defaults to 0.95 (the paper's Table tab_para).
+
+        Returns:
+            self.
+        """
+        if value_type is None:
+            value_type = self.default_value_estimator
+        if not _is_value_type(value_type, ValueEstimators.TD0):
+            raise ValueError(f"value_type must be ValueEstimators.TD0 (the only one supported), got {value_type!r}")
+        hp = {"gamma": DEFAULT_GAMMA, **hyperparams}
+        hp.pop("value_network", None)
+        self.value_type = ValueEstimators.TD0
+        estimators = nn.ModuleDict()
+        for g in self.groups:
+            est = TD0Estimator(value_network=None, **hp)
+            est.set_keys(**self._estimator_keys(g))
+            estimators[g] = est
+        self._value_estimator = estimators
+        return self
+
+    @property
+    def gamma(self) -> float:
+        return float(self.value_estimator[self.groups[0]].gamma)
+
+    # ------------------------------------------------------------------ functional calls
+    def _run(
+        self,
+        modules: nn.ModuleDict,
+        params: TensorDictParams,
+        g: str,
+        src: TensorDictBase,
+        overrides: Mapping[NestedKey, torch.Tensor] | None = None,
+    ) -> TensorDictBase:
+        """Runs ``modules[g]`` with ``params`` on a shallow copy of the entries it reads from ``src``.
+
+        ``overrides`` (nested key -> tensor) replace inputs; ``src`` is never written to.
+        """
+        module = modules[g]
+        td = src.select(*module.in_keys, strict=False).copy()
+        for key, value in (overrides or {}).items():
+            td.set(key, value)
+        with params.to_module(modules, preserve_module_state=False):
+            return module(td)
+
+    def _actions(
+        self,
+        params: TensorDictParams,
+        src: TensorDictBase,
+        obs: Mapping[str, torch.Tensor] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Every group's action π_g(observation) under ``params``; ``obs[g]`` overrides group g's observation."""
+        k = self.tensor_keys
+        out = {}
+        for g in self.groups:
+            ov = {self._gk(g, k.observation): obs[g]} if obs is not None and g in obs else None
+            out[g] = self._run(self.actor_network, params, g, src, ov).get(self._gk(g, k.action))
+        return out
+
+    def _q(self, params: TensorDictParams, g: str, src: TensorDictBase, overrides: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
+        """q_g with ``params``: critic inputs from ``overrides`` (shared or per-row), else from ``src``."""
+        critic = self.value_network[g]
+        td = TensorDict({}, batch_size=src.batch_size, device=src.device)
+        for key in critic.in_keys:
+            key = unravel_key(key)
+            td.set(key, overrides[key] if key in overrides else src.get(key))
+        with params.to_module(self.value_network, preserve_module_state=False):
+            critic(td)
+        return td.get(self._gk(g, self.tensor_keys.state_action_value))
+
+    def _done_flags(self, tensordict: TensorDictBase, g: str, like: torch.Tensor) -> TensorDict:
+        """``("next", g, reward/done/terminated)`` for the TD(0) estimator; root flags expanded if the group has none."""
+        k = self.tensor_keys
+        nxt = tensordict.get("next")
+        out = TensorDict({}, batch_size=tensordict.batch_size, device=tensordict.device)
+        out.set(("next", *self._gk(g, k.reward)), nxt.get(self._gk(g, k.reward)))
+        for leaf in (k.done, k.terminated):
+            key = self._gk(g, leaf)
+            flag = nxt.get(key, None)
+            if flag is None:
+                root = nxt.get(leaf, None)
+                if root is None:
+                    raise KeyError(f"neither ('next', {key}) nor ('next', {leaf!r}) is in the tensordict")
+                flag = root.unsqueeze(-2).expand(like.shape) if root.ndim == like.ndim - 1 else root.expand(like.shape)
+            out.set(("next", *key), flag)
+        return out
+
+    def _td_target(self, tensordict: TensorDictBase, g: str, next_value: torch.Tensor) -> torch.Tensor:
+        flags = self._done_flags(tensordict, g, next_value)
+        return self.value_estimator[g].value_estimate(flags, next_value=next_value)
+
+    def _reduce_per_agent(self, x: torch.Tensor, batch_dims: int) -> torch.Tensor:
+        """Mean over the batch, SUM over agents: agent i's network gets exactly the gradient of its own loss."""
+        return x.mean(dim=tuple(range(batch_dims))).sum() if batch_dims else x.sum()
+
+    def _critic_loss_terms(self, pred: torch.Tensor, target: torch.Tensor, batch_dims: int) -> torch.Tensor:
+        return self._reduce_per_agent(distance_loss(pred, target.detach(), loss_function=self.loss_function), batch_dims)
+
+    # ------------------------------------------------------------------ critic loss (all three losses)
+    def _next_joint_inputs(self, nxt: TensorDictBase) -> dict[NestedKey, torch.Tensor]:
+        """Joint critic inputs at s' from the target policies (MADDPG: every group's π'_g(o'_g))."""
+        actions = self._actions(self.target_actor_network_params, nxt)
+        return {self._gk(h, self.tensor_keys.action): a for h, a in actions.items()}
+
+    def _target_inputs(
+        self, g: str, nxt: TensorDictBase, joint: dict[NestedKey, torch.Tensor]
+    ) -> dict[NestedKey, torch.Tensor]:
+        """Critic-g inputs of the target value; M3DDPG moves the other agents' actions here."""
+        return joint
+
+    def value_targets(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
+        """TD(0) targets y_g = r_g + γ (1 − terminated_g) q'_g(s', ...) per group, shape ``(*B, n_g, 1)``, no grad.
+
+        Args:
+            tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Returns:
+            ``dict[group, Tensor]``.
+        """
+        self._check_layout()
+        nxt = tensordict.get("next")
+        out = {}
+        with torch.no_grad():
+            joint = self._next_joint_inputs(nxt)
+            for g in self.groups:
+                next_q = self._q(self.target_value_network_params, g, nxt, self._target_inputs(g, nxt, joint))
+                out[g] = self._td_target(tensordict, g, next_q)
+        return out
+
+    def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """Critic loss Σ_g Σ_i mean_batch ℓ(q_i(s, a[, b]), y_i) with the buffer's a (and b), and diagnostics.
+
+        Args:
+            tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Returns:
+            ``(loss, metadata)``; the metadata (``pred_value``, ``target_value``, ``td_error``, overall
+            and per group) is detached.
+        """
+        targets = self.value_targets(tensordict)
+        nb = tensordict.batch_dims
+        total = 0.0
+        meta: dict = {}
+        preds, tgts, errs = [], [], []
+        for g in self.groups:
+            pred = self._q(self.value_network_params, g, tensordict, {})
+            total = total + self._critic_loss_terms(pred, targets[g], nb)
+            with torch.no_grad():
+                err = (pred.detach() - targets[g]).pow(2)
+                meta[g] = {"pred_value": pred.detach().mean(), "target_value": targets[g].mean(), "td_error": err.mean()}
+                preds.append(pred.detach().reshape(-1))
+                tgts.append(targets[g].reshape(-1))
+                errs.append(err.reshape(-1))
+        meta["pred_value"] = torch.cat(preds).mean()
+        meta["target_value"] = torch.cat(tgts).mean()
+        meta["td_error"] = torch.cat(errs).mean()
+        return total, meta
+
+    @property
+    @_cache_values
+    def _cached_detached_value_params(self):
+        return self.value_network_params.detach()
+
+    @property
+    @_cache_values
+    def _cached_detached_actor_params(self):
+        return self.actor_network_params.detach()

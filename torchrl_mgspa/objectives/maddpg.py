@@ -1,0 +1,148 @@
+"""MADDPG (Lowe et al., 2017) as a torchrl LossModule over any number of groups."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from torchrl_mgspa.objectives.common import MultiGroupLoss, as_rows, replace_own
+
+__all__ = ["MADDPGLoss"]
+
+
+class MADDPGLoss(MultiGroupLoss):
+    """MADDPG: per-agent centralised critics q_i(s, a_1..a_N) and deterministic decentralised actors.
+
+    Critic (TD(0), targets from the target actors and target critics, all groups)::
+
+        y_i = r_i + γ (1 − terminated_i) q'_i(s', π'_1(o'_1), ..., π'_N(o'_N))
+        L_critic = Σ_i mean_batch (q_i(s, a) − y_i)²
+
+    Actor (the MADDPG paper's gradient: agent i's own action from its current policy, every other
+    agent's action FROM THE BUFFER, as in Lowe et al. eq. 6 and openai/maddpg)::
+
+        L_actor = Σ_i mean_batch −q_i(s, a_1, ..., π_i(o_i), ..., a_N)
+
+    Sums over agents (means over the batch) give each agent's network exactly the gradient of its
+    own loss. ``terminated`` stops bootstrapping; truncation (mpe2's episode limit) does not.
+
+    What the modules read: the critics read every group's ``state_key`` (``true_observation`` by
+    default, see :func:`~torchrl_mgspa.modules.critics.make_critics`) and actions; the actors read
+    ``(g, "observation")``. In the robust setting that is the PERTURBED observation (what the agent
+    really sees), so a MADDPG baseline trained in a perturbed env learns on what it acts on. (The
+    paper's public RMAAC code updates its actors on the clean observation while acting on perturbed
+    ones; we do not copy that, see docs/algorithms.md.)
+
+    Args:
+        actors: ``dict[group, module]`` writing ``(g, "action")``, e.g.
+            :func:`~torchrl_mgspa.modules.actors.make_actors`. Their parameters are the loss's
+            ``actor_network_params`` (shared, so a collector policy built on them sees the updates).
+        critics: ``dict[group, module]`` writing ``(g, "state_action_value")`` ``(*B, n_g, 1)`` and reading
+            every group's ``(h, "action")``, e.g. :func:`~torchrl_mgspa.modules.critics.make_critics`.
+            Rows must be independent (q_i reads only row i of a per-agent input, see
+            :class:`~torchrl_mgspa.modules.critics.CentralisedCritic`).
+
+    Keyword Args:
+        loss_function: ``"l2"`` (default), ``"l1"`` or ``"smooth_l1"`` for the critic.
+
+    Per-step call pattern (the paper's Algorithm: one critic step, then K "iteration steps" of the
+    actors, then the soft target update)::
+
+        loss = MADDPGLoss(actors, critics)
+        loss.make_value_estimator(gamma=0.95)          # TD(0); 0.95 is also the default
+        updater = SoftUpdate(loss, tau=0.01)
+        critic_opt = torch.optim.Adam(loss.critic_parameters(), lr=0.01)
+        actor_opt = torch.optim.Adam(loss.actor_parameters(), lr=0.01)
+        batch = replay_buffer.sample()
+        lv, _ = loss.loss_value(batch); critic_opt.zero_grad(); lv.backward(); critic_opt.step()
+        for _ in range(iterations):
+            la, _ = loss.loss_actor(batch); actor_opt.zero_grad(); la.backward(); actor_opt.step()
+        updater.step()
+
+    ``loss(batch)`` computes both and returns a TensorDict with ``loss_value``, ``loss_actor`` and
+    detached diagnostics (``pred_value``, ``target_value``, ``td_error`` overall and per group).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from torchrl_mgspa.modules.actors import GroupSpec, make_actors
+        >>> from torchrl_mgspa.modules.critics import make_critics
+        >>> from torchrl_mgspa.objectives import MADDPGLoss
+        >>> specs = {"adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))),
+        ...          "agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5)))}
+        >>> loss = MADDPGLoss(make_actors(specs), make_critics(specs, state_key="observation"))
+        >>> B = 16
+        >>> def group(n, d):
+        ...     return {"observation": torch.randn(B, n, d), "action": torch.rand(B, n, 5)}
+        >>> def nxt(n, d):
+        ...     return {"observation": torch.randn(B, n, d), "reward": torch.randn(B, n, 1),
+        ...             "done": torch.zeros(B, n, 1, dtype=torch.bool),
+        ...             "terminated": torch.zeros(B, n, 1, dtype=torch.bool)}
+        >>> batch = TensorDict({"adversary": group(1, 8), "agent": group(2, 10),
+        ...                     "next": {"adversary": nxt(1, 8), "agent": nxt(2, 10)}}, [B])
+        >>> out = loss(batch)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_value']
+        >>> updater = SoftUpdate(loss, tau=0.01)
+    """
+
+    out_keys = ["loss_actor", "loss_value", "pred_value", "target_value", "td_error"]
+
+    def __init__(
+        self,
+        actors: Mapping[str, TensorDictModuleBase],
+        critics: Mapping[str, TensorDictModuleBase],
+        *,
+        loss_function: str = "l2",
+    ) -> None:
+        super().__init__(actors, critics, loss_function=loss_function)
+
+    # ------------------------------------------------------------------ hook (M3DDPG overrides it)
+    def _actor_action_inputs(self, g: str, tensordict: TensorDictBase, own: torch.Tensor) -> dict[NestedKey, torch.Tensor]:
+        """Critic-g action inputs of the actor loss: row i has a_i = π_i(o_i), the others from the buffer."""
+        key = self._gk(g, self.tensor_keys.action)
+        buffer = tensordict.get(key)
+        return {key: replace_own(as_rows(buffer, own.shape[-2]), own)}
+
+    # ------------------------------------------------------------------ losses
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """Actor loss Σ_g Σ_i mean_batch −q_i(s, a_1, ..., π_i(o_i), ..., a_N); critics are not trained by it.
+
+        Args:
+            tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Returns:
+            ``(loss, metadata)``.
+        """
+        self._check_layout()
+        nb = tensordict.batch_dims
+        own = self._actions(self.actor_network_params, tensordict)
+        total = 0.0
+        meta: dict = {}
+        for g in self.groups:
+            inputs = self._actor_action_inputs(g, tensordict, own[g])
+            q = self._q(self._cached_detached_value_params, g, tensordict, inputs)
+            total = total - self._reduce_per_agent(q, nb)
+            meta[g] = {"actor_value": q.detach().mean()}
+        return total, meta
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Both losses and their diagnostics.
+
+        Args:
+            tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Returns:
+            a TensorDict with ``loss_value``, ``loss_actor`` and detached diagnostics.
+        """
+        loss_value, meta = self.loss_value(tensordict)
+        loss_actor, meta_actor = self.loss_actor(tensordict)
+        for g in self.groups:
+            meta[g].update(meta_actor[g])
+        return TensorDict({"loss_value": loss_value, "loss_actor": loss_actor, **meta}, batch_size=[])
