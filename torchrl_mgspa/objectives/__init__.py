@@ -7,6 +7,7 @@ one TD(0) estimator per group.
 
 from __future__ import annotations
 
+from torchrl_mgspa.objectives.m3ddpg import M3DDPGLoss
 from torchrl_mgspa.objectives.maddpg import MADDPGLoss
 
-__all__ = ["MADDPGLoss"]
+__all__ = ["M3DDPGLoss", "MADDPGLoss"]

@@ -1,0 +1,165 @@
+"""M3DDPGLoss: the minimax step lowers q, has the right per-agent norms, and is used in target AND actor loss."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.data import Bounded
+from torchrl.objectives import SoftUpdate
+
+from torchrl_mgspa.modules.actors import GroupSpec, make_actors
+from torchrl_mgspa.modules.critics import make_critics
+from torchrl_mgspa.objectives import M3DDPGLoss, MADDPGLoss
+from torchrl_mgspa.objectives.synthetic import random_batch
+
+MIXED = {
+    "adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))),
+    "agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5))),
+}
+EPS_OPP, EPS_TEAM = 2e-2, 5e-3
+
+
+def _pair(specs=MIXED, **kw):
+    actors = make_actors(specs, num_cells=(16, 16))
+    critics = make_critics(specs, num_cells=(16, 16))
+    kw = {"epsilon_opponent": EPS_OPP, "epsilon_team": EPS_TEAM, **kw}
+    return M3DDPGLoss(actors, critics, **kw), MADDPGLoss(actors, critics)
+
+
+def _buffer_actions(loss, td):
+    return {(h, "action"): td[h, "action"] for h in loss.groups}
+
+
+def test_minimax_step_has_per_agent_norms_and_spares_the_agent_itself():
+    loss, _ = _pair()
+    td = random_batch(MIXED, 7)
+    base = _buffer_actions(loss, td)
+    for g, sg in MIXED.items():
+        moved = loss.minimax_actions(g, td, base)
+        for h, sh in MIXED.items():
+            delta = moved[(h, "action")] - base[(h, "action")].unsqueeze(-3)  # (B, n_g, n_h, d)
+            norms = delta.norm(dim=-1)
+            for i in range(sg.n_agents):
+                for j in range(sh.n_agents):
+                    if g == h and i == j:
+                        expected = 0.0
+                    elif g == h:
+                        expected = EPS_TEAM
+                    else:
+                        expected = EPS_OPP
+                    torch.testing.assert_close(norms[:, i, j], torch.full((7,), expected), atol=1e-6, rtol=1e-4)
+
+
+def test_teams_make_other_groups_teammates():
+    loss, _ = _pair(teams={"adversary": "x", "agent": "x"})
+    td = random_batch(MIXED, 3)
+    base = _buffer_actions(loss, td)
+    moved = loss.minimax_actions("agent", td, base)
+    norms = (moved[("adversary", "action")] - base[("adversary", "action")].unsqueeze(-3)).norm(dim=-1)
+    torch.testing.assert_close(norms, torch.full_like(norms, EPS_TEAM), atol=1e-6, rtol=1e-4)
+
+
+def test_minimax_step_lowers_every_critic_value_along_the_gradient():
+    # Small steps in float64 so that the first-order prediction is exact up to ReLU kinks.
+    loss, _ = _pair(epsilon_opponent=1e-4, epsilon_team=2e-5)
+    loss = loss.double()
+    td = random_batch(MIXED, 32).double()
+    base = _buffer_actions(loss, td)
+    params = loss.value_network_params.detach()
+    for g in MIXED:
+        moved = loss.minimax_actions(g, td, base)
+        q0 = loss._q(params, g, td, base)
+        q1 = loss._q(params, g, td, moved)
+        assert (q1 < q0).all(), f"group {g}: the minimax step raised some q_i"
+        # First order: the drop is Σ_j ε_j ‖∇_{a_j} q_i‖ (a direction other than −∇/‖∇‖ drops less).
+        rows = {k: v.unsqueeze(-3).expand(*v.shape[:-2], MIXED[g].n_agents, *v.shape[-2:]).clone().requires_grad_(True)
+                for k, v in base.items()}
+        grads = torch.autograd.grad(loss._q(params, g, td, rows).sum(), list(rows.values()))
+        predicted = 0.0
+        for (key, _), grad in zip(rows.items(), grads):
+            h = key[0]
+            step = loss.step_sizes(g, h, MIXED[g].n_agents, MIXED[h].n_agents, like=grad)
+            predicted = predicted + (step.squeeze(-1) * grad.norm(dim=-1)).sum(-1, keepdim=True)
+        torch.testing.assert_close(q0 - q1, predicted, rtol=1e-3, atol=1e-9)
+
+
+def test_minimax_step_is_used_in_the_target_value():
+    m3, ma = _pair()
+    ma.make_value_estimator(gamma=0.9)
+    m3.make_value_estimator(gamma=0.9)
+    td = random_batch(MIXED, 16)
+    y3, y0 = m3.value_targets(td), ma.value_targets(td)
+    nxt = td["next"]
+    next_actions = m3._actions(m3.target_actor_network_params, nxt)
+    joint = {(h, "action"): a for h, a in next_actions.items()}
+    for g in MIXED:
+        moved = m3.minimax_actions(g, nxt, joint, target=True)
+        q_moved = m3._q(m3.target_value_network_params, g, nxt, moved)
+        torch.testing.assert_close(y3[g], nxt[g, "reward"] + 0.9 * q_moved)
+        assert (y3[g] < y0[g]).all()
+
+
+def test_minimax_step_is_used_in_the_actor_loss():
+    m3, ma = _pair()
+    td = random_batch(MIXED, 16)
+    l3, _ = m3.loss_actor(td)
+    l0, _ = ma.loss_actor(td)
+    # The attack lowers every q_i, so the actor loss −Σ q_i goes up ...
+    assert l3 > l0
+    # ... by the value drop of the attacked joint actions built independently here.
+    own = ma._actions(ma.actor_network_params, td)
+    params = ma.value_network_params.detach()
+    expected = 0.0
+    for g, s in MIXED.items():
+        base = _buffer_actions(ma, td)
+        rows = dict(base)
+        a = base[(g, "action")].unsqueeze(-3).expand(-1, s.n_agents, -1, -1).clone()
+        idx = torch.arange(s.n_agents)
+        a[:, idx, idx] = own[g].detach()
+        rows[(g, "action")] = a
+        moved = m3.minimax_actions(g, td, rows)
+        expected = expected - ma._q(params, g, td, moved).mean(0).sum()
+    torch.testing.assert_close(l3, expected)
+
+
+def test_zero_epsilon_is_maddpg():
+    m3, ma = _pair(epsilon_opponent=0.0, epsilon_team=0.0)
+    td = random_batch(MIXED, 8)
+    torch.testing.assert_close(m3.loss_actor(td)[0], ma.loss_actor(td)[0])
+    torch.testing.assert_close(m3.loss_value(td)[0], ma.loss_value(td)[0])
+
+
+def test_actor_gradient_flows_only_through_the_own_action():
+    m3, _ = _pair()
+    td = random_batch(MIXED, 8)
+    la, _ = m3.loss_actor(td)
+    la.backward()
+    assert all(p.grad is None for p in m3.critic_parameters())
+    assert all(p.grad is not None for p in m3.actor_parameters())
+
+
+def test_set_keys_rejects_unknown_key_and_targets_follow_soft_update():
+    m3, _ = _pair()
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        m3.set_keys(opponent_action="x")
+    tau = 0.3
+    updater = SoftUpdate(m3, tau=tau)
+    opt = torch.optim.Adam(m3.actor_parameters() + m3.critic_parameters(), lr=0.05)
+    out = m3(random_batch(MIXED, 8))
+    (out["loss_value"] + out["loss_actor"]).backward()
+    opt.step()
+    old = m3.target_value_network_params.data.clone()
+    online = m3.value_network_params.data
+    assert any(not torch.allclose(old[k], online[k]) for k in old.keys(True, True))
+    updater.step()
+    new = m3.target_value_network_params.data
+    for k in new.keys(True, True):
+        torch.testing.assert_close(new[k], (1 - tau) * old[k] + tau * online[k])
+
+
+def test_bad_options_are_rejected():
+    actors, critics = make_actors(MIXED), make_critics(MIXED)
+    with pytest.raises(ValueError, match="epsilon_opponent"):
+        M3DDPGLoss(actors, critics, epsilon_opponent=-1.0)
+    with pytest.raises(ValueError, match="teams"):
+        M3DDPGLoss(actors, critics, teams={"agent": 0})
