@@ -1,0 +1,148 @@
+"""Builds everything a training or evaluation run needs from a :class:`TrainConfig`.
+
+Kept apart from the loop so that evaluation, the benchmarks and the tutorial reuse exactly the same
+env / module / loss construction as ``mgspa train``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.envs import CatFrames, EnvBase, TransformedEnv
+from torchrl.objectives import SoftUpdate
+
+from torchrl_mgspa.envs import make_env
+from torchrl_mgspa.modules.actors import GroupSpec, group_specs, make_actors, make_exploration
+from torchrl_mgspa.modules.adversary import StateAdversary
+from torchrl_mgspa.modules.critics import make_critics
+from torchrl_mgspa.perturbations import PerturbationSet
+from torchrl_mgspa.training.config import TrainConfig
+from torchrl_mgspa.transforms import StatePerturbation
+
+__all__ = ["Components", "build_components", "build_env", "build_psets", "make_buffer"]
+
+
+@dataclass
+class Components:
+    """The parts of a run. ``loss`` owns every trained parameter (actors, critics, state adversaries)."""
+
+    env: EnvBase
+    specs: dict[str, GroupSpec]
+    psets: dict[str, PerturbationSet]
+    actors: dict[str, TensorDictModuleBase]
+    adversaries: dict[str, StateAdversary]
+    exploration: dict[str, TensorDictModuleBase]
+    policy: TensorDictSequential
+    loss: Any
+    optimizers: dict[str, torch.optim.Optimizer]
+    updater: SoftUpdate
+
+
+def build_psets(config: TrainConfig, specs: dict[str, GroupSpec]) -> dict[str, PerturbationSet]:
+    return {
+        g: PerturbationSet(config.epsilon, norm=config.norm, n_agents=s.n_agents, obs_dim=s.obs_dim)
+        for g, s in specs.items()
+    }
+
+
+def build_env(
+    config: TrainConfig,
+    *,
+    psets: dict[str, PerturbationSet] | None = None,
+    adversaries: dict[str, StateAdversary] | None = None,
+    attack: str = "adversary",
+    sigma: float | None = None,
+    seed: int | None = None,
+) -> EnvBase:
+    """The env of a run: backend env, then StatePerturbation, then (history > 1) CatFrames.
+
+    Every run, also a clean MADDPG run, carries a StatePerturbation (``attack="none"`` when there is
+    no state adversary) so that the tensordict layout of docs/design.md holds everywhere.
+    """
+    seed = config.seed if seed is None else seed
+    base = make_env(
+        config.scenario,
+        backend=config.backend,
+        num_envs=config.num_envs,
+        seed=seed,
+        max_steps=config.max_steps,
+        device=config.device,
+        **config.scenario_kwargs,
+    )
+    if psets is None:
+        psets = build_psets(config, group_specs(base))
+    if adversaries and attack in ("adversary", "gaussian", "laplace"):
+        perturb = StatePerturbation(psets, adversaries=adversaries, attack=attack,
+                                    format=config.perturbation if attack == "adversary" else "linear",
+                                    sigma=config.sigma if sigma is None else sigma, seed=seed)
+    else:
+        perturb = StatePerturbation(psets, attack=attack, sigma=config.sigma if sigma is None else sigma, seed=seed)
+    env = TransformedEnv(base, perturb)
+    if config.history > 1:
+        # History-dependent policies (paper, h = 4): stack the last h PERTURBED observations.
+        for g in psets:
+            env.append_transform(CatFrames(N=config.history, dim=-1, in_keys=[(g, "observation")]))
+    return env
+
+
+def make_buffer(config: TrainConfig) -> TensorDictReplayBuffer:
+    """Uniform replay over a preallocated storage (LazyTensorStorage allocates its full capacity at
+    the first write, so the memory is fixed from then on; prioritized replay does not load here)."""
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(config.buffer_size, device=config.device),
+        sampler=RandomSampler(),
+        batch_size=config.batch_size,
+    )
+
+
+def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Components:
+    """Env, actors, state adversaries, critics, loss, optimisers and target updater for ``config``."""
+    torch.manual_seed(config.seed)
+    base_specs = group_specs(make_env(config.scenario, backend=config.backend, num_envs=1,
+                                      max_steps=config.max_steps, **config.scenario_kwargs))
+    psets = build_psets(config, base_specs)
+    cells = [config.hidden] * config.depth
+    adversaries: dict[str, StateAdversary] = {}
+    if config.has_state_adversaries:
+        adversaries = {
+            g: StateAdversary(psets[g], group=g, n_agents=s.n_agents, obs_dim=s.obs_dim, num_cells=cells,
+                              exploration_sigma=config.adversary_noise * config.epsilon, device=config.device)
+            for g, s in base_specs.items()
+        }
+    if env is None:
+        env = build_env(config, psets=psets, adversaries=adversaries,
+                        attack="adversary" if adversaries else "none")
+    # Actors read the (possibly stacked) perturbed observation; critics read the true one.
+    actor_specs = group_specs(env)
+    actors = make_actors(actor_specs, num_cells=cells, device=config.device)
+    exploration = make_exploration(actor_specs, sigma_init=config.action_noise, device=config.device)
+    policy = TensorDictSequential(*[m for g in actor_specs for m in (actors[g], exploration[g])])
+    critics = make_critics(base_specs, with_perturbation=config.algo == "rmaac", num_cells=cells,
+                           device=config.device)
+    loss = _make_loss(config, actors, critics, adversaries, psets)
+    loss.make_value_estimator(gamma=config.gamma)
+    optimizers = {
+        "critic": torch.optim.Adam(list(loss.critic_parameters()), lr=config.lr),
+        "actor": torch.optim.Adam(list(loss.actor_parameters()), lr=config.lr),
+    }
+    if adversaries:
+        optimizers["adversary"] = torch.optim.Adam(list(loss.adversary_parameters()), lr=config.adv_lr)
+    updater = SoftUpdate(loss, tau=config.tau)
+    return Components(env=env, specs=base_specs, psets=psets, actors=actors, adversaries=adversaries,
+                      exploration=exploration, policy=policy, loss=loss, optimizers=optimizers, updater=updater)
+
+
+def _make_loss(config, actors, critics, adversaries, psets):
+    import torchrl_mgspa.objectives as objectives
+
+    if config.algo == "maddpg":
+        return objectives.MADDPGLoss(actors, critics)
+    if config.algo == "m3ddpg":
+        return objectives.M3DDPGLoss(actors, critics, eps_opp=config.eps_opp, eps_team=config.eps_team)
+    return objectives.RMAACLoss(actors, critics, adversaries, perturbation=config.perturbation, sigma=config.sigma,
+                     reg=config.reg)

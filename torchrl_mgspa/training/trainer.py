@@ -1,0 +1,381 @@
+"""The training loop of ``mgspa train``: one update round, top to bottom, in :meth:`Trainer._update_round`.
+
+Collection: a torchrl :class:`~torchrl.collectors.Collector` gathers exactly one episode per env per
+batch (``reset_at_each_iter``), so every batch boundary is an episode boundary. That makes episode
+bookkeeping trivial and a checkpoint taken between batches resumable bit for bit: the only state
+outside the checkpoint would be a half-played episode, and there never is one.
+
+Updates follow the paper's Algorithm "RMAAC with deterministic policies" with its public code's
+schedule: every ``frames_per_update`` env frames (after ``warmup_frames``), one replay minibatch, one
+critic step, then ``iterations`` actor (and state-adversary) steps on that minibatch, then the soft
+target update.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType
+
+from torchrl_mgspa.training.build import Components, build_components, make_buffer
+from torchrl_mgspa.training.checkpoint import (
+    CHECKPOINT_FORMAT,
+    atomic_replace_dir,
+    atomic_torch_save,
+    capture_rng,
+    load_checkpoint,
+    restore_rng,
+)
+from torchrl_mgspa.training.config import TrainConfig
+
+__all__ = ["NonFiniteError", "Trainer", "TrainingStopped", "train"]
+
+CONFIG_FILE = "config.json"
+CHECKPOINT_FILE = "checkpoint.pt"
+BUFFER_DIR = "buffer"
+SUMMARY_FILE = "summary.json"
+
+
+class NonFiniteError(RuntimeError):
+    """A loss or gradient became NaN/inf; raised before the corrupted step is applied."""
+
+
+class TrainingStopped(RuntimeError):
+    """Training stopped early for a reason the user must see (non-finite loss, disk full, ...)."""
+
+
+def _env_rngs(env) -> list[Any]:
+    """numpy Generators of the mpe2 envs under ``env`` (VMAS draws from torch's global RNG)."""
+    base = env
+    while hasattr(base, "base_env"):
+        base = base.base_env
+    envs = getattr(base, "_envs", None) or [base]  # SerialEnv keeps its sub-envs in _envs
+    gens = []
+    for e in envs:
+        while hasattr(e, "base_env"):
+            e = e.base_env
+        pz = getattr(e, "_env", None)
+        unwrapped = getattr(pz, "unwrapped", None)
+        gen = getattr(unwrapped, "np_random", None)
+        if gen is not None:
+            gens.append(gen)
+    return gens
+
+
+class Trainer:
+    """Runs (or resumes) one training run into ``out_dir``.
+
+    Args:
+        config: the run's :class:`TrainConfig`.
+        out_dir: run directory: ``config.json``, ``checkpoint.pt``, ``buffer/``, ``log*.mcap``,
+            ``summary.json``.
+
+    Keyword Args:
+        progress: show a tqdm progress bar with the recent mean episode reward.
+        resume: continue the run found in ``out_dir`` (its config must equal ``config``).
+
+    Examples:
+        >>> cfg = TrainConfig(algo="maddpg", scenario="cn", episodes=4, warmup_frames=50,
+        ...                   batch_size=32)  # doctest: +SKIP
+        >>> summary = Trainer(cfg, "/tmp/run").run()  # doctest: +SKIP
+    """
+
+    def __init__(self, config: TrainConfig, out_dir: str | os.PathLike, *, progress: bool = False,
+                 resume: bool = False) -> None:
+        self.config = config
+        self.out_dir = Path(out_dir)
+        self.progress = progress
+        self.resume = resume
+        self.frames = 0
+        self.episodes = 0
+        self.rounds = 0
+        self.frames_since_update = 0
+        self.recent: deque[float] = deque(maxlen=100)
+        self.best_reward = -math.inf
+        self._t0 = time.monotonic()
+        self._prepare_out_dir()
+        self.parts: Components = build_components(config)
+        self.buffer = make_buffer(config)
+        self._env_rng_state: list[Any] | None = None
+        if resume:
+            self._load()
+        else:
+            config.to_json(self.out_dir / CONFIG_FILE)
+        self.logger = self._open_logger()
+
+    # ------------------------------------------------------------------ set-up
+    def _prepare_out_dir(self) -> None:
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            probe = self.out_dir / ".write_test"
+            probe.write_text("ok")
+            probe.unlink()
+        except OSError as err:
+            raise ValueError(f"--out {self.out_dir} is not writable: {err.strerror or err}") from None
+        if self.resume:
+            if not (self.out_dir / CONFIG_FILE).is_file() or not (self.out_dir / CHECKPOINT_FILE).is_file():
+                raise ValueError(f"--resume {self.out_dir} is not a training run (no {CONFIG_FILE} and {CHECKPOINT_FILE})")
+        elif (self.out_dir / CHECKPOINT_FILE).exists():
+            raise ValueError(f"--out {self.out_dir} already holds a run; use --resume {self.out_dir} or another --out")
+
+    def _open_logger(self):
+        from torchrl_mgspa.loggers import MCAPLogger
+        from torchrl_mgspa.training.resume import trim_log_to
+
+        if self.resume and self._log_state is not None:
+            # Episodes logged after the checkpoint will be played again: drop them so every episode is
+            # in the log exactly once (the reader joins the segments into one run).
+            trim_log_to(Path(self._log_state["path"]), self._log_state["counts"])
+        logger = MCAPLogger(self.out_dir.name, self.out_dir.parent)
+        logger.log_config(self.config.to_dict())
+        return logger
+
+    # ------------------------------------------------------------------ checkpoint
+    def state_dict(self) -> dict[str, Any]:
+        p = self.parts
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config": self.config.to_dict(),
+            "counters": {"frames": self.frames, "episodes": self.episodes, "rounds": self.rounds,
+                         "frames_since_update": self.frames_since_update, "best_reward": self.best_reward,
+                         "recent": list(self.recent)},
+            "loss": p.loss.state_dict(),
+            "exploration": {g: m.state_dict() for g, m in p.exploration.items()},
+            "optimizers": {k: o.state_dict() for k, o in p.optimizers.items()},
+            "rng": capture_rng(),
+            "env_rng": [g.bit_generator.state for g in _env_rngs(p.env)],
+            "transform_rng": self._transform_rng_state(),
+            "log": self.logger._checkpoint_state() if getattr(self, "logger", None) else None,
+            "buffer": BUFFER_DIR if self.config.save_buffer else None,
+        }
+
+    def _transforms(self):
+        from torchrl_mgspa.transforms import StatePerturbation
+
+        t = getattr(self.parts.env, "transform", None)
+        items = list(t) if t is not None and hasattr(t, "__iter__") else ([t] if t is not None else [])
+        return [x for x in items if isinstance(x, StatePerturbation)]
+
+    def _transform_rng_state(self) -> list[Any]:
+        return [t._generator.get_state() if getattr(t, "_generator", None) is not None else None
+                for t in self._transforms()]
+
+    def save_checkpoint(self) -> None:
+        """Writes buffer then checkpoint, each atomically; the previous pair survives any crash."""
+        self.logger.flush()
+        state = self.state_dict()
+        if self.config.save_buffer:
+            tmp = self.out_dir / f".{BUFFER_DIR}.tmp"
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            self.buffer.dumps(tmp)
+            atomic_replace_dir(tmp, self.out_dir / BUFFER_DIR)
+        atomic_torch_save(state, self.out_dir / CHECKPOINT_FILE)
+
+    def _load(self) -> None:
+        saved = TrainConfig.from_json(self.out_dir / CONFIG_FILE)
+        if saved != self.config:
+            diff = {k: (v, getattr(self.config, k)) for k, v in saved.to_dict().items()
+                    if getattr(self.config, k) != v}
+            raise ValueError(f"--resume {self.out_dir}: the run was started with a different config {diff}")
+        ckpt = load_checkpoint(self.out_dir / CHECKPOINT_FILE,
+                               expected={"algo": self.config.algo, "scenario": self.config.scenario})
+        p = self.parts
+        p.loss.load_state_dict(ckpt["loss"])
+        for g, sd in ckpt["exploration"].items():
+            p.exploration[g].load_state_dict(sd)
+        for k, sd in ckpt["optimizers"].items():
+            p.optimizers[k].load_state_dict(sd)
+        c = ckpt["counters"]
+        self.frames, self.episodes, self.rounds = c["frames"], c["episodes"], c["rounds"]
+        self.frames_since_update, self.best_reward = c["frames_since_update"], c["best_reward"]
+        self.recent.extend(c["recent"])
+        if ckpt["buffer"] is not None:
+            bdir = self.out_dir / ckpt["buffer"]
+            if not bdir.is_dir():
+                raise ValueError(f"--resume {self.out_dir}: the checkpoint's replay buffer {bdir} is missing")
+            self.buffer.loads(bdir)
+        self._rng_state = ckpt["rng"]
+        self._env_rng_state = ckpt["env_rng"]
+        self._transform_rng = ckpt["transform_rng"]
+        self._log_state = ckpt["log"]
+
+    _log_state: dict | None = None
+    _rng_state: dict | None = None
+    _transform_rng: list | None = None
+
+    def _restore_collection_rng(self) -> None:
+        # Restored after the collector's own initial reset, so the next episode starts exactly where
+        # the interrupted run's next episode would have.
+        if self._rng_state is not None:
+            restore_rng(self._rng_state)
+        if self._env_rng_state is not None:
+            for gen, st in zip(_env_rngs(self.parts.env), self._env_rng_state):
+                gen.bit_generator.state = st
+        if self._transform_rng is not None:
+            for t, st in zip(self._transforms(), self._transform_rng):
+                if st is not None:
+                    t._generator.set_state(st)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> dict[str, Any]:
+        """Trains until ``config.episodes`` episodes; returns (and writes) the summary."""
+        cfg, p = self.config, self.parts
+        frames_per_batch = cfg.max_steps * cfg.num_envs
+        collector = Collector(p.env, p.policy, frames_per_batch=frames_per_batch, total_frames=-1,
+                              reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM)
+        self._restore_collection_rng()
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.episodes, initial=self.episodes, unit="ep", dynamic_ncols=True)
+        status = "finished"
+        try:
+            every = cfg.checkpoint_every
+            for batch in collector:
+                if self.episodes >= cfg.episodes:
+                    break
+                self._on_batch(batch)
+                if bar is not None:
+                    bar.update(cfg.num_envs)
+                    if self.recent:
+                        bar.set_postfix(reward=f"{sum(self.recent) / len(self.recent):.2f}")
+                if every and self.episodes % every < cfg.num_envs and self.episodes < cfg.episodes:
+                    self.save_checkpoint()
+                if self.episodes >= cfg.episodes:
+                    break
+        except NonFiniteError as err:
+            status = "non-finite"
+            self._stop_with_checkpoint(str(err))
+        except OSError as err:
+            status = "io-error"
+            raise TrainingStopped(
+                f"stopped: cannot write to {self.out_dir} ({err.strerror or err}); the last checkpoint "
+                f"{self.out_dir / CHECKPOINT_FILE} is intact") from None
+        finally:
+            collector.shutdown()
+            if bar is not None:
+                bar.close()
+            if status != "finished" and not self.logger.closed:
+                try:
+                    self.logger.finish(status=status)
+                except OSError:
+                    pass
+        self.save_checkpoint()
+        summary = self.summary()
+        (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+        self.logger.finish()
+        return summary
+
+    def _stop_with_checkpoint(self, why: str) -> None:
+        # The offending step was never applied, so the current parameters are the last good ones.
+        self.save_checkpoint()
+        raise TrainingStopped(f"stopped: {why}; the last good state is saved in {self.out_dir / CHECKPOINT_FILE}")
+
+    def _on_batch(self, batch: TensorDictBase) -> None:
+        cfg = self.config
+        # (num_envs, T) on batched envs, (T,) on a single env: one episode per env either way.
+        episodes = batch.unbind(0) if batch.batch_dims == 2 else [batch]
+        self.frames += batch.numel()
+        self.buffer.extend(batch.reshape(-1).exclude("collector"))
+        for ep in episodes:
+            self._log_episode(ep)
+        self.frames_since_update += batch.numel()
+        while self.frames >= cfg.warmup_frames and self.frames_since_update >= cfg.frames_per_update:
+            self.frames_since_update -= cfg.frames_per_update
+            self._update_round()
+
+    def _log_episode(self, ep: TensorDictBase) -> None:
+        from torchrl_mgspa.loggers import episode_record_from_tensordict
+
+        rec = episode_record_from_tensordict(ep, episode=self.episodes, frames=self.frames,
+                                             groups=list(self.parts.specs), perturbation_norm=self.config.norm)
+        self.logger.log_episode(rec)
+        self.episodes += 1
+        mean_team = sum(rec["team_reward"].values()) / len(rec["team_reward"])
+        self.recent.append(mean_team)
+        self.best_reward = max(self.best_reward, mean_team)
+
+    def _step(self, name: str, loss: torch.Tensor, params_of: str) -> float:
+        """One optimiser step, refusing to apply a non-finite loss or gradient."""
+        if not torch.isfinite(loss):
+            raise NonFiniteError(f"{name} is {loss.item()} at update round {self.rounds}")
+        opt = self.parts.optimizers[params_of]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        params = [q for g in opt.param_groups for q in g["params"]]
+        max_norm = self.config.max_grad_norm if self.config.max_grad_norm > 0 else math.inf
+        norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+        if not torch.isfinite(norm):
+            opt.zero_grad(set_to_none=True)
+            raise NonFiniteError(f"the gradient of {name} is {norm.item()} at update round {self.rounds}")
+        opt.step()
+        return float(norm)
+
+    def _update_round(self) -> None:
+        """One critic step, then ``iterations`` actor (and state-adversary) steps, then the target update."""
+        cfg, loss = self.config, self.parts.loss
+        batch = self.buffer.sample()
+        grad_norms: dict[str, float] = {}
+        losses: dict[str, float] = {}
+        for _ in range(cfg.critic_steps):
+            value, meta = loss.loss_value(batch)
+            grad_norms["critic"] = self._step("loss_value", value, "critic")
+            losses["loss_value"] = float(value.detach())
+        for _ in range(cfg.iterations):
+            actor, _ = loss.loss_actor(batch)
+            grad_norms["actor"] = self._step("loss_actor", actor, "actor")
+            losses["loss_actor"] = float(actor.detach())
+            if "adversary" in self.parts.optimizers:
+                adv, _ = loss.loss_adversary(batch)
+                grad_norms["adversary"] = self._step("loss_adversary", adv, "adversary")
+                losses["loss_adversary"] = float(adv.detach())
+        self.parts.updater.step()
+        self.rounds += 1
+        from torchrl_mgspa.loggers import update_record
+
+        critic_values = {}
+        if isinstance(meta, dict):
+            for g, m in meta.items():
+                if isinstance(m, dict):
+                    for k, v in m.items():
+                        critic_values[f"{g}/{k}"] = float(v)
+        self.logger.log_update(update_record(
+            update=self.rounds, frames=self.frames, losses=losses, critic_values=critic_values,
+            grad_norms=grad_norms,
+            learning_rates={k: o.param_groups[0]["lr"] for k, o in self.parts.optimizers.items()},
+        ))
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "algo": self.config.algo,
+            "scenario": self.config.scenario,
+            "seed": self.config.seed,
+            "episodes": self.episodes,
+            "frames": self.frames,
+            "update_rounds": self.rounds,
+            "recent_mean_reward": (sum(self.recent) / len(self.recent)) if self.recent else None,
+            "best_episode_reward": self.best_reward if self.recent else None,
+            "wall_seconds": round(time.monotonic() - self._t0, 3),
+            "out_dir": str(self.out_dir),
+            "config": str(self.out_dir / CONFIG_FILE),
+            "checkpoint": str(self.out_dir / CHECKPOINT_FILE),
+            "log": str(self.logger.path),
+        }
+
+
+def train(config: TrainConfig, out_dir: str | os.PathLike, *, progress: bool = False,
+          resume: bool = False) -> dict[str, Any]:
+    """Python entry point of ``mgspa train``: builds a :class:`Trainer` and runs it."""
+    return Trainer(config, out_dir, progress=progress, resume=resume).run()
