@@ -198,14 +198,16 @@ def _plot(run, out: str) -> None:
             x, m, mx = zip(*pts)
             kind = "train" if src is train else "eval"
             ax_p.plot(x, m, style, color=c, markersize=4, label=f"{team} mean ({kind})")
-            ax_p.plot(x, mx, ":", color=c, alpha=0.7, label=f"{team} max ({kind})")
+            if src is train:  # eval max would only add clutter: eval markers show the mean
+                ax_p.plot(x, mx, ":", color=c, alpha=0.7, label=f"{team} max ({kind})")
             drawn = True
     norm = next((r.get("perturbation_norm") for r in train + ev if r.get("perturbation_norm")), "l2")
     ax_p.set_ylabel(f"‖s̃ − s‖ ({norm})")
+    ax_p.set_title("perturbation applied by the state adversaries (solid: mean over steps and team agents; dotted: max)", fontsize=9)
     ax_p.set_xlabel("env frames")
     ax_p.grid(alpha=0.3)
     if drawn:
-        ax_p.legend(loc="best", fontsize=8)
+        ax_p.legend(loc="best", fontsize=8, ncol=2)
     else:
         ax_p.text(0.5, 0.5, "no perturbation recorded", ha="center", va="center", transform=ax_p.transAxes)
     cfg = run.config or {}
