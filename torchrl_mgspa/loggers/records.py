@@ -39,6 +39,7 @@ def episode_record(
     steps: int | None = None,
     wall_time: float | None = None,
     extra: Mapping[str, Any] | None = None,
+    _perturbation_summary: dict[str, dict[str, float]] | None = None,
 ) -> dict[str, Any]:
     """Build an episode record.
 
@@ -89,6 +90,9 @@ def episode_record(
             pert[str(a)] = {"mean": float(t.mean()), "max": float(t.max())}
         rec["perturbation_norm"] = perturbation_norm
         rec["perturbation"] = pert
+    elif _perturbation_summary is not None:
+        rec["perturbation_norm"] = perturbation_norm
+        rec["perturbation"] = _perturbation_summary
     if extra:
         rec["extra"] = dict(extra)
     return rec
@@ -123,7 +127,10 @@ def episode_record_from_tensordict(
         raise ValueError(f"rollout must be one episode with batch shape (T,); got batch_size {tuple(rollout.batch_size)}")
     if perturbation_norm not in PERTURBATION_NORMS:
         raise ValueError(f"perturbation_norm must be one of {PERTURBATION_NORMS}; got {perturbation_norm!r}")
-    rewards, names, norms = {}, {}, {}
+    # Vectorised per group and converted with one tolist() each: per-agent tensor ops cost ~10x more.
+    rewards: dict[str, float] = {}
+    names: dict[str, list[str]] = {}
+    summary: dict[str, dict[str, float]] = {}
     has_pert = False
     for g in groups:
         r = rollout.get(("next", g, "reward"), None)
@@ -134,24 +141,22 @@ def episode_record_from_tensordict(
         if len(agents) != r.shape[1]:
             raise ValueError(f"groups[{g!r}] names {len(agents)} agents but the reward has {r.shape[1]}")
         names[g] = agents
-        ret = r.sum(0)
+        rewards.update(zip(agents, r.double().sum(0).tolist()))
         obs, true = rollout.get((g, "observation"), None), rollout.get((g, "true_observation"), None)
         if obs is not None and true is not None:
             has_pert = True
             d = (obs - true).double()
             n = d.norm(dim=-1) if perturbation_norm == "l2" else d.abs().amax(dim=-1)  # (T, n)
-        for i, a in enumerate(agents):
-            rewards[a] = float(ret[i])
-            if obs is not None and true is not None:
-                norms[a] = n[:, i]
+            for a, m, mx in zip(agents, n.mean(0).tolist(), n.amax(0).tolist()):
+                summary[a] = {"mean": m, "max": mx}
     return episode_record(
         episode=episode,
         frames=frames,
         rewards=rewards,
         groups=names,
-        perturbation_norms=norms if has_pert else None,
         perturbation_norm=perturbation_norm,
         steps=rollout.shape[0],
+        _perturbation_summary=summary if has_pert else None,
         wall_time=wall_time,
         extra=extra,
     )
