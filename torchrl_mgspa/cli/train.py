@@ -1,12 +1,112 @@
-"""`mgspa train`: NOT IMPLEMENTED YET (placeholder so the CLI parser builds while work is in progress)."""
+"""``mgspa train``: train RMAAC, MADDPG or M3DDPG on any scenario, with checkpoints and an MCAP log."""
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from torchrl_mgspa.training.config import ALGOS, BACKENDS, NORMS, PERTURBATIONS, TrainConfig
+
+__all__ = ["config_from_args", "register"]
+
+# flag -> TrainConfig field, for the hyper-parameters that map one to one
+_FIELDS = {
+    "algo": "algo", "scenario": "scenario", "backend": "backend", "num_envs": "num_envs",
+    "perturbation": "perturbation", "epsilon": "epsilon", "sigma": "sigma", "norm": "norm",
+    "episodes": "episodes", "max_steps": "max_steps", "seed": "seed", "history": "history",
+    "lr": "lr", "adv_lr": "adv_lr", "gamma": "gamma", "batch_size": "batch_size",
+    "buffer_size": "buffer_size", "tau": "tau", "iterations": "iterations", "hidden": "hidden",
+    "depth": "depth", "frames_per_update": "frames_per_update", "critic_steps": "critic_steps",
+    "warmup_frames": "warmup_frames", "action_noise": "action_noise",
+    "adversary_noise": "adversary_noise", "max_grad_norm": "max_grad_norm", "eps_opp": "eps_opp",
+    "eps_team": "eps_team", "checkpoint_every": "checkpoint_every",
+}
+
 
 def register(subparsers, name: str) -> None:
-    p = subparsers.add_parser(name, help="(not implemented yet)")
+    d = TrainConfig()
+    p = subparsers.add_parser(
+        name, help="train a robust (RMAAC) or baseline (MADDPG, M3DDPG) policy",
+        description="Train on an MPE scenario. Defaults are the paper's Table tab_para; the update "
+                    "schedule (one round every --frames-per-update frames after --warmup-frames) "
+                    "follows its public code.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--algo", choices=ALGOS, default=d.algo)
+    p.add_argument("--scenario", default=d.scenario, help="short name (cc, cn, pd, ka, pp, nc, pp+, cn+, pd+, ka+) or an mpe2 module name")
+    p.add_argument("--backend", choices=BACKENDS, default=d.backend)
+    p.add_argument("--num-envs", type=int, default=d.num_envs)
+    p.add_argument("--perturbation", choices=PERTURBATIONS, default=d.perturbation, help="RMAAC's format: f1 linear or f2 gaussian")
+    p.add_argument("--epsilon", type=float, default=d.epsilon, help="radius of the state adversaries' set")
+    p.add_argument("--sigma", type=float, default=d.sigma, help="σ of the gaussian format")
+    p.add_argument("--norm", choices=NORMS, default=d.norm)
+    p.add_argument("--episodes", type=int, default=d.episodes)
+    p.add_argument("--max-steps", type=int, default=d.max_steps)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--history", type=int, default=d.history, help="observations stacked for history-dependent policies")
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--adv-lr", type=float, default=d.adv_lr)
+    p.add_argument("--gamma", type=float, default=d.gamma)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--buffer-size", type=int, default=d.buffer_size)
+    p.add_argument("--tau", type=float, default=d.tau)
+    p.add_argument("--iterations", type=int, default=d.iterations, help="actor/adversary steps per critic step")
+    p.add_argument("--hidden", type=int, default=d.hidden)
+    p.add_argument("--depth", type=int, default=d.depth)
+    p.add_argument("--frames-per-update", type=int, default=d.frames_per_update)
+    p.add_argument("--critic-steps", type=int, default=d.critic_steps)
+    p.add_argument("--warmup-frames", type=int, default=d.warmup_frames)
+    p.add_argument("--action-noise", type=float, default=d.action_noise)
+    p.add_argument("--adversary-noise", type=float, default=d.adversary_noise, help="fraction of ε")
+    p.add_argument("--max-grad-norm", type=float, default=d.max_grad_norm, help="0 disables clipping")
+    p.add_argument("--eps-opp", type=float, default=d.eps_opp, help="M3DDPG step for opponents")
+    p.add_argument("--eps-team", type=float, default=d.eps_team, help="M3DDPG step for teammates")
+    p.add_argument("--no-reg", action="store_true", help="RMAAC without the regulariser through π (the public code)")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="episodes; 0 = only at exit")
+    p.add_argument("--no-save-buffer", action="store_true", help="do not checkpoint the replay buffer")
+    p.add_argument("--out", default=None, help="run directory (default runs/ALGO-SCENARIO-sSEED)")
+    p.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
 
-def _run(args) -> int:
-    raise NotImplementedError("mgspa train is not implemented yet")
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The TrainConfig of parsed ``mgspa train`` arguments (validation happens in TrainConfig)."""
+    kw = {field: getattr(args, flag) for flag, field in _FIELDS.items()}
+    return TrainConfig(reg=not args.no_reg, save_buffer=not args.no_save_buffer, **kw)
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.resume is not None:
+        run_dir = Path(args.resume)
+        if not (run_dir / "config.json").is_file():
+            raise ValueError(f"--resume {run_dir} is not a training run (no config.json)")
+        config = TrainConfig.from_json(run_dir / "config.json")
+        resume = True
+    else:
+        config = config_from_args(args)
+        run_dir = Path(args.out or f"runs/{config.algo}-{config.scenario}-s{config.seed}")
+        resume = False
+    # Everything above is cheap and validated; only now pay for importing the training stack.
+    from torchrl_mgspa.training.trainer import Trainer, TrainingStopped
+
+    trainer = Trainer(config, run_dir, progress=not (args.no_progress or args.json), resume=resume)
+    try:
+        summary = trainer.run()
+    except TrainingStopped as err:
+        print(f"mgspa: error: {err}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"trained {summary['algo']} on {summary['scenario']}: {summary['episodes']} episodes, "
+              f"{summary['frames']} frames, {summary['update_rounds']} update rounds in {summary['wall_seconds']:.1f} s")
+        if summary["recent_mean_reward"] is not None:
+            print(f"mean team reward over the last episodes: {summary['recent_mean_reward']:.3f} "
+                  f"(best episode {summary['best_episode_reward']:.3f})")
+        print(f"config:     {summary['config']}")
+        print(f"checkpoint: {summary['checkpoint']}")
+        print(f"MCAP log:   {summary['log']}  (inspect with: mgspa inspect {summary['out_dir']})")
+    return 0

@@ -143,6 +143,6 @@ def _make_loss(config, actors, critics, adversaries, psets):
     if config.algo == "maddpg":
         return objectives.MADDPGLoss(actors, critics)
     if config.algo == "m3ddpg":
-        return objectives.M3DDPGLoss(actors, critics, eps_opp=config.eps_opp, eps_team=config.eps_team)
+        return objectives.M3DDPGLoss(actors, critics, epsilon_opponent=config.eps_opp, epsilon_team=config.eps_team)
     return objectives.RMAACLoss(actors, critics, adversaries, perturbation=config.perturbation, sigma=config.sigma,
                      reg=config.reg)

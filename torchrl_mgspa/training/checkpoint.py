@@ -19,7 +19,10 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["CHECKPOINT_FORMAT", "atomic_torch_save", "capture_rng", "load_checkpoint", "restore_rng"]
+__all__ = [
+    "CHECKPOINT_FORMAT", "atomic_replace_dir", "atomic_torch_save", "capture_rng", "dump_buffer", "load_buffer",
+    "load_checkpoint", "restore_rng",
+]
 
 #: bumped whenever the checkpoint layout changes; older files are refused with a clear message.
 CHECKPOINT_FORMAT = 1
@@ -109,3 +112,39 @@ def restore_rng(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
+
+
+def dump_buffer(buffer, directory: Path) -> None:
+    """Writes the FILLED part of a replay buffer (plus the writer's cursor) to ``directory``.
+
+    torchrl's ``ReplayBuffer.dumps`` writes the whole preallocated storage (about 0.8 GB for a 1e6
+    CN buffer holding 300 frames), so the used prefix is memory-mapped instead.
+    """
+    import json
+
+    directory = Path(directory)
+    directory.mkdir(parents=True)
+    n = len(buffer)
+    if n:
+        buffer.storage.get(torch.arange(n)).memmap(directory / "data")
+    cursor = int(getattr(buffer._writer, "_cursor", n))
+    (directory / "meta.json").write_text(json.dumps({"len": n, "cursor": cursor}))
+
+
+def load_buffer(buffer, directory: Path) -> None:
+    """Refills an EMPTY buffer from :func:`dump_buffer`'s directory, cursor included."""
+    import json
+
+    from tensordict import TensorDict
+
+    directory = Path(directory)
+    try:
+        meta = json.loads((directory / "meta.json").read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"replay buffer {directory} is missing or truncated ({err})") from None
+    if meta["len"]:
+        data = TensorDict.load_memmap(directory / "data")
+        if data.shape[0] != meta["len"]:
+            raise ValueError(f"replay buffer {directory} holds {data.shape[0]} transitions, its metadata says {meta['len']}")
+        buffer.extend(data.clone())
+    buffer._writer._cursor = meta["cursor"]

@@ -131,6 +131,9 @@ class TrainConfig:
         _choice("norm", self.norm, NORMS)
         if not isinstance(self.scenario, str) or not self.scenario:
             raise ValueError(f"scenario must be a non-empty string; got {self.scenario!r}")
+        from torchrl_mgspa.envs.scenarios import resolve_scenario  # cheap: no torch import
+
+        resolve_scenario(self.scenario)
         for name in ("num_envs", "episodes", "max_steps", "history", "batch_size", "buffer_size",
                      "iterations", "hidden", "depth", "frames_per_update", "critic_steps"):
             _positive_int(name, getattr(self, name))

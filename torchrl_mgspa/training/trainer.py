@@ -33,6 +33,8 @@ from torchrl_mgspa.training.checkpoint import (
     atomic_replace_dir,
     atomic_torch_save,
     capture_rng,
+    dump_buffer,
+    load_buffer,
     load_checkpoint,
     restore_rng,
 )
@@ -178,7 +180,7 @@ class Trainer:
             tmp = self.out_dir / f".{BUFFER_DIR}.tmp"
             if tmp.exists():
                 shutil.rmtree(tmp)
-            self.buffer.dumps(tmp)
+            dump_buffer(self.buffer, tmp)
             atomic_replace_dir(tmp, self.out_dir / BUFFER_DIR)
         atomic_torch_save(state, self.out_dir / CHECKPOINT_FILE)
 
@@ -204,7 +206,7 @@ class Trainer:
             bdir = self.out_dir / ckpt["buffer"]
             if not bdir.is_dir():
                 raise ValueError(f"--resume {self.out_dir}: the checkpoint's replay buffer {bdir} is missing")
-            self.buffer.loads(bdir)
+            load_buffer(self.buffer, bdir)
         self._rng_state = ckpt["rng"]
         self._env_rng_state = ckpt["env_rng"]
         self._transform_rng = ckpt["transform_rng"]
