@@ -7,9 +7,10 @@ import warnings
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.envs import PettingZooWrapper, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
+from torchrl_mgspa.envs import make_env
 from torchrl_mgspa.modules import StateAdversary, make_state_adversaries
 from torchrl_mgspa.perturbations import PerturbationSet
 from torchrl_mgspa.transforms import StatePerturbation
@@ -17,15 +18,12 @@ from torchrl_mgspa.transforms import StatePerturbation
 warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
 
 
-def _base(scenario: str = "simple_spread_v3", max_cycles: int = 25):
-    import importlib
+_SCENARIOS = {"simple_spread_v3": "cn", "simple_adversary_v3": "pd"}
 
-    module = importlib.import_module(f"mpe2.{scenario}")
-    return PettingZooWrapper(
-        module.parallel_env(continuous_actions=True, max_cycles=max_cycles),
-        use_mask=False,
-        categorical_actions=False,
-    )
+
+def _base(scenario: str = "simple_spread_v3", max_cycles: int = 25, **kw):
+    # The package's factory: PettingZooWrapper over mpe2 with group-shaped done flags.
+    return make_env(_SCENARIOS[scenario], max_steps=max_cycles, **kw)
 
 
 def _saturated(adv: StateAdversary) -> StateAdversary:
@@ -215,3 +213,126 @@ def test_bad_groups_and_sizes():
                                                     attack="uniform"))
     with pytest.raises(ValueError, match=r"group 'agent'.*obs_dim=18"):
         env.reset()
+
+
+# ---------------------------------------------------------------- collectors and replay buffers
+def _obs_policy(group="agent", act_dim=5):
+    from tensordict.nn import TensorDictModule
+
+    # A policy of the PERTURBED observation only: a = sigmoid(s̃[:act_dim]).
+    return TensorDictModule(lambda o: o[..., :act_dim].sigmoid(), in_keys=[(group, "observation")],
+                            out_keys=[(group, "action")])
+
+
+def test_collector_fills_replay_buffer_with_clean_and_perturbed_observations():
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    env, adv = _spread_env(epsilon=0.4)
+    _saturated(adv)
+    collector = Collector(env, _obs_policy(), frames_per_batch=30, total_frames=60)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200))
+    for data in collector:
+        rb.extend(data.reshape(-1))
+    collector.shutdown()
+    assert len(rb) == 60
+    sample = rb.sample(40)
+    for prefix in ((), ("next",)):
+        s = sample[(*prefix, "agent", "true_observation")]
+        s_tilde = sample[(*prefix, "agent", "observation")]
+        b = sample[(*prefix, "agent", "perturbation")]
+        torch.testing.assert_close(s_tilde, s + b)
+        assert adv.pset.contains(b).all() and b.abs().max() > 0.2
+    # The agents acted on s̃, not on s.
+    torch.testing.assert_close(sample["agent", "action"], sample["agent", "observation"][..., :5].sigmoid())
+    assert (sample["agent", "action"] - sample["agent", "true_observation"][..., :5].sigmoid()).abs().max() > 1e-3
+
+
+def _make_spread_env(adversaries, seed):
+    return TransformedEnv(make_env("cn", max_steps=25), StatePerturbation(adversaries={"agent": adversaries}, seed=seed))
+
+
+@pytest.mark.timeout(120)
+def test_adversary_weight_changes_reach_a_multiprocess_collector():
+    from torchrl.collectors import MultiSyncCollector
+
+    from torchrl_mgspa.transforms import SharedAdversaryEnvFactory
+
+    adv = StateAdversary(PerturbationSet(0.5), group="agent", n_agents=3, obs_dim=18)
+    factory = SharedAdversaryEnvFactory(_make_spread_env, adv, seed=0)
+    collector = MultiSyncCollector([factory, factory], _obs_policy(), frames_per_batch=16, total_frames=-1)
+    try:
+        it = iter(collector)
+        first = next(it)["next", "agent", "perturbation"]
+        assert first.std() > 1e-3  # a random net: b varies with s
+        # In the main process only: last layer -> weight 0, bias 1, so b = ε·tanh(1) everywhere.
+        with torch.no_grad():
+            adv.net.params["4", "weight"].zero_()
+            adv.net.params["4", "bias"].fill_(1.0)
+        second = next(it)["next", "agent", "perturbation"]
+    finally:
+        collector.shutdown()
+    # MultiSyncCollector sends "continue" to its workers only when the next batch is asked for, so every
+    # frame of the second batch was produced after the change.
+    torch.testing.assert_close(second, torch.full_like(second, 0.5 * float(torch.tanh(torch.tensor(1.0)))))
+
+
+# ---------------------------------------------------------------- batched envs and history
+def test_vmas_batched_env_is_perturbed_per_env_and_passes_specs():
+    pytest.importorskip("vmas")
+    base = make_env("cn", backend="vmas", num_envs=4, max_steps=5)
+    advs = make_state_adversaries(base, 0.2)
+    for a in advs.values():
+        _saturated(a)
+    env = TransformedEnv(base, StatePerturbation(adversaries=advs, seed=0))
+    check_env_specs(env)
+    td = env.reset()
+    for g, a in advs.items():
+        diff = td[g, "observation"] - td[g, "true_observation"]
+        assert diff.shape[0] == 4
+        assert a.pset.contains(diff).all() and diff.abs().max() > 0.1
+
+
+def test_history_transform_stacks_perturbed_frames_and_resets():
+    from torchrl_mgspa.transforms import history_transform
+
+    base = _base("simple_adversary_v3", max_cycles=6)
+    advs = make_state_adversaries(base, 0.4, exploration_sigma=0.1)
+    env = TransformedEnv(base, StatePerturbation(adversaries=advs, seed=0))
+    env.append_transform(history_transform(["adversary", "agent"], 4))
+    check_env_specs(env)
+    assert env.observation_spec["agent", "observation_history"].shape == (2, 40)
+    roll = env.rollout(10, break_when_any_done=False)  # episode of 6 steps, then a reset at t = 6
+    for g, d in (("adversary", 8), ("agent", 10)):
+        hist, obs = roll[g, "observation_history"], roll[g, "observation"]
+        assert hist.shape[-1] == 4 * d
+        # Newest frame last, and the frames are the PERTURBED observations.
+        torch.testing.assert_close(hist[..., -d:], obs)
+        torch.testing.assert_close(hist[5][..., 0:d], obs[2])
+        torch.testing.assert_close(hist[5][..., 2 * d:3 * d], obs[4])
+        assert (hist[..., -d:] - roll[g, "true_observation"]).abs().max() > 0
+        # Reset: the history restarts, padded with the first observation of the new episode.
+        for k in range(4):
+            torch.testing.assert_close(hist[6][..., k * d:(k + 1) * d], obs[6])
+        # Right after the first reset as well (t = 0).
+        torch.testing.assert_close(hist[0][..., :d], obs[0])
+        # The next-state history matches the following root's.
+        torch.testing.assert_close(roll["next", g, "observation_history"][:5], hist[1:6])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(groups=[], h=4), "groups"),
+        (dict(groups=["agent", "agent"], h=4), "duplicates"),
+        (dict(groups=["agent"], h=0), r"h \(history length\)"),
+        (dict(groups=["agent"], h=2.0), r"h \(history length\)"),
+        (dict(groups=["agent"], h=4, padding="zeros"), "padding"),
+        (dict(groups=["agent"], h=4, out_key="observation"), "out_key"),
+    ],
+)
+def test_history_transform_bad_input(kwargs, match):
+    from torchrl_mgspa.transforms import history_transform
+
+    with pytest.raises(ValueError, match=match):
+        history_transform(**kwargs)

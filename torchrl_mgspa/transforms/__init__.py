@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from torchrl_mgspa.transforms.history import history_transform
 from torchrl_mgspa.transforms.state_perturbation import (
     ATTACKS,
     FORMATS,
@@ -10,4 +11,4 @@ from torchrl_mgspa.transforms.state_perturbation import (
     share_adversaries,
 )
 
-__all__ = ["ATTACKS", "FORMATS", "SharedAdversaryEnvFactory", "StatePerturbation", "share_adversaries"]
+__all__ = ["ATTACKS", "FORMATS", "SharedAdversaryEnvFactory", "StatePerturbation", "history_transform", "share_adversaries"]
