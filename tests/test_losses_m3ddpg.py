@@ -63,7 +63,7 @@ def test_minimax_step_lowers_every_critic_value_along_the_gradient():
     # Small steps in float64 so that the first-order prediction is exact up to ReLU kinks.
     loss, _ = _pair(epsilon_opponent=1e-4, epsilon_team=2e-5)
     loss = loss.double()
-    td = random_batch(MIXED, 32).double()
+    td = random_batch(MIXED, 32, dtype=torch.float64)
     base = _buffer_actions(loss, td)
     params = loss.value_network_params.detach()
     for g in MIXED:

@@ -9,5 +9,6 @@ from __future__ import annotations
 
 from torchrl_mgspa.objectives.m3ddpg import M3DDPGLoss
 from torchrl_mgspa.objectives.maddpg import MADDPGLoss
+from torchrl_mgspa.objectives.rmaac import RMAACLoss
 
-__all__ = ["M3DDPGLoss", "MADDPGLoss"]
+__all__ = ["M3DDPGLoss", "MADDPGLoss", "RMAACLoss"]

@@ -136,8 +136,11 @@ class MultiGroupLoss(LossModule):
 
     def _check_layout(self) -> None:
         """Raises ValueError when the modules' keys do not fit the tensordict layout (docs/design.md)."""
-        if self._layout_checked:
-            return
+        if not self._layout_checked:
+            self._validate_layout()
+            self._layout_checked = True
+
+    def _validate_layout(self) -> None:
         k = self.tensor_keys
         for g in self.groups:
             actor, critic = self.actor_network[g], self.value_network[g]
@@ -154,7 +157,6 @@ class MultiGroupLoss(LossModule):
                         f"critic of group {g!r} must be centralised over all groups and read {key}; "
                         f"its in_keys are {critic.in_keys} (use torchrl_mgspa.modules.critics.make_critics)"
                     )
-        self._layout_checked = True
 
     def _required_critic_inputs(self) -> list[NestedKey]:
         return [self._gk(h, self.tensor_keys.action) for h in self.groups]

@@ -17,6 +17,7 @@ def random_batch(
     batch_size: int,
     *,
     epsilon: float = 0.1,
+    dtype: torch.dtype = torch.float32,
     generator: torch.Generator | None = None,
 ) -> TensorDict:
     """A replay-buffer-like batch of ``batch_size`` transitions with every key the losses read.
@@ -31,6 +32,7 @@ def random_batch(
 
     Keyword Args:
         epsilon: half-width of the random perturbations.
+        dtype: floating dtype of the float entries (flags stay boolean).
         generator: optional torch generator.
 
     Returns:
@@ -42,15 +44,15 @@ def random_batch(
     B = batch_size
 
     def randn(*shape):
-        return torch.randn(*shape, generator=generator)
+        return torch.randn(*shape, generator=generator, dtype=dtype)
 
     def rand(*shape):
-        return torch.rand(*shape, generator=generator)
+        return torch.rand(*shape, generator=generator, dtype=dtype)
 
     root, nxt = {}, {}
     for g, s in specs.items():
         n, d = s.n_agents, s.obs_dim
-        low, high = s.action_spec.space.low, s.action_spec.space.high
+        low, high = s.action_spec.space.low.to(dtype), s.action_spec.space.high.to(dtype)
         for part in (root, nxt):
             true = randn(B, n, d)
             b = (rand(B, n, d) * 2 - 1) * epsilon

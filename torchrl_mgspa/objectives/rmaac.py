@@ -1,0 +1,293 @@
+"""RMAAC (He et al., TMLR 2023): robust multi-agent actor-critic with state-perturbation adversaries."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_mgspa.objectives.common import MultiGroupLoss, as_rows, replace_own
+from torchrl_mgspa.perturbations import PERTURBATION_FORMATS, gaussian, linear, validate_sigma
+
+__all__ = ["RMAACLoss"]
+
+
+class RMAACLoss(MultiGroupLoss):
+    """RMAAC with deterministic policies (the paper's Algorithm "RMAAC with deterministic policies").
+
+    Every agent i has a policy π_i(s̃_i) and a state adversary ρ_i(s) (the paper's ĩ; NOT MPE's
+    "adversary" group, which is an ordinary group of agents here). The state adversary sees the true
+    state, the agent acts on s̃_i = f(s_i, b_i) with f1 ``"linear"`` s + b or f2 ``"gaussian"``
+    s + b + σ ξ. Per agent i of every group (sums over agents, means over the batch):
+
+    * critic on the TRUE state, all agents' actions and all state adversaries' actions::
+
+          y_i = r_i + γ (1 − terminated_i) q'_i(s', a', b'),  b' = ρ'(s'),  a' = π'(f(s', b'))
+          L_critic = Σ_i mean (q_i(s, a, b) − y_i)²             (a, b from the buffer)
+
+    * actor ASCENT on q_i at a_i = π_i(s̃_i), s̃_i = f(s_i, b_i), b_i = ρ_i(s_i) held fixed::
+
+          L_actor = Σ_i mean −q_i(s, a_1, ..., π_i(f(s_i, ρ_i(s_i))), ..., a_N, b_1, ..., ρ_i(s_i), ..., b_N)
+
+    * state-adversary DESCENT on the same q_i (the adversary receives −r_i)::
+
+          L_adversary = Σ_i mean +q_i(s, ..., π_i(f(s_i, ρ_i(s_i))), ..., ρ_i(s_i), ...)
+
+      whose gradient in ω_i is the paper's [∇_b q + ∇_a q · ∇_s̃ π · ∇_b f] · ∇_ω ρ: autograd follows
+      b into q directly and through a = π(f(s, b)) (the "reg" term). ``reg=False`` cuts the path
+      through π (the public code's behaviour, for ablation): the gradient is then ∇_b q · ∇_ω ρ.
+
+    As in MADDPG, only agent i's own a_i and b_i come from the current policies in q_i; the other
+    agents' a_j, b_j are the buffer's. The actor and adversary losses use detached critic
+    parameters, the adversary loss detached actor parameters: each loss trains only its own part.
+    The state adversaries run with ``ExplorationType.DETERMINISTIC`` inside the loss.
+
+    Args:
+        actors: ``dict[group, module]`` reading ``(g, "observation")`` and writing ``(g, "action")``
+            (e.g. :func:`~torchrl_mgspa.modules.actors.make_actors`).
+        critics: ``dict[group, module]`` reading every group's true observation, ``action`` AND
+            ``perturbation`` (``make_critics(..., with_perturbation=True)``).
+        adversaries: ``dict[group, module]``, any tensordict module reading ``(g, "true_observation")``
+            and writing ``(g, "perturbation")`` b ∈ B(ε), differentiable in its parameters (e.g.
+            :class:`~torchrl_mgspa.modules.adversary.StateAdversary`). If it has a ``pset``
+            attribute, its feature ``mask`` also masks f2's noise.
+
+    Keyword Args:
+        perturbation: ``"linear"`` (f1, default) or ``"gaussian"`` (f2).
+        sigma: f2's noise std (default 1.0, Σ = I as in the paper); ignored by f1.
+        reg: keep the adversary-gradient path through the agent's policy (default ``True``, the paper).
+        loss_function: critic distance, ``"l2"`` (default), ``"l1"`` or ``"smooth_l1"``.
+
+    Per-step call pattern (the paper's Algorithm: one critic step, then ``iterations`` steps of the
+    actors and the state adversaries, then the soft update of all targets)::
+
+        loss = RMAACLoss(actors, critics, adversaries, perturbation="linear")
+        loss.make_value_estimator(gamma=0.95)
+        updater = SoftUpdate(loss, tau=0.01)     # actors, critics and state adversaries
+        critic_opt = torch.optim.Adam(loss.critic_parameters(), lr=0.01)
+        actor_opt = torch.optim.Adam(loss.actor_parameters(), lr=0.01)
+        adversary_opt = torch.optim.Adam(loss.adversary_parameters(), lr=0.005)
+        batch = replay_buffer.sample()
+        lv, _ = loss.loss_value(batch); critic_opt.zero_grad(); lv.backward(); critic_opt.step()
+        for _ in range(iterations):
+            la, _ = loss.loss_actor(batch); actor_opt.zero_grad(); la.backward(); actor_opt.step()
+            lb, _ = loss.loss_adversary(batch); adversary_opt.zero_grad(); lb.backward(); adversary_opt.step()
+        updater.step()
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_mgspa.modules.actors import GroupSpec, make_actors
+        >>> from torchrl_mgspa.modules.adversary import StateAdversary
+        >>> from torchrl_mgspa.modules.critics import make_critics
+        >>> from torchrl_mgspa.objectives import RMAACLoss
+        >>> from torchrl_mgspa.objectives.synthetic import random_batch
+        >>> from torchrl_mgspa.perturbations import PerturbationSet
+        >>> specs = {"adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))),
+        ...          "agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5)))}
+        >>> state_adversaries = {g: StateAdversary(PerturbationSet(0.5), group=g, n_agents=s.n_agents, obs_dim=s.obs_dim)
+        ...                      for g, s in specs.items()}
+        >>> loss = RMAACLoss(make_actors(specs), make_critics(specs, with_perturbation=True), state_adversaries)
+        >>> out = loss(random_batch(specs, 16))
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_adversary', 'loss_value']
+    """
+
+    @dataclass
+    class _AcceptedKeys(MultiGroupLoss._AcceptedKeys):
+        """Leaf names, the same under every group (see :class:`MultiGroupLoss`).
+
+        Attributes:
+            perturbation: the state adversaries' actions b.
+        """
+
+        perturbation: NestedKey = "perturbation"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    adversary_network: nn.ModuleDict
+    adversary_network_params: TensorDictParams
+    target_adversary_network_params: TensorDictParams
+
+    out_keys = ["loss_actor", "loss_adversary", "loss_value", "pred_value", "target_value", "td_error"]
+
+    def __init__(
+        self,
+        actors: Mapping[str, TensorDictModuleBase],
+        critics: Mapping[str, TensorDictModuleBase],
+        adversaries: Mapping[str, TensorDictModuleBase],
+        *,
+        perturbation: str = "linear",
+        sigma: float = 1.0,
+        reg: bool = True,
+        loss_function: str = "l2",
+    ) -> None:
+        super().__init__(actors, critics, loss_function=loss_function)
+        if not isinstance(adversaries, Mapping) or set(adversaries) != set(self.groups):
+            got = sorted(adversaries) if isinstance(adversaries, Mapping) else type(adversaries).__name__
+            raise ValueError(
+                f"adversaries must give every group {self.groups} a state adversary (the paper's ĩ), got {got}"
+            )
+        if perturbation not in PERTURBATION_FORMATS:
+            raise ValueError(f"perturbation must be one of {tuple(PERTURBATION_FORMATS)}, got {perturbation!r}")
+        if not isinstance(reg, bool):
+            raise ValueError(f"reg must be True or False, got {reg!r}")
+        self.perturbation = perturbation
+        self.sigma = validate_sigma(sigma)
+        self.reg = reg
+        self.convert_to_functional(
+            nn.ModuleDict({g: adversaries[g] for g in self.groups}), "adversary_network", create_target_params=True
+        )
+
+    # ------------------------------------------------------------------ layout
+    def _required_critic_inputs(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        return [self._gk(h, k.action) for h in self.groups] + [self._gk(h, k.perturbation) for h in self.groups]
+
+    def _validate_layout(self) -> None:
+        super()._validate_layout()
+        k = self.tensor_keys
+        for g in self.groups:
+            adv, actor = self.adversary_network[g], self.actor_network[g]
+            if self._gk(g, k.perturbation) not in [unravel_key(o) for o in adv.out_keys]:
+                raise ValueError(
+                    f"state adversary of group {g!r} must write {self._gk(g, k.perturbation)}, its out_keys are {adv.out_keys}"
+                )
+            if self._gk(g, k.observation) not in [unravel_key(i) for i in actor.in_keys]:
+                raise ValueError(
+                    f"actor of group {g!r} must read {self._gk(g, k.observation)} (RMAAC feeds it s̃ = f(s, b)), "
+                    f"its in_keys are {actor.in_keys}"
+                )
+
+    def _set_in_keys(self) -> None:
+        super()._set_in_keys()
+        keys = set(self._in_keys)
+        for g in self.groups:
+            for key in self.adversary_network[g].in_keys:
+                keys.add(unravel_key(key))
+                keys.add(unravel_key(("next", key)))
+            keys.add(unravel_key((g, self.tensor_keys.true_observation)))
+            keys.add(unravel_key(("next", g, self.tensor_keys.true_observation)))
+        self._in_keys = sorted(keys, key=str)
+
+    def adversary_parameters(self) -> list[nn.Parameter]:
+        """The state adversaries' parameters ω (one optimiser, the paper's adversary lr 0.005)."""
+        return self._trainable(self.adversary_network_params)
+
+    # ------------------------------------------------------------------ pieces
+    def _perturbations(self, params: TensorDictParams, src: TensorDictBase) -> dict[str, torch.Tensor]:
+        """b_g = ρ_g(s_g) for every group, deterministic (no exploration noise)."""
+        out = {}
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            for g in self.groups:
+                td = self._run(self.adversary_network, params, g, src)
+                out[g] = td.get(self._gk(g, self.tensor_keys.perturbation))
+        return out
+
+    def perturb(self, g: str, s: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """s̃ = f(s, b) with the loss's format; differentiable in b (f2 is reparameterised)."""
+        pset = getattr(self.adversary_network[g], "pset", None)
+        mask = getattr(pset, "mask", None)
+        if self.perturbation == "linear":
+            return linear(s, b, mask=mask)
+        return gaussian(s, b, sigma=self.sigma, mask=mask)
+
+    def _perceived(self, src: TensorDictBase, b: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return {g: self.perturb(g, src.get(self._gk(g, self.tensor_keys.true_observation)), b[g]) for g in self.groups}
+
+    def _next_joint_inputs(self, nxt: TensorDictBase) -> dict[NestedKey, torch.Tensor]:
+        k = self.tensor_keys
+        b_next = self._perturbations(self.target_adversary_network_params, nxt)
+        a_next = self._actions(self.target_actor_network_params, nxt, obs=self._perceived(nxt, b_next))
+        joint = {self._gk(h, k.action): a for h, a in a_next.items()}
+        joint.update({self._gk(h, k.perturbation): b for h, b in b_next.items()})
+        return joint
+
+    def _own_inputs(
+        self, g: str, tensordict: TensorDictBase, a_own: torch.Tensor, b_own: torch.Tensor
+    ) -> dict[NestedKey, torch.Tensor]:
+        """Critic-g inputs where row i has agent i's current a_i and b_i, the others' from the buffer."""
+        k = self.tensor_keys
+        out = {}
+        for leaf, own in ((k.action, a_own), (k.perturbation, b_own)):
+            key = self._gk(g, leaf)
+            out[key] = replace_own(as_rows(tensordict.get(key), own.shape[-2]), own)
+        return out
+
+    # ------------------------------------------------------------------ losses
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """Agents' loss Σ_i mean −q_i at a_i = π_i(f(s_i, b_i)), b_i = ρ_i(s_i) (ρ not trained by it).
+
+        Args:
+            tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Returns:
+            ``(loss, metadata)``.
+        """
+        self._check_layout()
+        nb = tensordict.batch_dims
+        with torch.no_grad():
+            b = self._perturbations(self.adversary_network_params, tensordict)
+            s_tilde = self._perceived(tensordict, b)
+        a = self._actions(self.actor_network_params, tensordict, obs=s_tilde)
+        total = 0.0
+        meta: dict = {}
+        for g in self.groups:
+            q = self._q(self._cached_detached_value_params, g, tensordict, self._own_inputs(g, tensordict, a[g], b[g]))
+            total = total - self._reduce_per_agent(q, nb)
+            meta[g] = {"actor_value": q.detach().mean()}
+        return total, meta
+
+    def loss_adversary(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """State adversaries' loss Σ_i mean +q_i(s, π_i(f(s_i, ρ_i(s_i))), ρ_i(s_i)) (descent on the agents' value).
+
+        Gradients reach ω through b directly and, unless ``reg=False``, through a = π(f(s, b)).
+        Neither the critics nor the actors are trained by it.
+
+        Args:
+            tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Returns:
+            ``(loss, metadata)``.
+        """
+        self._check_layout()
+        nb = tensordict.batch_dims
+        b = self._perturbations(self.adversary_network_params, tensordict)
+        s_tilde = self._perceived(tensordict, b)
+        if not self.reg:
+            s_tilde = {g: s.detach() for g, s in s_tilde.items()}
+        a = self._actions(self._cached_detached_actor_params, tensordict, obs=s_tilde)
+        total = 0.0
+        meta: dict = {}
+        for g in self.groups:
+            q = self._q(self._cached_detached_value_params, g, tensordict, self._own_inputs(g, tensordict, a[g], b[g]))
+            total = total + self._reduce_per_agent(q, nb)
+            meta[g] = {"adversary_value": q.detach().mean(), "perturbation_size": b[g].detach().abs().amax(-1).mean()}
+        return total, meta
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The critic, actor and state-adversary losses and their diagnostics.
+
+        Args:
+            tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Returns:
+            a TensorDict with ``loss_value``, ``loss_actor``, ``loss_adversary`` and detached diagnostics.
+        """
+        loss_value, meta = self.loss_value(tensordict)
+        loss_actor, meta_actor = self.loss_actor(tensordict)
+        loss_adversary, meta_adv = self.loss_adversary(tensordict)
+        for g in self.groups:
+            meta[g].update(meta_actor[g])
+            meta[g].update(meta_adv[g])
+        return TensorDict(
+            {"loss_value": loss_value, "loss_actor": loss_actor, "loss_adversary": loss_adversary, **meta},
+            batch_size=[],
+        )
