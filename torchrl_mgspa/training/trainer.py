@@ -249,6 +249,7 @@ class Trainer:
                 if self.episodes >= cfg.episodes:
                     break
                 self._on_batch(batch)
+                self._maybe_snapshot_adversaries()
                 if bar is not None:
                     bar.update(cfg.num_envs)
                     if self.recent:
@@ -279,6 +280,18 @@ class Trainer:
         (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
         self.logger.finish()
         return summary
+
+    def _maybe_snapshot_adversaries(self) -> None:
+        """Saves the state adversaries ten times per run: f3 attacks with a non-optimal (earlier) one."""
+        if not self.parts.adversaries:
+            return
+        every = max(1, self.config.episodes // 10)
+        if self.episodes % every >= self.config.num_envs:
+            return
+        snap_dir = self.out_dir / "adversary_snapshots"
+        snap_dir.mkdir(exist_ok=True)
+        atomic_torch_save({g: a.state_dict() for g, a in self.parts.adversaries.items()},
+                          snap_dir / f"ep{self.episodes}.pt")
 
     def _stop_with_checkpoint(self, why: str) -> None:
         # The offending step was never applied, so the current parameters are the last good ones.

@@ -1,0 +1,215 @@
+"""The paper's testing protocol: trained agents, deterministic actions, N episodes under an attack.
+
+Attacks (``attack=``):
+
+- ``none``: the clean environment.
+- ``random``: the paper's "randomly perturbed" environment, s + N(0, 1) (f5 with σ = 1).
+- ``fixed-gaussian``: f5 with the given σ (the σ sweep).
+- ``uniform``: f4, s + U(−ε, ε).
+- ``trained``: the "optimally perturbed" environment: the run's own trained state adversaries (or
+  those of ``adversary_from``, the paper's way of attacking the baselines with RMAAC's adversaries),
+  deterministic, f1 within ε.
+- ``laplace``: f6, s + Laplace(b, 1), b from the trained state adversaries.
+- ``non-optimal``: f3, s + N(b, 1) with b from an EARLIER snapshot of the trained state adversaries
+  (the one saved nearest to half of the training episodes).
+
+Gradient and best-response attacks (critic, MAD, fresh adversary) live in
+:mod:`torchrl_mgspa.evaluation.attacks`.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_mgspa.training.build import build_components, build_env, build_psets
+from torchrl_mgspa.training.checkpoint import load_checkpoint
+from torchrl_mgspa.training.config import TrainConfig
+
+__all__ = ["ATTACK_CHOICES", "LoadedRun", "evaluate", "load_run"]
+
+ATTACK_CHOICES = ("none", "random", "trained", "uniform", "fixed-gaussian", "laplace", "non-optimal")
+_USES_ADVERSARY = ("trained", "laplace", "non-optimal")
+
+
+class LoadedRun:
+    """A trained run restored from its directory: config, modules (loss owns all parameters)."""
+
+    def __init__(self, run_dir: str | Path) -> None:
+        self.run_dir = Path(run_dir)
+        if not (self.run_dir / "config.json").is_file() or not (self.run_dir / "checkpoint.pt").is_file():
+            raise ValueError(f"{self.run_dir} is not a training run (no config.json and checkpoint.pt)")
+        self.config = TrainConfig.from_json(self.run_dir / "config.json")
+        ckpt = load_checkpoint(self.run_dir / "checkpoint.pt",
+                               expected={"algo": self.config.algo, "scenario": self.config.scenario})
+        self.parts = build_components(self.config)
+        self.parts.loss.load_state_dict(ckpt["loss"])
+        self.episodes_trained = ckpt["counters"]["episodes"]
+
+    @property
+    def has_state_adversaries(self) -> bool:
+        return bool(self.parts.adversaries)
+
+    def snapshot_adversaries(self, which: str = "middle") -> dict:
+        """State adversaries from a snapshot saved during training (f3's "non-optimal" adversary)."""
+        snaps = sorted((self.run_dir / "adversary_snapshots").glob("ep*.pt"),
+                       key=lambda p: int(p.stem[2:]))
+        if not snaps:
+            raise ValueError(f"{self.run_dir} has no adversary snapshots (only RMAAC runs save them)")
+        target = self.episodes_trained / 2
+        path = min(snaps, key=lambda p: abs(int(p.stem[2:]) - target)) if which == "middle" else snaps[0]
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        advs = {}
+        import copy
+
+        for g, adv in self.parts.adversaries.items():
+            snap = copy.deepcopy(adv)
+            snap.load_state_dict(state[g])
+            advs[g] = snap
+        return advs
+
+
+def load_run(run_dir: str | Path) -> LoadedRun:
+    return LoadedRun(run_dir)
+
+
+def _team_returns(rollout, groups) -> dict[str, torch.Tensor]:
+    """Episode reward per team: Σ_t mean over the team's agents, one value per env."""
+    out = {}
+    for g in groups:
+        r = rollout.get(("next", g, "reward"))  # (*B, T, n, 1)
+        out[g] = r.squeeze(-1).mean(-1).sum(-1).reshape(-1)
+    return out
+
+
+def evaluate(
+    run_dir: str | Path,
+    *,
+    attack: str = "none",
+    epsilon: float | None = None,
+    sigma: float | None = None,
+    episodes: int = 400,
+    seed: int = 0,
+    adversary_from: str | Path | None = None,
+    log_path: str | Path | None = None,
+    trajectories: bool = False,
+) -> dict[str, Any]:
+    """Mean and variance of the episode reward per team of a trained run under one attack.
+
+    Args:
+        run_dir: a directory written by ``mgspa train``.
+
+    Keyword Args:
+        attack: one of :data:`ATTACK_CHOICES`.
+        epsilon: ε of the attack's set (default: the run's training ε).
+        sigma: σ of ``fixed-gaussian`` (default 1).
+        episodes: test episodes (paper: 400 of 25 steps).
+        seed: seeds the env and the attack's noise.
+        adversary_from: take the state adversaries of this run (same scenario) for
+            ``trained``/``laplace``/``non-optimal``.
+        log_path: write the test episodes to this MCAP file (``/eval/episode``).
+        trajectories: also log per-step true and perceived positions (``/eval/trajectory``).
+
+    Returns:
+        ``{"attack", "episodes", "seed", "epsilon", "sigma", "teams": {group: {"mean_reward",
+        "var_reward"}}, ...}``.
+    """
+    if attack not in ATTACK_CHOICES:
+        raise ValueError(f"attack must be one of {', '.join(ATTACK_CHOICES)}; got {attack!r}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1; got {episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0; got {seed!r}")
+    if epsilon is not None and (not math.isfinite(epsilon) or epsilon <= 0):
+        raise ValueError(f"epsilon must be a finite number > 0; got {epsilon!r}")
+    if sigma is not None and (not math.isfinite(sigma) or sigma < 0):
+        raise ValueError(f"sigma must be a finite number >= 0; got {sigma!r}")
+    run = load_run(run_dir)
+    cfg = run.config.replace(num_envs=1)
+    if epsilon is not None:
+        cfg = cfg.replace(epsilon=epsilon)
+    source = run
+    if adversary_from is not None:
+        source = load_run(adversary_from)
+        if source.config.scenario != cfg.scenario or source.config.backend != cfg.backend:
+            raise ValueError(
+                f"--adversary-from {adversary_from} was trained on {source.config.scenario}/{source.config.backend}, "
+                f"but {run_dir} on {cfg.scenario}/{cfg.backend}; the state adversaries must come from the same scenario")
+    adversaries = {}
+    if attack in _USES_ADVERSARY:
+        if not source.has_state_adversaries:
+            raise ValueError(
+                f"--attack {attack} needs trained state adversaries, and {source.run_dir} ({source.config.algo}) has "
+                f"none; pass --adversary-from RUN_DIR of an RMAAC run on {cfg.scenario}")
+        adversaries = source.snapshot_adversaries() if attack == "non-optimal" else source.parts.adversaries
+        if epsilon is not None:
+            # A trained adversary's ε is part of its squash; evaluating at another ε rescales b into the new set.
+            for g, adv in adversaries.items():
+                adv.pset.epsilon.fill_(epsilon)
+    psets = build_psets(cfg, run.parts.specs)
+    mode = {"none": "none", "random": "fixed-gaussian", "fixed-gaussian": "fixed-gaussian", "uniform": "uniform",
+            "trained": "adversary", "laplace": "laplace", "non-optimal": "gaussian"}[attack]
+    noise_sigma = 1.0 if attack in ("random", "non-optimal") else (1.0 if sigma is None else sigma)
+    torch.manual_seed(seed)
+    env = build_env(cfg, psets=psets, adversaries=adversaries or None, attack=mode, sigma=noise_sigma, seed=seed)
+    # Deterministic agents (paper's test protocol): the exploration modules are identity in this mode.
+    policy = run.parts.policy
+    groups = list(run.parts.specs)
+    returns: dict[str, list[float]] = {g: [] for g in groups}
+    logger = None
+    if log_path is not None:
+        from torchrl_mgspa.loggers import MCAPLogger
+
+        logger = MCAPLogger("eval", Path(log_path).parent, path=log_path)
+        logger.log_config({"run": str(run_dir), "attack": attack, "epsilon": cfg.epsilon, "sigma": noise_sigma,
+                           "episodes": episodes, "seed": seed, "adversary_from": str(adversary_from or "")})
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for ep in range(episodes):
+                rollout = env.rollout(cfg.max_steps, policy, break_when_any_done=True)
+                for g, v in _team_returns(rollout, groups).items():
+                    returns[g].append(float(v))
+                if logger is not None:
+                    from torchrl_mgspa.loggers import episode_record_from_tensordict
+
+                    logger.log_episode(episode_record_from_tensordict(
+                        rollout, episode=ep, frames=(ep + 1) * rollout.shape[0], groups=groups,
+                        perturbation_norm=cfg.norm), topic="/eval/episode")
+                    if trajectories:
+                        from torchrl_mgspa.loggers import trajectory_record_from_tensordict
+
+                        for t in range(rollout.shape[0]):
+                            logger.log_trajectory(trajectory_record_from_tensordict(
+                                rollout[t], episode=ep, step=t, scenario=_mpe2_module(cfg), groups=groups))
+    finally:
+        env.close()
+        if logger is not None:
+            logger.finish()
+    teams = {}
+    for g, vals in returns.items():
+        t = torch.tensor(vals, dtype=torch.float64)
+        teams[g] = {"mean_reward": float(t.mean()), "var_reward": float(t.var(unbiased=False))}
+    return {
+        "run": str(run_dir),
+        "algo": run.config.algo,
+        "scenario": cfg.scenario,
+        "attack": attack,
+        "episodes": episodes,
+        "seed": seed,
+        "epsilon": cfg.epsilon if attack in ("uniform", "trained", "laplace", "non-optimal") else None,
+        "sigma": noise_sigma if attack in ("random", "fixed-gaussian", "non-optimal") else None,
+        "adversary_from": str(adversary_from) if adversary_from is not None else None,
+        "teams": teams,
+        "log": str(log_path) if log_path is not None else None,
+    }
+
+
+def _mpe2_module(cfg: TrainConfig) -> str:
+    from torchrl_mgspa.envs import resolve_scenario
+
+    spec = resolve_scenario(cfg.scenario)
+    return spec.based_on or spec.mpe2_module
