@@ -436,3 +436,26 @@ def test_signal_during_write_is_deferred(tmp_path):
         signal.signal(signal.SIGTERM, old)
     run = read_mcap(tmp_path / "exp")
     assert run.clean_close and len(run.episodes) == 1
+
+
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(), reason="signal handlers need the main thread")
+def test_signal_during_finish_waits_for_the_footer(tmp_path):
+    calls = []
+    old = signal.signal(signal.SIGTERM, lambda s, f: calls.append(s))
+    try:
+        lg = MCAPLogger("exp", tmp_path)
+        lg.log_episode(_ep(0))
+        real_finish = lg._writer.finish
+
+        def finish_interrupted():
+            lg._on_signal(signal.SIGTERM, None)  # arrives while the summary is being written
+            assert calls == []
+            return real_finish()
+
+        lg._writer.finish = finish_interrupted
+        lg.finish()
+        assert calls == [signal.SIGTERM]  # re-delivered to the previous handler afterwards
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    run = read_mcap(tmp_path / "exp")
+    assert run.clean_close and run.end_status == "finished"

@@ -333,6 +333,7 @@ class MCAPLogger(Logger):
             validate_record(_sanitize(record), topic)
         data = _dumps(record)
         with self._lock:
+            self._check_open()  # again under the lock: another thread may have finished meanwhile
             self._writing = True
             try:
                 t = self._now()
@@ -403,8 +404,8 @@ class MCAPLogger(Logger):
         self._add_metadata("config", {"json": _dumps(_to_container(cfg)).decode()})
 
     def _add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self._check_open()
         with self._lock:
+            self._check_open()
             self._writing = True
             try:
                 self._writer.add_metadata(name, data)
@@ -442,6 +443,7 @@ class MCAPLogger(Logger):
             if self._closed:
                 return
             self._closed = True
+            self._writing = True  # a signal arriving now waits until the footer is written
             try:
                 self._writer.add_metadata(
                     "run_end",
@@ -457,6 +459,12 @@ class MCAPLogger(Logger):
                 self._restore_signal_handlers()
                 atexit.unregister(self._atexit_finish)
                 self._service_shutdown = True
+                self._writing = False
+        if self._pending_signal is not None:
+            # Deferred during finish(): our handler is gone now, so re-deliver the signal to the
+            # previous one (default SIGTERM terminates, SIGINT raises KeyboardInterrupt, ...).
+            signum, self._pending_signal = self._pending_signal, None
+            os.kill(os.getpid(), signum)
 
     def shutdown(self, timeout: float | None = None) -> None:
         """torchrl's name for :meth:`finish`."""

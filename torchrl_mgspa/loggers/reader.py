@@ -246,10 +246,15 @@ def read_mcap(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
         else:
             raise ValueError(f"no such file or directory: {str(p)!r}")
     else:
-        files = [Path(x) for x in paths]
-        for f in files:
-            if not f.is_file():
-                raise ValueError(f"no such file: {str(f)!r}")
+        files = []
+        for x in paths:
+            f = Path(x)
+            if f.is_dir():
+                files.extend(find_segments(f))
+            elif f.is_file():
+                files.append(f)
+            else:
+                raise ValueError(f"no such file or directory: {str(f)!r}")
         if not files:
             raise ValueError("paths is empty; give an MCAP file, a run directory or a list of files")
     run = RunLog()
