@@ -6,6 +6,8 @@ Until the training loop exists, this compares, per episode:
   (3 agents, obs 18, with true and perturbed observations) + ``log_episode`` (which FLUSHES: closes
   the chunk, compresses it with zstd and writes it) + one ``log_update`` with 8 loss/critic/grad/lr
   terms (flushed with the next episode);
+* separately, for evaluation with trajectories on: one ``log_trajectory`` step (``/eval/trajectory``
+  + ``/eval/scene``) built from simple_spread observations, per ENV STEP;
 * training: one 25-step mpe2 simple_spread episode through torchrl's ``PettingZooWrapper`` with
   random actions (``env.rollout(25)``) + one Adam step of a 2x64 MLP (18 -> 5) on a batch of 1024.
 
@@ -41,7 +43,7 @@ def _median_time(fn, repeats: int, n: int) -> float:
 def bench_logging(episodes: int, repeats: int) -> dict:
     from tensordict import TensorDict
 
-    from torchrl_mgspa.loggers import MCAPLogger, episode_record_from_tensordict, update_record
+    from torchrl_mgspa.loggers import MCAPLogger, episode_record_from_tensordict, trajectory_record, update_record
 
     T, n, d = 25, 3, 18
     true = torch.randn(T, n, d)
@@ -64,6 +66,14 @@ def bench_logging(episodes: int, repeats: int) -> dict:
         def write_only(i, rec=episode_record_from_tensordict(rollout, episode=0, frames=25, groups=["agent"])):
             lg.log_episode(rec)
 
+        names = ["agent_0", "agent_1", "agent_2"]
+        step_obs = {a: true[0, i].numpy() for i, a in enumerate(names)}
+
+        def trajectory_step(i):  # evaluation only (off in training): per env step, not per episode
+            lg.log_trajectory(trajectory_record(episode=0, step=i, scenario="simple_spread_v3", agent_names=names,
+                                                true_obs=step_obs, perceived_obs=step_obs))
+
+        per_step_traj = _median_time(trajectory_step, repeats, episodes)
         per_ep_total = _median_time(episode_and_update, repeats, episodes)
         per_ep_record = _median_time(episode_only, repeats, episodes)
         per_ep_write = _median_time(write_only, repeats, episodes)
@@ -71,7 +81,8 @@ def bench_logging(episodes: int, repeats: int) -> dict:
         size = lg.path.stat().st_size
         msgs = sum(lg.counts.values())
     return {"log_episode_plus_update_us": per_ep_total * 1e6, "log_episode_incl_record_build_us": per_ep_record * 1e6,
-            "log_episode_write_and_flush_only_us": per_ep_write * 1e6, "bytes_per_message": size / msgs}
+            "log_episode_write_and_flush_only_us": per_ep_write * 1e6, "bytes_per_message": size / msgs,
+            "eval_trajectory_step_us": per_step_traj * 1e6}
 
 
 def bench_training(episodes: int, repeats: int) -> dict:
