@@ -106,11 +106,12 @@ class Trainer:
         self.best_reward = -math.inf
         self._t0 = time.monotonic()
         self._prepare_out_dir()
+        # A resumed run's config and checkpoint are checked before anything is built.
+        ckpt = self._read_checkpoint() if resume else None
         self.parts: Components = build_components(config)
         self.buffer = make_buffer(config)
-        self._env_rng_state: list[Any] | None = None
-        if resume:
-            self._load()
+        if ckpt is not None:
+            self._load(ckpt)
         else:
             config.to_json(self.out_dir / CONFIG_FILE)
         self.logger = self._open_logger()
@@ -184,7 +185,7 @@ class Trainer:
             atomic_replace_dir(tmp, self.out_dir / BUFFER_DIR)
         atomic_torch_save(state, self.out_dir / CHECKPOINT_FILE)
 
-    def _load(self) -> None:
+    def _read_checkpoint(self) -> dict[str, Any]:
         saved = TrainConfig.from_json(self.out_dir / CONFIG_FILE)
         if saved != self.config:
             diff = {k: (v, getattr(self.config, k)) for k, v in saved.to_dict().items()
@@ -192,6 +193,11 @@ class Trainer:
             raise ValueError(f"--resume {self.out_dir}: the run was started with a different config {diff}")
         ckpt = load_checkpoint(self.out_dir / CHECKPOINT_FILE,
                                expected={"algo": self.config.algo, "scenario": self.config.scenario})
+        if ckpt["config"] != self.config.to_dict():
+            raise ValueError(f"--resume {self.out_dir}: checkpoint.pt belongs to another run than config.json")
+        return ckpt
+
+    def _load(self, ckpt: dict[str, Any]) -> None:
         p = self.parts
         p.loss.load_state_dict(ckpt["loss"])
         for g, sd in ckpt["exploration"].items():
@@ -214,6 +220,7 @@ class Trainer:
 
     _log_state: dict | None = None
     _rng_state: dict | None = None
+    _env_rng_state: list | None = None
     _transform_rng: list | None = None
 
     def _restore_collection_rng(self) -> None:
@@ -235,7 +242,8 @@ class Trainer:
         cfg, p = self.config, self.parts
         frames_per_batch = cfg.max_steps * cfg.num_envs
         collector = Collector(p.env, p.policy, frames_per_batch=frames_per_batch, total_frames=-1,
-                              reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM)
+                              reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                              auto_register_policy_transforms=False)
         self._restore_collection_rng()
         bar = None
         if self.progress:
