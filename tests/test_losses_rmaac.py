@@ -254,3 +254,25 @@ def test_bad_arguments_are_rejected():
     loss = RMAACLoss(actors, make_critics(SMALL), advs)  # critics without b
     with pytest.raises(ValueError, match="perturbation"):
         loss(random_batch(SMALL, 2))
+
+
+def test_history_dependent_actor_gets_its_newest_frame_recomputed():
+    h, d = 3, SMALL[G].obs_dim
+    hist_specs = {G: GroupSpec(2, h * d, SMALL[G].action_spec)}
+    actors = make_actors(hist_specs, num_cells=(8,), obs_key="observation_history")
+    critics = make_critics(SMALL, with_perturbation=True, num_cells=(8,))
+    advs = _plain_adversaries(SMALL)
+    loss = RMAACLoss(actors, critics, advs).double()
+    td = random_batch(SMALL, 5, dtype=torch.float64)
+    td[G, "observation_history"] = torch.randn(5, 2, h * d, dtype=torch.float64)
+    td["next", G, "observation_history"] = torch.randn(5, 2, h * d, dtype=torch.float64)
+    with torch.no_grad():
+        b = advs[G](td.select((G, "true_observation")).copy())[G, "perturbation"]
+        hist = torch.cat([td[G, "observation_history"][..., :-d], td[G, "true_observation"] + b], -1)
+        a = actors[G](td.select().set((G, "observation_history"), hist))[G, "action"]
+        expected = -sum(_own_q(critics[G], td, i, a[:, i], b[:, i]).mean() for i in range(2))
+    torch.testing.assert_close(loss.loss_actor(td)[0], expected)
+    # The adversary's gradient reaches it through the newest frame.
+    lb, _ = loss.loss_adversary(td)
+    lb.backward()
+    assert all(p.grad is not None for p in loss.adversary_parameters())

@@ -262,14 +262,13 @@ class MultiGroupLoss(LossModule):
         self,
         params: TensorDictParams,
         src: TensorDictBase,
-        obs: Mapping[str, torch.Tensor] | None = None,
+        overrides: Mapping[str, Mapping[NestedKey, torch.Tensor]] | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Every group's action π_g(observation) under ``params``; ``obs[g]`` overrides group g's observation."""
-        k = self.tensor_keys
+        """Every group's action π_g under ``params``; ``overrides[g]`` replaces some of group g's actor inputs."""
         out = {}
         for g in self.groups:
-            ov = {self._gk(g, k.observation): obs[g]} if obs is not None and g in obs else None
-            out[g] = self._run(self.actor_network, params, g, src, ov).get(self._gk(g, k.action))
+            ov = overrides.get(g) if overrides is not None else None
+            out[g] = self._run(self.actor_network, params, g, src, ov).get(self._gk(g, self.tensor_keys.action))
         return out
 
     def _q(self, params: TensorDictParams, g: str, src: TensorDictBase, overrides: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:

@@ -105,9 +105,12 @@ class RMAACLoss(MultiGroupLoss):
 
         Attributes:
             perturbation: the state adversaries' actions b.
+            observation_history: the stacked perturbed observations s̃_{t-h+1..t} of history-dependent
+                actors (``torchrl_mgspa.transforms.history_transform``), newest frame last.
         """
 
         perturbation: NestedKey = "perturbation"
+        observation_history: NestedKey = "observation_history"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -160,10 +163,11 @@ class RMAACLoss(MultiGroupLoss):
                 raise ValueError(
                     f"state adversary of group {g!r} must write {self._gk(g, k.perturbation)}, its out_keys are {adv.out_keys}"
                 )
-            if self._gk(g, k.observation) not in [unravel_key(i) for i in actor.in_keys]:
+            reads = [unravel_key(i) for i in actor.in_keys]
+            if self._gk(g, k.observation) not in reads and self._gk(g, k.observation_history) not in reads:
                 raise ValueError(
-                    f"actor of group {g!r} must read {self._gk(g, k.observation)} (RMAAC feeds it s̃ = f(s, b)), "
-                    f"its in_keys are {actor.in_keys}"
+                    f"actor of group {g!r} must read {self._gk(g, k.observation)} or "
+                    f"{self._gk(g, k.observation_history)} (RMAAC feeds it s̃ = f(s, b)); its in_keys are {actor.in_keys}"
                 )
 
     def _set_in_keys(self) -> None:
@@ -202,10 +206,29 @@ class RMAACLoss(MultiGroupLoss):
     def _perceived(self, src: TensorDictBase, b: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return {g: self.perturb(g, src.get(self._gk(g, self.tensor_keys.true_observation)), b[g]) for g in self.groups}
 
+    def _actor_inputs(self, src: TensorDictBase, s_tilde: Mapping[str, torch.Tensor]) -> dict[str, dict[NestedKey, torch.Tensor]]:
+        """Actor inputs with s̃ = f(s, ρ(s)) recomputed: the observation itself or, for a history-dependent
+        actor, the NEWEST frame of its stacked history (the older frames stay the buffer's: they were
+        produced by earlier state adversaries and cannot be recomputed from one transition)."""
+        k = self.tensor_keys
+        out = {}
+        for g in self.groups:
+            reads = [unravel_key(i) for i in self.actor_network[g].in_keys]
+            obs_key, hist_key = self._gk(g, k.observation), self._gk(g, k.observation_history)
+            if obs_key in reads:
+                out[g] = {obs_key: s_tilde[g]}
+            else:
+                hist = src.get(hist_key)
+                d = s_tilde[g].shape[-1]
+                if hist.shape[-1] % d:
+                    raise ValueError(f"{hist_key} has {hist.shape[-1]} features, not a multiple of obs_dim={d}")
+                out[g] = {hist_key: torch.cat([hist[..., :-d], s_tilde[g]], dim=-1)}
+        return out
+
     def _next_joint_inputs(self, nxt: TensorDictBase) -> dict[NestedKey, torch.Tensor]:
         k = self.tensor_keys
         b_next = self._perturbations(self.target_adversary_network_params, nxt)
-        a_next = self._actions(self.target_actor_network_params, nxt, obs=self._perceived(nxt, b_next))
+        a_next = self._actions(self.target_actor_network_params, nxt, self._actor_inputs(nxt, self._perceived(nxt, b_next)))
         joint = {self._gk(h, k.action): a for h, a in a_next.items()}
         joint.update({self._gk(h, k.perturbation): b for h, b in b_next.items()})
         return joint
@@ -236,7 +259,7 @@ class RMAACLoss(MultiGroupLoss):
         with torch.no_grad():
             b = self._perturbations(self.adversary_network_params, tensordict)
             s_tilde = self._perceived(tensordict, b)
-        a = self._actions(self.actor_network_params, tensordict, obs=s_tilde)
+        a = self._actions(self.actor_network_params, tensordict, self._actor_inputs(tensordict, s_tilde))
         total = 0.0
         meta: dict = {}
         for g in self.groups:
@@ -263,7 +286,7 @@ class RMAACLoss(MultiGroupLoss):
         s_tilde = self._perceived(tensordict, b)
         if not self.reg:
             s_tilde = {g: s.detach() for g, s in s_tilde.items()}
-        a = self._actions(self._cached_detached_actor_params, tensordict, obs=s_tilde)
+        a = self._actions(self._cached_detached_actor_params, tensordict, self._actor_inputs(tensordict, s_tilde))
         total = 0.0
         meta: dict = {}
         for g in self.groups:
