@@ -77,7 +77,8 @@ def build_env(
     if psets is None:
         psets = build_psets(config, group_specs(base))
     if adversaries and attack in ("adversary", "gaussian", "laplace"):
-        perturb = StatePerturbation(psets, adversaries=adversaries, attack=attack,
+        # The adversaries carry their own sets (the transform refuses a second copy).
+        perturb = StatePerturbation(adversaries=adversaries, attack=attack,
                                     format=config.perturbation if attack == "adversary" else "linear",
                                     sigma=config.sigma if sigma is None else sigma, seed=seed)
     else:
