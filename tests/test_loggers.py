@@ -92,10 +92,35 @@ def test_round_trip_every_method(tmp_path):
     assert run.records("/rmaq/episode") == [{"episode": 0, "value_gap": 0.25}]
     assert run.records("/custom/thing") == [{"anything": [1, 2]}]
     assert run.schemas["/custom/thing"]["additionalProperties"] is True
-    # every message validates against the schema stored in the file itself
+    # every message validates against the schema stored in the file itself, which Foxglove can parse
     for topic, msgs in run.messages.items():
+        _assert_foxglove_parseable(run.schemas[topic], topic)
         for _, rec in msgs:
             jsonschema.validate(rec, run.schemas[topic])
+
+
+def _assert_foxglove_parseable(schema: dict, path: str) -> None:
+    """The rules of Foxglove's JSON-schema parser (foxglove/studio packages/mcap-support/src/
+    parseJsonSchema.ts): every object has properties, every field one supported type, every array
+    items of a supported type; strings may only be base64-encoded outside arrays."""
+    assert schema.get("type") == "object", f"{path}: type {schema.get('type')!r}, Foxglove needs 'object'"
+    assert isinstance(schema.get("properties"), dict), f"{path}: an object without properties"
+    for name, field in schema["properties"].items():
+        where = f"{path}.{name}"
+        t = field.get("type")
+        assert t in ("boolean", "string", "number", "integer", "object", "array"), f"{where}: unsupported type {t!r}"
+        if t == "string":
+            assert field.get("contentEncoding") in (None, "base64"), where
+        elif t == "object":
+            _assert_foxglove_parseable(field, where)
+        elif t == "array":
+            items = field.get("items")
+            assert isinstance(items, dict), f"{where}: array without items"
+            assert items.get("type") in ("boolean", "string", "number", "integer", "object"), f"{where}[]: {items.get('type')!r}"
+            if items["type"] == "object":
+                _assert_foxglove_parseable(items, where + "[]")
+            if items["type"] == "string":
+                assert items.get("contentEncoding") is None, where
 
 
 def test_log_time_strictly_increasing_when_clock_goes_back(tmp_path):
@@ -247,6 +272,10 @@ def test_trajectory_generic_fallback_is_labelled(tmp_path):
         lg.log_trajectory(rec)
     run = read_mcap(tmp_path / "exp")
     assert run.records("/eval/trajectory") == [rec]
+    for topic in ("/eval/trajectory", "/eval/scene"):
+        _assert_foxglove_parseable(run.schemas[topic], topic)
+        for r in run.records(topic):
+            jsonschema.validate(r, run.schemas[topic])
     assert run.records("/eval/scene")[0]["entities"][0]["id"] == "true"
     with pytest.raises(ValueError, match="scenario must be one of"):
         decode_positions([0.0] * 6, scenario="simple_push", observer="a", agent_names=["a"])

@@ -29,6 +29,7 @@ _EXPORTS = {
     "schema_for_topic": "schemas",
     "permissive_schema": "schemas",
     "validate_record": "schemas",
+    "specialise_schema": "schemas",
     "SUPPORTED_SCENARIOS": "trajectory",
     "decode_positions": "trajectory",
     "trajectory_record": "trajectory",
@@ -62,6 +63,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs
         TOPIC_SCHEMAS,
         permissive_schema,
         schema_for_topic,
+        specialise_schema,
         validate_record,
     )
     from torchrl_mgspa.loggers.trajectory import (

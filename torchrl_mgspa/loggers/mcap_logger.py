@@ -31,7 +31,13 @@ import torch
 from torch import Tensor
 from torchrl.record.loggers.common import Logger
 
-from torchrl_mgspa.loggers.schemas import EPISODE_SCHEMA, UPDATE_SCHEMA, schema_for_topic, validate_record
+from torchrl_mgspa.loggers.schemas import (
+    EPISODE_SCHEMA,
+    UPDATE_SCHEMA,
+    schema_for_topic,
+    specialise_schema,
+    validate_record,
+)
 
 __all__ = ["MCAPLogger", "EPISODE_TOPICS", "collect_versions"]
 
@@ -205,7 +211,6 @@ class MCAPLogger(Logger):
         self._last_time = 0
         self._since_flush = 0
         self._channels: dict[str, int] = {}
-        self._schema_ids: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         self._t0 = time.monotonic()
         super().__init__(exp_name=exp_name, log_dir=str(log_dir))
@@ -310,15 +315,13 @@ class MCAPLogger(Logger):
         self._last_time = t
         return t
 
-    def _channel(self, topic: str) -> int:
+    def _channel(self, topic: str, record: Any) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            schema = schema_for_topic(topic)
-            name = schema["title"]
-            sid = self._schema_ids.get(name)
-            if sid is None:
-                sid = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
-                self._schema_ids[name] = sid
+            # The schema is specialised to the topic's first record (agent, group and loss names
+            # become properties): Foxglove's JSON-schema parser rejects open-ended maps.
+            schema = specialise_schema(schema_for_topic(topic), json.loads(record))
+            sid = self._writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
             cid = self._writer.register_channel(topic, "json", sid)
             self._channels[topic] = cid
         return cid
@@ -337,7 +340,7 @@ class MCAPLogger(Logger):
             self._writing = True
             try:
                 t = self._now()
-                self._writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t)
+                self._writer.add_message(self._channel(topic, data), log_time=t, data=data, publish_time=t)
                 self.counts[topic] = self.counts.get(topic, 0) + 1
                 self._since_flush += 1
                 if flush or self._since_flush >= self._flush_every:

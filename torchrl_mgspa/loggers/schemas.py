@@ -18,6 +18,12 @@ Topics:
 
 Floats that are not finite (NaN, inf) have no JSON spelling; the logger writes them as ``null``,
 which is why the float fields below accept ``null``.
+
+The dicts here describe every valid record (maps keyed by agent, group or loss name use
+``additionalProperties``). The schema WRITTEN into a file is :func:`specialise_schema` of it for the
+topic's first record: Foxglove's JSON-schema parser (``parseJsonSchema.ts`` of foxglove/studio) needs
+``properties`` on every object, one string ``type`` per field and ``items`` on every array, so the
+agent/group/loss names of the run become explicit properties there.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ __all__ = [
     "schema_for_topic",
     "permissive_schema",
     "validate_record",
+    "specialise_schema",
 ]
 
 _NUM = {"type": ["number", "null"]}
@@ -141,14 +148,21 @@ _QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}
 _COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}, "required": list("rgba")}
 _POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}, "required": ["position", "orientation"]}
 
-# The subset of Foxglove's foxglove.SceneUpdate JSON schema that we write (spheres and texts). The
-# Foxglove app recognises the schema by its NAME; the fields follow its schema exactly.
+# The subset of Foxglove's foxglove.SceneUpdate JSON schema that we use (spheres; the other primitive
+# lists are written as empty arrays). The Foxglove app recognises the schema by its NAME; the fields
+# follow its schema.
 SCENE_UPDATE_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "foxglove.SceneUpdate",
     "type": "object",
     "properties": {
-        "deletions": {"type": "array"},
+        "deletions": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {"timestamp": _TIME, "type": {"type": "integer"}, "id": {"type": "string"}},
+            },
+        },
         "entities": {
             "type": "array",
             "items": {
@@ -159,7 +173,10 @@ SCENE_UPDATE_SCHEMA: dict[str, Any] = {
                     "id": {"type": "string"},
                     "lifetime": _TIME,
                     "frame_locked": {"type": "boolean"},
-                    "metadata": {"type": "array"},
+                    "metadata": {
+                        "type": "array",
+                        "items": {"type": "object", "properties": {"key": {"type": "string"}, "value": {"type": "string"}}},
+                    },
                     "spheres": {
                         "type": "array",
                         "items": {
@@ -168,7 +185,6 @@ SCENE_UPDATE_SCHEMA: dict[str, Any] = {
                             "required": ["pose", "size", "color"],
                         },
                     },
-                    "texts": {"type": "array"},
                 },
                 "required": ["timestamp", "frame_id", "id", "spheres"],
             },
@@ -315,3 +331,52 @@ def validate_record(record: Any, topic_or_schema: str | dict[str, Any]) -> None:
 
     schema = schema_for_topic(topic_or_schema) if isinstance(topic_or_schema, str) else topic_or_schema
     jsonschema.validate(record, schema, cls=jsonschema.Draft202012Validator)
+
+
+_FOXGLOVE_TYPES = ("boolean", "string", "number", "integer", "object", "array")
+
+
+def _infer(value: Any) -> dict[str, Any]:
+    if isinstance(value, bool):
+        return {"type": "boolean"}
+    if isinstance(value, int):
+        return {"type": "integer"}
+    if isinstance(value, float) or value is None:
+        return {"type": "number"}  # None stands for a non-finite float
+    if isinstance(value, str):
+        return {"type": "string"}
+    if isinstance(value, dict):
+        return {"type": "object", "properties": {str(k): _infer(v) for k, v in value.items()}}
+    if isinstance(value, (list, tuple)):
+        return {"type": "array", "items": _infer(value[0]) if value else {"type": "number"}}
+    return {"type": "string"}
+
+
+def specialise_schema(schema: dict[str, Any], record: Any) -> dict[str, Any]:
+    """``schema`` made explicit for ``record`` so that Foxglove's JSON-schema parser accepts it.
+
+    Every object gets ``properties`` (maps keyed by agent/group/loss names get the record's keys,
+    free-form objects get properties inferred from the record), a list of types becomes its first
+    non-null type, and an array gets ``items``. Validation keywords (``required``,
+    ``additionalProperties``, ...) are kept, so the result still validates the record.
+    """
+    out = dict(schema)
+    typ = out.get("type")
+    if isinstance(typ, list):
+        non_null = [t for t in typ if t != "null"]
+        typ = out["type"] = non_null[0] if non_null else "number"
+    if typ is None:
+        return {**_infer(record), **{k: v for k, v in out.items() if k not in ("properties", "items")}}
+    if typ == "object":
+        rec = record if isinstance(record, dict) else {}
+        props = {k: specialise_schema(v, rec.get(k)) for k, v in out.get("properties", {}).items()}
+        extra = out.get("additionalProperties", True)
+        for k, v in rec.items():
+            if k not in props and extra is not False:
+                props[k] = specialise_schema(extra, v) if isinstance(extra, dict) else _infer(v)
+        out["properties"] = props
+    elif typ == "array":
+        items = out.get("items")
+        first = record[0] if isinstance(record, list) and record else None
+        out["items"] = specialise_schema(items, first) if isinstance(items, dict) else _infer(first if first is not None else 0.0)
+    return out
