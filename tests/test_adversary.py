@@ -32,7 +32,8 @@ def test_output_in_set_even_when_saturated(norm, stochastic):
     adv = StateAdversary(PerturbationSet(eps, norm=norm, n_agents=N), group="agent", n_agents=N, obs_dim=D,
                          stochastic=stochastic, exploration_sigma=3.0)
     _big_weights(adv)
-    b = adv(_td())["agent", "perturbation"]
+    with set_exploration_type(ExplorationType.RANDOM):  # noise and sampling on: still inside
+        b = adv(_td())["agent", "perturbation"]
     size = b.abs().amax(-1) if norm == "linf" else b.norm(dim=-1)
     assert (size <= eps + 1e-5).all()
     # Saturated: some agent reaches (nearly) its own radius, so the bound is tight, not vacuous.
@@ -51,6 +52,21 @@ def test_deterministic_mode_is_deterministic_and_random_mode_explores():
     assert (b3 - b1).abs().max() > 1e-3
     # The noise is N(0, 0.2²) before the projection: the spread matches that scale.
     assert 0.1 < (b3 - b1).std() < 0.3
+
+
+def test_outside_any_context_the_default_exploration_type_decides():
+    td = _td()
+    adv = StateAdversary(PerturbationSet(1.0), group="agent", n_agents=N, obs_dim=D, exploration_sigma=0.2)
+    assert not adv.explores()
+    b1, b2 = adv(td.clone())["agent", "perturbation"], adv(td.clone())["agent", "perturbation"]
+    torch.testing.assert_close(b1, b2)  # a loss on replay data gets the noise-free b
+    with set_exploration_type(ExplorationType.RANDOM):
+        assert adv.explores()
+    noisy = StateAdversary(PerturbationSet(1.0), group="agent", n_agents=N, obs_dim=D, exploration_sigma=0.2,
+                           default_exploration_type=ExplorationType.RANDOM)
+    assert (noisy(td.clone())["agent", "perturbation"] - noisy(td.clone())["agent", "perturbation"]).abs().max() > 0
+    with set_exploration_type(ExplorationType.MEAN):
+        assert not noisy.explores()
 
 
 def test_no_exploration_when_sigma_zero():
@@ -86,9 +102,10 @@ def test_same_generator_seed_same_noise():
     adv = StateAdversary(PerturbationSet(1.0), group="agent", n_agents=N, obs_dim=D, stochastic=True,
                          exploration_sigma=0.3)
     td = _td()
-    b1 = adv(td.clone(), generator=torch.Generator().manual_seed(5))["agent", "perturbation"]
-    b2 = adv(td.clone(), generator=torch.Generator().manual_seed(5))["agent", "perturbation"]
-    b3 = adv(td.clone(), generator=torch.Generator().manual_seed(6))["agent", "perturbation"]
+    with set_exploration_type(ExplorationType.RANDOM):
+        b1 = adv(td.clone(), generator=torch.Generator().manual_seed(5))["agent", "perturbation"]
+        b2 = adv(td.clone(), generator=torch.Generator().manual_seed(5))["agent", "perturbation"]
+        b3 = adv(td.clone(), generator=torch.Generator().manual_seed(6))["agent", "perturbation"]
     torch.testing.assert_close(b1, b2)
     assert (b1 - b3).abs().max() > 1e-4
 
@@ -147,7 +164,8 @@ def test_mask_respected():
     mask = torch.tensor([True, False, True, False, False, True])
     adv = StateAdversary(PerturbationSet(0.5, mask=mask, obs_dim=D), group="agent", n_agents=N, obs_dim=D,
                          exploration_sigma=1.0)
-    b = adv(_td())["agent", "perturbation"]
+    with set_exploration_type(ExplorationType.RANDOM):  # the exploration noise must respect the mask too
+        b = adv(_td())["agent", "perturbation"]
     assert (b[..., ~mask] == 0).all()
     assert (b[..., mask] != 0).any()
 
@@ -172,6 +190,7 @@ def test_observation_size_mismatch_names_group_and_sizes():
         (dict(num_cells=[]), "num_cells"),
         (dict(num_cells=[64, 0]), "num_cells"),
         (dict(group=""), "group"),
+        (dict(default_exploration_type=ExplorationType.MODE), "default_exploration_type"),
         (dict(pset=0.5), "pset"),
         (dict(pset=PerturbationSet([0.1, 0.2], n_agents=2)), "n_agents"),
         (dict(pset=PerturbationSet(0.1, obs_dim=5)), "obs_dim"),

@@ -243,9 +243,27 @@ def test_collector_fills_replay_buffer_with_clean_and_perturbed_observations():
         b = sample[(*prefix, "agent", "perturbation")]
         torch.testing.assert_close(s_tilde, s + b)
         assert adv.pset.contains(b).all() and b.abs().max() > 0.2
+    # The stored b is the adversary's b of the stored true observation (exploration_sigma = 0 here), so a
+    # loss can recompute it. Tolerance: batched vs. per-step float32 matmuls of a saturated net.
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        recomputed = adv.perturbation(sample["agent", "true_observation"])
+    torch.testing.assert_close(sample["agent", "perturbation"], recomputed, atol=1e-3, rtol=1e-3)
     # The agents acted on s̃, not on s.
     torch.testing.assert_close(sample["agent", "action"], sample["agent", "observation"][..., :5].sigmoid())
     assert (sample["agent", "action"] - sample["agent", "true_observation"][..., :5].sigmoid()).abs().max() > 1e-3
+
+
+def test_collector_explores_but_plain_calls_do_not():
+    from torchrl.collectors import Collector
+
+    env, adv = _spread_env(adv_kw=dict(exploration_sigma=0.3))
+    collector = Collector(env, _obs_policy(), frames_per_batch=10, total_frames=10)
+    data = next(iter(collector))
+    collector.shutdown()
+    b = data["next", "agent", "perturbation"]
+    assert adv.pset.contains(b).all()
+    noise = b - adv.perturbation(data["next", "agent", "true_observation"])  # no context: noise-free
+    assert 0.1 < noise.std() < 0.4  # N(0, 0.3²) then projected into the box of 0.5
 
 
 def _make_spread_env(adversaries, seed):

@@ -24,11 +24,6 @@ from torchrl_mgspa.perturbations import PerturbationSet, validate_sigma
 __all__ = ["StateAdversary", "make_state_adversaries"]
 
 
-def _explores() -> bool:
-    # Same rule as torchrl's AdditiveGaussianModule: noise only when sampling is RANDOM or unset.
-    return exploration_type() in (ExplorationType.RANDOM, None)
-
-
 def _positive_int(value: Any, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -40,9 +35,12 @@ class StateAdversary(TensorDictModuleBase):
 
     Deterministic mode: ``b = pset.squash(MLP(s))`` which lies in B(ε) and is differentiable in the MLP
     parameters (no clipping, which would zero the gradient once the adversary saturates).
-    Exploration (only when the exploration type is ``RANDOM`` or unset, as for torchrl's
-    ``AdditiveGaussianModule``; off under ``set_exploration_type(DETERMINISTIC)``):
-    ``b = pset.project(b + exploration_sigma · N(0, I))``.
+    Exploration (only when torchrl's exploration type is ``RANDOM``, which collectors set by default;
+    off under ``set_exploration_type(DETERMINISTIC)`` or any other type):
+    ``b = pset.project(b + exploration_sigma · N(0, I))``. Outside any exploration context,
+    ``default_exploration_type`` decides (``DETERMINISTIC`` by default, as tensordict's
+    ``ProbabilisticTensorDictModule``): a loss calling the adversary on replay data gets the noise-free b
+    without having to remember a context manager.
     Stochastic variant (``stochastic=True``): the MLP outputs ``loc`` and ``scale`` and
     ``b = pset.squash(loc + scale · ξ)``, ξ ~ N(0, I) (a reparameterised sample, so gradients flow);
     in a non-random exploration mode ``b = pset.squash(loc)``. ``loc`` and ``scale`` are written to
@@ -64,6 +62,8 @@ class StateAdversary(TensorDictModuleBase):
         stochastic: reparameterised Gaussian variant (see above).
         exploration_sigma: std of the additive exploration noise (a buffer: it can be annealed in place
             and, once shared, the change reaches collector workers).
+        default_exploration_type: the exploration type assumed when none is set (``DETERMINISTIC`` or
+            ``RANDOM``).
         in_key / out_key: default ``(group, "true_observation")`` / ``(group, "perturbation")``.
         device: device of the parameters.
 
@@ -90,6 +90,7 @@ class StateAdversary(TensorDictModuleBase):
         activation_class: type[nn.Module] = nn.ReLU,
         stochastic: bool = False,
         exploration_sigma: float = 0.0,
+        default_exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
         in_key: Any = None,
         out_key: Any = None,
         device: torch.device | str | None = None,
@@ -112,6 +113,11 @@ class StateAdversary(TensorDictModuleBase):
         if not num_cells or any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in num_cells):
             raise ValueError(f"num_cells must be a non-empty sequence of positive integers, got {num_cells!r}")
         sigma = validate_sigma(exploration_sigma, name="exploration_sigma")
+        allowed = (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM)
+        if default_exploration_type not in allowed:
+            raise ValueError(
+                f"default_exploration_type must be one of {[t.name for t in allowed]}, got {default_exploration_type!r}"
+            )
 
         self.group = group
         self.in_keys = [in_key if in_key is not None else (group, "true_observation")]
@@ -127,6 +133,7 @@ class StateAdversary(TensorDictModuleBase):
         self.centralised = bool(centralised)
         self.share_params = bool(share_params)
         self.stochastic = bool(stochastic)
+        self.default_exploration_type = default_exploration_type
         self.net = MultiAgentMLP(
             n_agent_inputs=obs_dim,
             n_agent_outputs=2 * obs_dim if stochastic else obs_dim,
@@ -149,6 +156,11 @@ class StateAdversary(TensorDictModuleBase):
                 f"(*batch, n_agents={self.n_agents}, obs_dim={self.obs_dim}), got {tuple(s.shape)}"
             )
 
+    def explores(self) -> bool:
+        """Whether a call now adds noise (exploration noise; the stochastic variant's sample)."""
+        current = exploration_type()
+        return (current if current is not None else self.default_exploration_type) is ExplorationType.RANDOM
+
     def _noise(self, like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         return torch.randn(like.shape, generator=generator, dtype=like.dtype, device=like.device)
 
@@ -156,7 +168,7 @@ class StateAdversary(TensorDictModuleBase):
         self, s: torch.Tensor, generator: torch.Generator | None
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         self._check(s)
-        explore = _explores()
+        explore = self.explores()
         raw = self.net(s)
         loc = scale = None
         if self.stochastic:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 import functools
 import io
+import operator
 import pickle
 from collections.abc import Callable
 from multiprocessing.reduction import ForkingPickler
@@ -166,8 +167,12 @@ class StatePerturbation(Transform):
         """Seeds the transform's noise generator; returns the seed used (drawn from torch's RNG if None)."""
         if seed is None:
             seed = int(torch.randint(0, 2**62, ()).item())
-        if isinstance(seed, bool) or not isinstance(seed, int):
-            raise ValueError(f"seed must be an int or None, got {seed!r}")
+        try:
+            if isinstance(seed, bool):
+                raise TypeError
+            seed = operator.index(seed)  # ints and numpy integers, not floats
+        except TypeError:
+            raise ValueError(f"seed must be an int or None, got {seed!r}") from None
         self._seed = seed
         self._generator.manual_seed(seed)
         self._device_generators.clear()
