@@ -328,6 +328,9 @@ def test_segments_read_as_one_run(tmp_path):
         assert [e["episode"] for e in run.episodes] == list(range(6))
         assert [s.segment_index for s in run.segments] == [0, 1, 2]
         assert run.config == {"segment": 2} and run.clean_close
+    (tmp_path / "exp" / "log-003.mcap").write_bytes(b"")  # a process killed before writing its header
+    run = read_mcap(tmp_path / "exp")
+    assert len(run.episodes) == 6 and not run.clean_close and "empty file" in run.segments[-1].error
 
 
 def test_path_option_never_overwrites(tmp_path):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import struct
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -133,7 +134,8 @@ def find_segments(run_dir: str | os.PathLike) -> list[Path]:
     return paths
 
 
-def _read_one(path: Path, run: RunLog, seg_meta: list[tuple[str, dict[str, str]]]) -> tuple[SegmentInfo, list]:
+def _read_one(path: Path, run: RunLog, seg_meta: list[tuple[str, dict[str, str]]], *, allow_empty: bool = False
+              ) -> tuple[SegmentInfo, list]:
     from mcap.exceptions import EndOfFile, InvalidMagic, McapError
     from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema, Statistics
     from mcap.stream_reader import StreamReader, breakup_chunk
@@ -141,6 +143,10 @@ def _read_one(path: Path, run: RunLog, seg_meta: list[tuple[str, dict[str, str]]
     size = path.stat().st_size
     msgs: list[tuple[int, str, Any]] = []
     info = SegmentInfo(path=str(path), clean_close=False, bytes_total=size, bytes_read=0, messages=0)
+    if size == 0 and allow_empty:
+        # One segment of several: its process died before writing the header. The others still count.
+        info.error = "empty file (the process died before writing the MCAP header)"
+        return info, msgs
     with open(path, "rb") as f:
         head = f.read(len(_MAGIC))
         if head != _MAGIC:
@@ -227,11 +233,17 @@ def _read_one(path: Path, run: RunLog, seg_meta: list[tuple[str, dict[str, str]]
     return info, msgs
 
 
+def _name_index(path: str) -> int:
+    """Segment index from the file name (log.mcap -> 0, log-003.mcap -> 3), for files without metadata."""
+    m = re.match(r"^log(?:-(\d+))?\.mcap$", Path(path).name)
+    return int(m.group(1) or 0) if m else 0
+
+
 def read_mcap(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
     """Read an MCAP file, a run directory (its ``log*.mcap`` segments) or a list of files as ONE run.
 
-    Segments are ordered by the segment index the logger stores in metadata ``"run"``, then by their
-    first log time, then by name. Truncated files are read up to their last complete chunk.
+    Segments are ordered by the segment index the logger stores in metadata ``"run"`` (else the one in
+    the file name, ``log-003.mcap`` -> 3), then by their first log time, then by name. Truncated files are read up to their last complete chunk.
 
     Raises:
         NotMCAPError: a file is not MCAP (a ``ValueError``, so the CLI prints one line, exit 2).
@@ -261,9 +273,9 @@ def read_mcap(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
     parts = []
     for f in files:
         seg_meta: list[tuple[str, dict[str, str]]] = []
-        info, msgs = _read_one(f, run, seg_meta)
+        info, msgs = _read_one(f, run, seg_meta, allow_empty=len(files) > 1)
         parts.append((info, msgs, seg_meta))
-    parts.sort(key=lambda x: (x[0].segment_index if x[0].segment_index is not None else 0,
+    parts.sort(key=lambda x: (x[0].segment_index if x[0].segment_index is not None else _name_index(x[0].path),
                               x[0].first_log_time if x[0].first_log_time is not None else 0, x[0].path))
     for info, msgs, seg_meta in parts:
         run.segments.append(info)
