@@ -270,7 +270,8 @@ def _make_spread_env(adversaries, seed):
     return TransformedEnv(make_env("cn", max_steps=25), StatePerturbation(adversaries={"agent": adversaries}, seed=seed))
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.slow  # two spawned workers importing torch: ~10-30 s on 2 busy cores
+@pytest.mark.timeout(180)
 def test_adversary_weight_changes_reach_a_multiprocess_collector():
     from torchrl.collectors import MultiSyncCollector
 
