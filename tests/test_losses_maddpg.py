@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 
 import pytest
 import torch
@@ -217,3 +216,18 @@ def test_forward_output_is_a_loss_tensordict():
     assert out["loss_value"].requires_grad and out["loss_actor"].requires_grad
     assert not out["pred_value"].requires_grad and not out["agent", "td_error"].requires_grad
     assert torch.isfinite(out["loss_value"]) and torch.isfinite(out["loss_actor"])
+
+
+def test_exploration_is_off_inside_the_losses():
+    # Even actors that carry an exploration module act deterministically in the loss.
+    from tensordict.nn import TensorDictSequential
+
+    from torchrl_mgspa.modules.actors import make_exploration
+
+    actors = make_actors(MIXED, num_cells=(16, 16))
+    noise = make_exploration(MIXED, sigma_init=0.5)
+    noisy = {g: TensorDictSequential(actors[g], noise[g]) for g in MIXED}
+    loss = MADDPGLoss(noisy, make_critics(MIXED, num_cells=(16, 16)))
+    batch = random_batch(MIXED, 8)
+    torch.testing.assert_close(loss.loss_actor(batch)[0], loss.loss_actor(batch)[0])
+    torch.testing.assert_close(loss.loss_value(batch)[0], loss.loss_value(batch)[0])

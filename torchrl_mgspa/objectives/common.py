@@ -17,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, _cache_values, distance_loss
 from torchrl.objectives.value import TD0Estimator
@@ -249,13 +250,15 @@ class MultiGroupLoss(LossModule):
     ) -> TensorDictBase:
         """Runs ``modules[g]`` with ``params`` on a shallow copy of the entries it reads from ``src``.
 
-        ``overrides`` (nested key -> tensor) replace inputs; ``src`` is never written to.
+        ``overrides`` (nested key -> tensor) replace inputs; ``src`` is never written to. Modules run
+        with ``ExplorationType.DETERMINISTIC``: exploration noise (torchrl's exploration modules, the
+        state adversaries' own noise) belongs to data collection, not to the losses' gradients.
         """
         module = modules[g]
         td = src.select(*module.in_keys, strict=False).copy()
         for key, value in (overrides or {}).items():
             td.set(key, value)
-        with params.to_module(modules, preserve_module_state=False):
+        with params.to_module(modules, preserve_module_state=False), set_exploration_type(ExplorationType.DETERMINISTIC):
             return module(td)
 
     def _actions(

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Mapping
-
 import math
+from collections.abc import Hashable, Mapping
 
 import torch
 from tensordict import TensorDictBase

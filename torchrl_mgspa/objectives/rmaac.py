@@ -10,7 +10,6 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_mgspa.objectives.common import MultiGroupLoss, as_rows, replace_own
 from torchrl_mgspa.perturbations import PERTURBATION_FORMATS, gaussian, linear, validate_sigma
@@ -187,12 +186,11 @@ class RMAACLoss(MultiGroupLoss):
 
     # ------------------------------------------------------------------ pieces
     def _perturbations(self, params: TensorDictParams, src: TensorDictBase) -> dict[str, torch.Tensor]:
-        """b_g = ρ_g(s_g) for every group, deterministic (no exploration noise)."""
+        """b_g = ρ_g(s_g) for every group, deterministic (``_run`` turns exploration noise off)."""
         out = {}
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            for g in self.groups:
-                td = self._run(self.adversary_network, params, g, src)
-                out[g] = td.get(self._gk(g, self.tensor_keys.perturbation))
+        for g in self.groups:
+            td = self._run(self.adversary_network, params, g, src)
+            out[g] = td.get(self._gk(g, self.tensor_keys.perturbation))
         return out
 
     def perturb(self, g: str, s: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
