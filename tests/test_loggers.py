@@ -4,7 +4,6 @@ truncated and segmented logs, trajectory decoding against mpe2's own world state
 from __future__ import annotations
 
 import base64
-import json
 import os
 import signal
 import subprocess
@@ -491,3 +490,17 @@ def test_signal_during_finish_waits_for_the_footer(tmp_path):
         signal.signal(signal.SIGTERM, old)
     run = read_mcap(tmp_path / "exp")
     assert run.clean_close and run.end_status == "finished"
+
+
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(), reason="signal handlers need the main thread")
+def test_ignored_signal_stays_ignored(tmp_path):
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        lg = MCAPLogger("exp", tmp_path)
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+        os.kill(os.getpid(), signal.SIGINT)
+        lg.log_episode(_ep(0))  # still open
+        lg.finish()
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert len(read_mcap(tmp_path / "exp").episodes) == 1

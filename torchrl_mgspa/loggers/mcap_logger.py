@@ -264,7 +264,12 @@ class MCAPLogger(Logger):
         if threading.current_thread() is not threading.main_thread():
             return  # signal.signal only works in the main thread; atexit/finish still apply
         for sig in (signal.SIGTERM, signal.SIGINT):
-            self._prev_handlers[sig] = signal.getsignal(sig)
+            prev = signal.getsignal(sig)
+            if prev == signal.SIG_IGN:
+                # An ignored signal (e.g. SIGINT of a background job) must stay harmless: finishing the
+                # log on it would leave a run that goes on training without a log.
+                continue
+            self._prev_handlers[sig] = prev
             signal.signal(sig, self._on_signal)
 
     def _restore_signal_handlers(self) -> None:
