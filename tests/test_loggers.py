@@ -504,3 +504,22 @@ def test_ignored_signal_stays_ignored(tmp_path):
     finally:
         signal.signal(signal.SIGINT, old)
     assert len(read_mcap(tmp_path / "exp").episodes) == 1
+
+
+def test_trajectory_record_from_tensordict_matches_dict_version():
+    from mpe2 import simple_spread_v3
+
+    from torchrl_mgspa.loggers import trajectory_record_from_tensordict
+
+    env = simple_spread_v3.parallel_env(continuous_actions=True, max_cycles=25, N=3)
+    obs, _ = env.reset(seed=1)
+    env.close()
+    names = list(env.possible_agents)
+    true = torch.stack([torch.as_tensor(obs[a]) for a in names])
+    pert = true + 0.05 * torch.randn_like(true)
+    td = TensorDict({"agent": {"observation": pert, "true_observation": true}}, batch_size=[])
+    got = trajectory_record_from_tensordict(td, episode=1, step=2, scenario="simple_spread_v3", groups=["agent"])
+    want = trajectory_record(episode=1, step=2, scenario="simple_spread_v3", agent_names=names,
+                             true_obs={a: true[i].numpy() for i, a in enumerate(names)},
+                             perceived_obs={a: pert[i].numpy() for i, a in enumerate(names)})
+    assert got == want and got["perceived"]["agent_0"] != got["true"]
