@@ -302,6 +302,15 @@ def test_truncated_file_recovers_every_flushed_episode(tmp_path):
             assert run.episodes[k] == read_mcap(tmp_path / "exp").episodes[k]
     run = read_mcap(tmp_path / "exp")
     assert run.clean_close and len(run.episodes) == 6 and run.segments[0].bytes_read == len(data)
+    # a kill can cut the file anywhere: every cut point reads without error and gives a prefix of the
+    # episodes holding every episode whose flush ended before the cut (plus possibly the next one,
+    # whose chunk is complete while the message index after it is not)
+    p = tmp_path / "cut.mcap"
+    for cut in range(len(b"\x89MCAP0\r\n"), len(data), 23):
+        p.write_bytes(data[:cut])
+        eps = read_mcap(p).episodes
+        flushed = sum(size <= cut for size in sizes)
+        assert eps == run.episodes[: len(eps)] and flushed <= len(eps) <= flushed + 1, cut
 
 
 def test_not_mcap_files(tmp_path):

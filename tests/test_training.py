@@ -256,3 +256,16 @@ def test_existing_run_is_not_overwritten(tmp_path):
     Trainer(toy("maddpg", episodes=4), tmp_path / "run").run()
     with pytest.raises(ValueError, match="already holds a run; use --resume"):
         Trainer(toy("maddpg", episodes=4), tmp_path / "run")
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "rmaac"])
+def test_history_dependent_policies_train_and_evaluate(tmp_path, algo):
+    out = tmp_path / "run"
+    tr = Trainer(toy(algo, history=4, episodes=4), out)
+    actor = tr.parts.actors["agent"]
+    assert ("agent", "observation_history") in actor.in_keys
+    tr.run()
+    from torchrl_mgspa.evaluation import evaluate
+
+    res = evaluate(out, attack="trained" if algo == "rmaac" else "none", episodes=2)
+    assert math.isfinite(res["teams"]["agent"]["mean_reward"])

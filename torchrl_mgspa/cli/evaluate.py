@@ -10,7 +10,8 @@ __all__ = ["register"]
 
 # Kept in sync with torchrl_mgspa.evaluation.ATTACK_CHOICES (a test checks); listed here so that
 # `mgspa --help` does not import torch.
-ATTACKS = ("none", "random", "trained", "uniform", "fixed-gaussian", "laplace", "non-optimal")
+ATTACKS = ("none", "random", "trained", "uniform", "fixed-gaussian", "laplace", "non-optimal",
+           "best-response", "critic", "mad")
 
 
 def register(subparsers, name: str) -> None:
@@ -29,8 +30,37 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--log", metavar="FILE.mcap", default=None,
                    help="MCAP file for the test episodes (default RUN_DIR/eval/ATTACK-sSEED[-N].mcap)")
     p.add_argument("--trajectories", action="store_true", help="log per-step true and perceived positions")
+    w = p.add_argument_group("worst-case attacks (best-response, critic, mad), all within the run's ε-set")
+    w.add_argument("--attack-steps", type=int, default=None, help="PGD steps of critic/mad (default 10)")
+    w.add_argument("--attack-step-size", type=float, default=None,
+                   help="PGD step of critic/mad as a fraction of ε (default 0.25)")
+    w.add_argument("--br-episodes", type=int, default=None,
+                   help="training budget of the fresh best-response state adversary (default 2000)")
+    w.add_argument("--br-episodes-per-round", type=int, default=None, help="episodes per best-response round (default 10)")
+    w.add_argument("--br-updates-per-round", type=int, default=None, help="gradient updates per round (default 25)")
+    w.add_argument("--br-batch-size", type=int, default=None, help="best-response replay minibatch (default 1024)")
+    w.add_argument("--br-tol", type=float, default=None,
+                   help="plateau rule: stop when the moving-average improvement is below this fraction (default 0.02)")
+    w.add_argument("--br-window", type=int, default=None, help="plateau rule: rounds per moving average (default 5)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run)
+
+
+_GRADIENT_FLAGS = {"attack_steps": "steps", "attack_step_size": "step_size"}
+_BR_FLAGS = {"br_episodes": "max_episodes", "br_episodes_per_round": "episodes_per_round",
+             "br_updates_per_round": "updates_per_round", "br_batch_size": "batch_size", "br_tol": "tol",
+             "br_window": "window"}
+
+
+def attack_options_from_args(args: argparse.Namespace) -> dict | None:
+    """The ``attack_options`` of :func:`~torchrl_mgspa.evaluation.evaluate` from the flags given."""
+    grad = {o: getattr(args, f) for f, o in _GRADIENT_FLAGS.items() if getattr(args, f, None) is not None}
+    br = {o: getattr(args, f) for f, o in _BR_FLAGS.items() if getattr(args, f, None) is not None}
+    if grad and args.attack not in ("critic", "mad"):
+        raise ValueError(f"--attack-steps/--attack-step-size apply to --attack critic or mad, not {args.attack!r}")
+    if br and args.attack != "best-response":
+        raise ValueError(f"--br-* options apply to --attack best-response, not {args.attack!r}")
+    return (grad or br) or None
 
 
 def _default_log(run_dir: Path, attack: str, seed: int) -> Path:
@@ -50,14 +80,20 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"RUN_DIR {run_dir} is not a training run (no config.json)")
     from torchrl_mgspa.evaluation import evaluate
 
+    options = attack_options_from_args(args)
     log = Path(args.log) if args.log else _default_log(run_dir, args.attack, args.seed)
     res = evaluate(run_dir, attack=args.attack, epsilon=args.epsilon, sigma=args.sigma, episodes=args.episodes,
-                   seed=args.seed, adversary_from=args.adversary_from, log_path=log, trajectories=args.trajectories)
+                   seed=args.seed, adversary_from=args.adversary_from, log_path=log, trajectories=args.trajectories,
+                   attack_options=options)
     if args.json:
         print(json.dumps(res))
         return 0
     print(f"{res['algo']} on {res['scenario']}, attack {res['attack']}, {res['episodes']} episodes, seed {res['seed']}")
     for g, t in res["teams"].items():
         print(f"  team {g}: mean episode reward {t['mean_reward']:.3f}, variance {t['var_reward']:.3f}")
+    if "best_response" in res:
+        br = res["best_response"]
+        print(f"best-response state adversary: {br['episodes']} training episodes, {br['rounds']} rounds, "
+              f"stopped by {br['stopped']}")
     print(f"MCAP log: {res['log']}")
     return 0

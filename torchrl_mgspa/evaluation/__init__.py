@@ -1,5 +1,13 @@
-"""Evaluation: the paper's test protocol under fixed and trained attacks (:func:`evaluate`)."""
+"""Evaluation: the paper's test protocol under fixed and trained attacks (:func:`evaluate`), and the
+worst-case attacks within the same ε-set (:mod:`torchrl_mgspa.evaluation.attacks`)."""
 
-from torchrl_mgspa.evaluation.protocol import ATTACK_CHOICES, LoadedRun, evaluate, load_run
+from torchrl_mgspa.evaluation.protocol import (
+    ATTACK_CHOICES,
+    PAPER_ATTACKS,
+    WORST_CASE_ATTACKS,
+    LoadedRun,
+    evaluate,
+    load_run,
+)
 
-__all__ = ["ATTACK_CHOICES", "LoadedRun", "evaluate", "load_run"]
+__all__ = ["ATTACK_CHOICES", "PAPER_ATTACKS", "WORST_CASE_ATTACKS", "LoadedRun", "evaluate", "load_run"]

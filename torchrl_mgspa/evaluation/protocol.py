@@ -13,8 +13,12 @@ Attacks (``attack=``):
 - ``non-optimal``: f3, s + N(b, 1) with b from an EARLIER snapshot of the trained state adversaries
   (the one saved nearest to half of the training episodes).
 
-Gradient and best-response attacks (critic, MAD, fresh adversary) live in
-:mod:`torchrl_mgspa.evaluation.attacks`.
+Worst-case attacks within the same ε-set, implemented in :mod:`torchrl_mgspa.evaluation.attacks`:
+
+- ``best-response``: a FRESH state adversary per group trained against the frozen agents alone
+  (reward −r) until its reward plateaus, then used deterministically (f1).
+- ``critic``: PGD on s̃ ∈ B(ε, s) minimising the agent's own critic q_i(s, π(s̃), ...).
+- ``mad``: PGD maximising ‖π(s̃) − π(s)‖² (SA-MDP's MAD attack).
 """
 
 from __future__ import annotations
@@ -30,9 +34,12 @@ from torchrl_mgspa.training.build import build_components, build_env, build_pset
 from torchrl_mgspa.training.checkpoint import load_checkpoint
 from torchrl_mgspa.training.config import TrainConfig
 
-__all__ = ["ATTACK_CHOICES", "LoadedRun", "evaluate", "load_run"]
+__all__ = ["ATTACK_CHOICES", "LoadedRun", "PAPER_ATTACKS", "WORST_CASE_ATTACKS", "evaluate", "load_run"]
 
-ATTACK_CHOICES = ("none", "random", "trained", "uniform", "fixed-gaussian", "laplace", "non-optimal")
+PAPER_ATTACKS = ("none", "random", "trained", "uniform", "fixed-gaussian", "laplace", "non-optimal")
+#: The worst-case attacks of :mod:`torchrl_mgspa.evaluation.attacks` (same ε-set, no one trained against them).
+WORST_CASE_ATTACKS = ("best-response", "critic", "mad")
+ATTACK_CHOICES = PAPER_ATTACKS + WORST_CASE_ATTACKS
 _USES_ADVERSARY = ("trained", "laplace", "non-optimal")
 
 
@@ -97,6 +104,7 @@ def evaluate(
     adversary_from: str | Path | None = None,
     log_path: str | Path | None = None,
     trajectories: bool = False,
+    attack_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Mean and variance of the episode reward per team of a trained run under one attack.
 
@@ -113,6 +121,9 @@ def evaluate(
             ``trained``/``laplace``/``non-optimal``.
         log_path: write the test episodes to this MCAP file (``/eval/episode``).
         trajectories: also log per-step true and perceived positions (``/eval/trajectory``).
+        attack_options: options of the worst-case attacks: ``steps``, ``step_size`` (fraction of ε),
+            ``random_start`` for ``critic``/``mad``; the fields of
+            :class:`~torchrl_mgspa.evaluation.attacks.BestResponseOptions` for ``best-response``.
 
     Returns:
         ``{"attack", "episodes", "seed", "epsilon", "sigma", "teams": {group: {"mean_reward",
@@ -128,6 +139,8 @@ def evaluate(
         raise ValueError(f"epsilon must be a finite number > 0; got {epsilon!r}")
     if sigma is not None and (not math.isfinite(sigma) or sigma < 0):
         raise ValueError(f"sigma must be a finite number >= 0; got {sigma!r}")
+    if attack_options and attack not in WORST_CASE_ATTACKS:
+        raise ValueError(f"attack_options apply to --attack {', '.join(WORST_CASE_ATTACKS)} only; got attack {attack!r}")
     run = load_run(run_dir)
     cfg = run.config.replace(num_envs=1)
     if epsilon is not None:
@@ -150,12 +163,8 @@ def evaluate(
             # A trained adversary's ε is part of its squash; evaluating at another ε rescales b into the new set.
             for g, adv in adversaries.items():
                 adv.pset.epsilon.fill_(epsilon)
-    psets = build_psets(cfg, run.parts.specs)
-    mode = {"none": "none", "random": "fixed-gaussian", "fixed-gaussian": "fixed-gaussian", "uniform": "uniform",
-            "trained": "adversary", "laplace": "laplace", "non-optimal": "gaussian"}[attack]
     noise_sigma = 1.0 if attack in ("random", "non-optimal") else (1.0 if sigma is None else sigma)
     torch.manual_seed(seed)
-    env = build_env(cfg, psets=psets, adversaries=adversaries or None, attack=mode, sigma=noise_sigma, seed=seed)
     # Deterministic agents (paper's test protocol): the exploration modules are identity in this mode.
     policy = run.parts.policy
     groups = list(run.parts.specs)
@@ -166,8 +175,22 @@ def evaluate(
 
         logger = MCAPLogger("eval", Path(log_path).parent, path=log_path)
         logger.log_config({"run": str(run_dir), "attack": attack, "epsilon": cfg.epsilon, "sigma": noise_sigma,
-                           "episodes": episodes, "seed": seed, "adversary_from": str(adversary_from or "")})
+                           "episodes": episodes, "seed": seed, "adversary_from": str(adversary_from or ""),
+                           "attack_options": dict(attack_options or {})})
+    attack_info: dict[str, Any] = {}
+    env = None
     try:
+        if attack in WORST_CASE_ATTACKS:
+            from torchrl_mgspa.evaluation.attacks import build_attack_env
+
+            env, attack_info = build_attack_env(run, cfg, attack, seed=seed, options=attack_options, logger=logger)
+        else:
+            psets = build_psets(cfg, run.parts.specs)
+            mode = {"none": "none", "random": "fixed-gaussian", "fixed-gaussian": "fixed-gaussian",
+                    "uniform": "uniform", "trained": "adversary", "laplace": "laplace",
+                    "non-optimal": "gaussian"}[attack]
+            env = build_env(cfg, psets=psets, adversaries=adversaries or None, attack=mode, sigma=noise_sigma,
+                            seed=seed)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for ep in range(episodes):
                 rollout = env.rollout(cfg.max_steps, policy, break_when_any_done=True)
@@ -186,7 +209,8 @@ def evaluate(
                             logger.log_trajectory(trajectory_record_from_tensordict(
                                 rollout[t], episode=ep, step=t, scenario=_mpe2_module(cfg), groups=groups))
     finally:
-        env.close()
+        if env is not None:
+            env.close()
         if logger is not None:
             logger.finish()
     teams = {}
@@ -200,11 +224,13 @@ def evaluate(
         "attack": attack,
         "episodes": episodes,
         "seed": seed,
-        "epsilon": cfg.epsilon if attack in ("uniform", "trained", "laplace", "non-optimal") else None,
+        "epsilon": cfg.epsilon if attack in ("uniform", "trained", "laplace", "non-optimal") + WORST_CASE_ATTACKS
+        else None,
         "sigma": noise_sigma if attack in ("random", "fixed-gaussian", "non-optimal") else None,
         "adversary_from": str(adversary_from) if adversary_from is not None else None,
         "teams": teams,
         "log": str(log_path) if log_path is not None else None,
+        **attack_info,
     }
 
 

@@ -204,9 +204,7 @@ def _read_one(path: Path, run: RunLog, seg_meta: list[tuple[str, dict[str, str]]
                 info.clean_close = footer_seen
                 info.bytes_read = f.tell()
                 break
-            except InvalidMagic as err:
-                if info.bytes_read == 0:
-                    raise NotMCAPError(f"{path} is not an MCAP file ({err})") from err
+            except InvalidMagic as err:  # the leading magic was checked above: this is the trailing one
                 info.error = f"bad trailing magic: {err}"
                 break
             except EndOfFile:
@@ -216,8 +214,6 @@ def _read_one(path: Path, run: RunLog, seg_meta: list[tuple[str, dict[str, str]]
                 # zstandard.ZstdError, CRCValidationError, a short read, ...: the tail is damaged.
                 info.error = f"truncated or damaged record at byte {info.bytes_read}: {type(err).__name__}: {err}"
                 break
-        if info.bytes_read == 0 and not msgs:
-            raise NotMCAPError(f"{path} holds no complete MCAP header")
     info.messages = len(msgs)
     if msgs:
         info.first_log_time = min(m[0] for m in msgs)

@@ -23,7 +23,77 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs import EnvBase
 from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 
-__all__ = ["GroupSpec", "group_specs", "make_actors", "make_collector_policy", "make_exploration"]
+__all__ = [
+    "FusedMultiAgentMLP",
+    "GroupSpec",
+    "group_specs",
+    "make_actors",
+    "make_collector_policy",
+    "make_exploration",
+]
+
+
+class FusedMultiAgentMLP(MultiAgentMLP):
+    """A :class:`~torchrl.modules.MultiAgentMLP` whose per-agent (unshared, decentralised) forward is
+    one batched matmul per layer instead of ``torch.vmap`` over a functional call.
+
+    Same parameters, same layout (``params`` stacked ``(n_agents, out, in)``), same state dict and
+    same maths as its parent, so checkpoints and functional parameter swaps (``to_module``) work
+    unchanged. vmap re-enters the functional machinery for every call, which on a 2×64 network
+    costs more than the arithmetic; ``baddbmm`` over the agent dimension does the same products
+    in one kernel per layer (docs/performance.md has the profile). An input that is the SAME for
+    every agent (an ``expand`` along the agent dimension, stride 0 — a centralised critic's joint
+    vector) runs the first layer as a single ``(B, D) @ (D, n·out)`` matmul.
+
+    Anything else (shared parameters, centralised input, several inputs) falls back to the parent.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        plan: list[tuple[str, Any]] = []
+        for name, child in self._empty_net.named_children():
+            if isinstance(child, nn.Linear):
+                plan.append(("linear", name))
+            elif isinstance(child, (nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Sigmoid, nn.GELU, nn.SiLU)):
+                plan.append(("act", child))  # stateless, elementwise: any layout will do
+            else:
+                plan = []
+                break
+        # Only the plain Linear/activation stack of torchrl's MLP is fused.
+        self._plan = plan if (plan and not self.share_params and not self.centralized and self.agent_dim == -2) else None
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        if self._plan is None or len(inputs) != 1:
+            return super().forward(*inputs)
+        x = inputs[0]
+        n = self.n_agents
+        if x.ndim < 2 or x.shape[-2] != n:
+            return super().forward(*inputs)
+        batch = x.shape[:-2]
+        params = self.params
+        h = None
+        first = True
+        for kind, item in self._plan:
+            if kind == "act":
+                h = item(h)
+                continue
+            weight = params.get((item, "weight"))  # (n, out, in)
+            bias = params.get((item, "bias"))  # (n, out)
+            if first:
+                first = False
+                flat = x.reshape(-1, n, x.shape[-1]) if x.stride(-2) != 0 else None
+                if flat is None:
+                    # Identical rows: one matmul against every agent's first layer at once.
+                    shared = x.select(-2, 0).reshape(-1, x.shape[-1])
+                    out = torch.nn.functional.linear(shared, weight.reshape(-1, weight.shape[-1]), bias.reshape(-1))
+                    h = out.view(-1, n, weight.shape[-2]).transpose(0, 1)
+                else:
+                    h = torch.baddbmm(bias.unsqueeze(-2), flat.transpose(0, 1), weight.transpose(-1, -2))
+            else:
+                h = torch.baddbmm(bias.unsqueeze(-2), h, weight.transpose(-1, -2))
+        # h: (n, B, out) -> (*B, n, out)
+        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+
 
 
 @dataclass(frozen=True)
@@ -161,7 +231,7 @@ def make_actors(
         raise ValueError(f"num_cells must be a non-empty sequence of positive integers, got {num_cells!r}")
     actors = {}
     for g, spec in specs.items():
-        net = MultiAgentMLP(
+        net = FusedMultiAgentMLP(
             n_agent_inputs=spec.obs_dim,
             n_agent_outputs=spec.action_dim,
             n_agents=spec.n_agents,

@@ -24,9 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs import EnvBase
-from torchrl.modules import MultiAgentMLP
-
-from torchrl_mgspa.modules.actors import GroupSpec, group_specs
+from torchrl_mgspa.modules.actors import FusedMultiAgentMLP, GroupSpec, group_specs
 
 __all__ = ["CentralisedCritic", "make_critics"]
 
@@ -93,7 +91,7 @@ class CentralisedCritic(TensorDictModuleBase):
         self.n_agents = n_agents
         self.in_shapes = {k: (int(n), int(d)) for k, (n, d) in in_shapes.items()}
         self.joint_dim = sum(n * d for n, d in self.in_shapes.values())
-        self.net = MultiAgentMLP(
+        self.net = FusedMultiAgentMLP(
             n_agent_inputs=self.joint_dim,
             n_agent_outputs=1,
             n_agents=n_agents,
@@ -108,23 +106,31 @@ class CentralisedCritic(TensorDictModuleBase):
         )
 
     def joint_input(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The ``(*B, n_agents, D)`` input of the per-agent networks."""
+        """The ``(*B, n_agents, D)`` input of the per-agent networks.
+
+        When every input is shared by all rows (the critic loss) the result is a stride-0 ``expand``
+        of one ``(*B, D)`` vector, which :class:`FusedMultiAgentMLP` multiplies once for all agents.
+        """
         nb = tensordict.batch_dims
         batch = tuple(tensordict.batch_size)
         parts = []
+        per_row = False
         for key, (n_h, d_h) in self.in_shapes.items():
             x = tensordict.get(key)
             if x.ndim == nb + 2 and tuple(x.shape[nb:]) == (n_h, d_h):
-                x = x.reshape(*batch, n_h * d_h).unsqueeze(-2).expand(*batch, self.n_agents, n_h * d_h)
+                x = x.reshape(*batch, 1, n_h * d_h)
             elif x.ndim == nb + 3 and tuple(x.shape[nb:]) == (self.n_agents, n_h, d_h):
                 x = x.reshape(*batch, self.n_agents, n_h * d_h)
+                per_row = True
             else:
                 raise ValueError(
                     f"critic of group {self.group!r}: input {key} has shape {tuple(x.shape)}; expected "
                     f"{batch + (n_h, d_h)} or, one row per critic agent, {batch + (self.n_agents, n_h, d_h)}"
                 )
             parts.append(x)
-        return torch.cat(parts, dim=-1)
+        if not per_row:
+            return torch.cat(parts, dim=-1).expand(*batch, self.n_agents, self.joint_dim)
+        return torch.cat([x.expand(*batch, self.n_agents, x.shape[-1]) for x in parts], dim=-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], self.net(self.joint_input(tensordict)))

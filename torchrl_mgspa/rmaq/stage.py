@@ -230,13 +230,15 @@ class StageGameSolver:
         return self._joint_solver.lp_calls + sum(s.lp_calls for s in self._state_solvers) + self.lp_calls_weighted
 
     # ---- solve -------------------------------------------------------------------------------
-    def solve(self, q: np.ndarray, *, changed_states=None) -> StageSolution:
+    def solve(self, q: np.ndarray, *, changed_states=None, product: bool = False) -> StageSolution:
         """Solve the stage game on ``q`` of shape ``(S, |A|, |B|)`` or ``(N, S, |A|, |B|)`` (shared).
 
         Args:
             q: action values.
             changed_states: states whose ``q`` changed since the last call (the per-state reference
                 games of the others are reused); ``None`` re-solves all.
+            product: if the optimal correlated team strategy is not a product, look for an optimal
+                one that is (all agents but one deterministic, see :meth:`_product_refinement`).
         """
         game = self.game
         q = np.asarray(q, dtype=float)
@@ -273,7 +275,45 @@ class StageGameSolver:
             x, gap = sol.x, sol.gap
             y_sb = np.zeros(self.allowed.shape)
             y_sb[self.rows[:, 0], self.rows[:, 1]] = sol.y
+            if product:
+                out = self._finish(q, M, x, y_sb, gap, ref)
+                if out.team_product:
+                    return out
+                refined = self._product_refinement(H, sol)
+                if refined is not None:
+                    x, gap = refined
         return self._finish(q, M, x, y_sb, gap, ref)
+
+    def _product_refinement(self, H: np.ndarray, sol, max_profiles: int = 4096):
+        """An optimal team strategy in which every agent but one is deterministic, if one exists.
+
+        For each agent ``i`` and each deterministic profile of the others, solve the game over ``i``'s
+        policies only; a value equal to the correlated optimum gives a product strategy ``x'`` that,
+        with nature's optimal ``y`` (which already caps every correlated team deviation at the value),
+        is again an exact equilibrium. Certified by the duality gap of ``(x', y)`` on the full game.
+        """
+        n = self.game.num_agents
+        tol = self._joint_solver.tol * max(1.0, float(np.abs(H).max()))
+        for i in range(n):
+            others = [j for j in range(n) if j != i]
+            n_prof = int(np.prod([self.k_sizes[j] for j in others])) if others else 1
+            if n_prof > max_profiles:
+                continue
+            for prof in range(n_prof):
+                fixed = np.unravel_index(prof, [self.k_sizes[j] for j in others]) if others else ()
+                mask = np.ones(self.K, dtype=bool)
+                for j, kj in zip(others, fixed):
+                    mask &= self.kidx[:, j] == kj
+                cols = np.flatnonzero(mask)
+                sub = MatrixGameSolver(tol=self._joint_solver.tol).solve(H[:, cols])
+                if sub.value >= sol.value - tol:
+                    x = np.zeros(self.K)
+                    x[cols] = sub.x
+                    lower = float((H @ x).min())
+                    gap = float((sol.y @ H).max()) - lower
+                    if gap <= tol:
+                        return x, gap
+        return None
 
     def _solve_weighted(self, M: np.ndarray):
         # max sum_s mu_s t_s  s.t.  t_s <= M[s, b] x for allowed b, sum x = 1 (not a single matrix game)

@@ -13,7 +13,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
-from torchrl.envs import CatFrames, EnvBase, TransformedEnv
+from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.objectives import SoftUpdate
 
 from torchrl_mgspa.envs import make_env
@@ -22,7 +22,7 @@ from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.modules.critics import make_critics
 from torchrl_mgspa.perturbations import PerturbationSet
 from torchrl_mgspa.training.config import TrainConfig
-from torchrl_mgspa.transforms import StatePerturbation
+from torchrl_mgspa.transforms import StatePerturbation, history_transform
 
 __all__ = ["Components", "build_components", "build_env", "build_psets", "make_buffer"]
 
@@ -85,9 +85,8 @@ def build_env(
         perturb = StatePerturbation(psets, attack=attack, sigma=config.sigma if sigma is None else sigma, seed=seed)
     env = TransformedEnv(base, perturb)
     if config.history > 1:
-        # History-dependent policies (paper, h = 4): stack the last h PERTURBED observations.
-        for g in psets:
-            env.append_transform(CatFrames(N=config.history, dim=-1, in_keys=[(g, "observation")]))
+        # History-dependent policies (paper, h = 4): the actors read the last h PERTURBED observations.
+        env.append_transform(history_transform(list(psets), config.history))
     return env
 
 
@@ -118,9 +117,10 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
     if env is None:
         env = build_env(config, psets=psets, adversaries=adversaries,
                         attack="adversary" if adversaries else "none")
-    # Actors read the (possibly stacked) perturbed observation; critics read the true one.
-    actor_specs = group_specs(env)
-    actors = make_actors(actor_specs, num_cells=cells, device=config.device)
+    # Actors read the perturbed observation (stacked for history policies); critics the true one.
+    obs_key = "observation_history" if config.history > 1 else "observation"
+    actor_specs = group_specs(env, obs_key=obs_key)
+    actors = make_actors(actor_specs, num_cells=cells, obs_key=obs_key, device=config.device)
     exploration = make_exploration(actor_specs, sigma_init=config.action_noise, device=config.device)
     policy = TensorDictSequential(*[m for g in actor_specs for m in (actors[g], exploration[g])])
     critics = make_critics(base_specs, with_perturbation=config.algo == "rmaac", num_cells=cells,
