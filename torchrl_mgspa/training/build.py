@@ -24,7 +24,7 @@ from torchrl_mgspa.perturbations import PerturbationSet
 from torchrl_mgspa.training.config import TrainConfig
 from torchrl_mgspa.transforms import StatePerturbation, history_transform
 
-__all__ = ["Components", "build_components", "build_env", "build_psets", "make_buffer"]
+__all__ = ["Components", "build_components", "build_env", "build_psets", "m3ddpg_teams", "make_buffer"]
 
 
 @dataclass
@@ -138,12 +138,23 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
                       exploration=exploration, policy=policy, loss=loss, optimizers=optimizers, updater=updater)
 
 
+def m3ddpg_teams(groups: list[str]) -> dict[str, str]:
+    """Which groups are teammates for M3DDPG's ε_team / ε_opp.
+
+    In every MPE scenario the groups whose names contain ``"adversary"`` (MPE's adversary agents and
+    simple_world_comm's leader) form one team and all other groups (``agent``, or the cooperative
+    ``speaker`` and ``listener`` of nc) the other.
+    """
+    return {g: ("adversaries" if "adversary" in g else "good") for g in groups}
+
+
 def _make_loss(config, actors, critics, adversaries, psets):
     import torchrl_mgspa.objectives as objectives
 
     if config.algo == "maddpg":
         return objectives.MADDPGLoss(actors, critics)
     if config.algo == "m3ddpg":
-        return objectives.M3DDPGLoss(actors, critics, epsilon_opponent=config.eps_opp, epsilon_team=config.eps_team)
+        return objectives.M3DDPGLoss(actors, critics, epsilon_opponent=config.eps_opp, epsilon_team=config.eps_team,
+                                     teams=m3ddpg_teams(list(actors)))
     return objectives.RMAACLoss(actors, critics, adversaries, perturbation=config.perturbation, sigma=config.sigma,
                      reg=config.reg)
