@@ -269,3 +269,14 @@ def test_history_dependent_policies_train_and_evaluate(tmp_path, algo):
 
     res = evaluate(out, attack="trained" if algo == "rmaac" else "none", episodes=2)
     assert math.isfinite(res["teams"]["agent"]["mean_reward"])
+
+
+def test_m3ddpg_teams_follow_mpe_sides():
+    from torchrl_mgspa.training.build import m3ddpg_teams
+
+    nc = m3ddpg_teams(["speaker", "listener"])
+    assert nc["speaker"] == nc["listener"]  # cooperative: both are teammates
+    pd = m3ddpg_teams(["adversary", "agent"])
+    assert pd["adversary"] != pd["agent"]
+    wc = m3ddpg_teams(["leadadversary", "adversary", "agent"])
+    assert wc["leadadversary"] == wc["adversary"] != wc["agent"]
