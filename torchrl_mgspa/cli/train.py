@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -25,8 +26,17 @@ _FIELDS = {
 }
 
 
+class _Defaults:
+    """TrainConfig's field defaults without building one (which would import the env stack)."""
+
+    def __init__(self) -> None:
+        for f in dataclasses.fields(TrainConfig):
+            if f.default is not dataclasses.MISSING:
+                setattr(self, f.name, f.default)
+
+
 def register(subparsers, name: str) -> None:
-    d = TrainConfig()
+    d = _Defaults()
     p = subparsers.add_parser(
         name, help="train a robust (RMAAC) or baseline (MADDPG, M3DDPG) policy",
         description="Train on an MPE scenario. Defaults are the paper's Table tab_para; the update "

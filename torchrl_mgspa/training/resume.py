@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import os
 import re
+import struct
 import tempfile
 from pathlib import Path
 
+import zstandard
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -75,8 +77,10 @@ def trim_log_to(path: Path, counts: dict[str, int]) -> None:
                                            rec.publish_time, rec.sequence)
                     elif isinstance(rec, Metadata) and rec.name != "run_end":
                         writer.add_metadata(rec.name, dict(rec.metadata))
-            except (McapError, EOFError):
-                pass  # a killed run's segment ends mid-chunk: everything complete before it was read
+            except (McapError, EOFError, struct.error, ValueError, zstandard.ZstdError):
+                # A killed run's segment ends anywhere (mid-record, mid-chunk, mid-compressed frame):
+                # everything complete before the cut was read, which is all the checkpoint needs.
+                pass
             missing = {t: (n, kept.get(t, 0)) for t, n in counts.items() if kept.get(t, 0) < n}
             if missing:
                 raise ValueError(f"log segment {path} holds fewer messages than its checkpoint recorded: {missing}")
