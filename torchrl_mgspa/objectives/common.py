@@ -9,7 +9,8 @@ critic of every agent of every group reads all groups' states and actions, so th
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import contextlib
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import torch
@@ -47,6 +48,19 @@ def replace_own(rows: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
 def as_rows(x: torch.Tensor, n_rows: int) -> torch.Tensor:
     """``(*B, n_h, d)`` -> ``(*B, n_rows, n_h, d)``: the same joint entry for every critic agent."""
     return x.unsqueeze(-3).expand(*x.shape[:-2], n_rows, *x.shape[-2:])
+
+
+@contextlib.contextmanager
+def _frozen(params: TensorDictParams) -> Iterator[None]:
+    """The live parameters with ``requires_grad`` off: the same values as ``params.detach()``."""
+    leaves = [p for p in params.values(True, True) if isinstance(p, torch.Tensor) and p.requires_grad]
+    for p in leaves:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in leaves:
+            p.requires_grad_(True)
 
 
 class MultiGroupLoss(LossModule):
@@ -240,6 +254,32 @@ class MultiGroupLoss(LossModule):
         return float(self.value_estimator[self.groups[0]].gamma)
 
     # ------------------------------------------------------------------ functional calls
+    def _params_context(self, params: TensorDictParams):
+        """Runs the modules with ``params``.
+
+        The modules already hold the live parameters (``convert_to_functional`` wraps the very same
+        ``nn.Parameter`` objects), so the live set needs no swap, and a detached live set is the live
+        one with ``requires_grad`` off. Only other sets (the targets) go through ``to_module``, whose
+        tensordict bookkeeping costs more than a 2×64 network's forward (docs/performance.md).
+        """
+        cache = self.__dict__.get("_cache", {})
+        for name, detached in self._DETACHED_CACHE.items():
+            live = self._modules.get(name + "_params")  # registered TensorDictParams
+            if live is None:
+                continue
+            if params is live:
+                return contextlib.nullcontext()
+            if detached is not None and params is cache.get(detached):
+                return _frozen(live)
+        return None
+
+    #: module name -> the ``_cache_values`` key of its detached parameters (torchrl's naming)
+    _DETACHED_CACHE = {
+        "actor_network": "_cached_detached_actor_params",
+        "value_network": "_cached_detached_value_params",
+        "adversary_network": None,
+    }
+
     def _run(
         self,
         modules: nn.ModuleDict,
@@ -248,17 +288,24 @@ class MultiGroupLoss(LossModule):
         src: TensorDictBase,
         overrides: Mapping[NestedKey, torch.Tensor] | None = None,
     ) -> TensorDictBase:
-        """Runs ``modules[g]`` with ``params`` on a shallow copy of the entries it reads from ``src``.
+        """Runs ``modules[g]`` with ``params`` on a new tensordict holding the entries it reads from ``src``.
 
         ``overrides`` (nested key -> tensor) replace inputs; ``src`` is never written to. Modules run
         with ``ExplorationType.DETERMINISTIC``: exploration noise (torchrl's exploration modules, the
         state adversaries' own noise) belongs to data collection, not to the losses' gradients.
         """
         module = modules[g]
-        td = src.select(*module.in_keys, strict=False).copy()
+        td = TensorDict({}, batch_size=src.batch_size, device=src.device)
+        for key in module.in_keys:
+            value = src.get(key, None)
+            if value is not None:
+                td.set(key, value)
         for key, value in (overrides or {}).items():
             td.set(key, value)
-        with params.to_module(modules, preserve_module_state=False), set_exploration_type(ExplorationType.DETERMINISTIC):
+        ctx = self._params_context(params)
+        if ctx is None:
+            ctx = params.to_module(modules, preserve_module_state=False)
+        with ctx, set_exploration_type(ExplorationType.DETERMINISTIC):
             return module(td)
 
     def _actions(
@@ -281,7 +328,10 @@ class MultiGroupLoss(LossModule):
         for key in critic.in_keys:
             key = unravel_key(key)
             td.set(key, overrides[key] if key in overrides else src.get(key))
-        with params.to_module(self.value_network, preserve_module_state=False):
+        ctx = self._params_context(params)
+        if ctx is None:
+            ctx = params.to_module(self.value_network, preserve_module_state=False)
+        with ctx:
             critic(td)
         return td.get(self._gk(g, self.tensor_keys.state_action_value))
 
