@@ -210,7 +210,7 @@ class TabularMGSPA:
         return self.reward
 
 
-def two_player_game(*, gamma: float = 0.99, epsilon: float = 1.0, transition_rule: str = "main_text") -> TabularMGSPA:
+def two_player_game(*, gamma: float = 0.99, epsilon: float = 1.0) -> TabularMGSPA:
     """The paper's two-player game as an MG-SPA.
 
     States ``s0, s1`` (placed at 0 and 1), actions ``{0, 1}`` for both players; shared reward 1 when
@@ -222,10 +222,10 @@ def two_player_game(*, gamma: float = 0.99, epsilon: float = 1.0, transition_rul
     Args:
         gamma: discount factor (paper: 0.99).
         epsilon: perturbation radius, ``>= 0``.
-        transition_rule: ``"main_text"`` (default, what the paper's main text and both figure captions
-            say: the state switches only when the players get the reward) or ``"appendix_table"`` (the
-            appendix's table: ``s1`` next iff the actions match, in either state, which contradicts the
-            captions; provided only to show the difference).
+
+    Transitions follow the main text ("the state switches only when the players get the reward").
+    The appendix's table (``s1`` next iff the actions match, in either state) gives the same kernel:
+    checked case by case in tests/test_tabular.py and docs/rmaq.md.
 
     Examples:
         >>> g = two_player_game()
@@ -234,8 +234,6 @@ def two_player_game(*, gamma: float = 0.99, epsilon: float = 1.0, transition_rul
     """
     if not np.isfinite(epsilon) or epsilon < 0:
         raise ValueError(f"epsilon must be a finite number >= 0, got {epsilon!r}")
-    if transition_rule not in ("main_text", "appendix_table"):
-        raise ValueError(f"transition_rule must be 'main_text' or 'appendix_table', got {transition_rule!r}")
     r = np.zeros((2, 2, 2, 2, 2, 2))  # (agent, s, a1, a2, b1, b2)
     p = np.zeros((2, 2, 2, 2, 2, 2))  # (s, a1, a2, b1, b2, s')
     for s in range(2):
@@ -243,10 +241,7 @@ def two_player_game(*, gamma: float = 0.99, epsilon: float = 1.0, transition_rul
             for a2 in range(2):
                 success = (a1 == a2) if s == 0 else (a1 != a2)
                 r[:, s, a1, a2] = float(success)
-                if transition_rule == "main_text":
-                    nxt = 1 - s if success else s
-                else:
-                    nxt = 1 if a1 == a2 else 0
+                nxt = 1 - s if success else s  # main text: switch only when rewarded
                 p[s, a1, a2, :, :, nxt] = 1.0
     flip = np.array([[0, 1], [1, 0]])  # f(s, b): b = 1 shows the other state
     allow_flip = epsilon >= 1.0

@@ -154,6 +154,8 @@ class RMAQ:
         self.within_tol = float(within_tol)
         self.log_fn = log_fn
         self.q = np.zeros((game.num_agents, game.num_states, game.num_joint_actions, game.num_joint_perturbations))
+        #: visit counts of (s, a, b); disallowed b stay at 0
+        self.visits = np.zeros(self.q.shape[1:], dtype=np.int64)
         self._allowed_b = [np.flatnonzero(m[s]) for m in game.allowed for s in range(game.num_states)]
 
     def _stage_value(self, sol: StageSolution, s: int) -> np.ndarray:
@@ -194,6 +196,7 @@ class RMAQ:
             s_next = int(rng.choice(game.num_states, p=game.transition[s, ja, jb]))
             target = r + game.gamma * self._stage_value(sol, s_next)
             self.q[:, s, ja, jb] += self.lr * (target - self.q[:, s, ja, jb])
+            self.visits[s, ja, jb] += 1
             sol = self.solver.solve(self.q, changed_states=[s])
             solves += 1
             max_gap = max(max_gap, sol.gap)
@@ -226,6 +229,11 @@ class RMAQ:
                 ep_reward = np.zeros(game.num_agents)
                 s = int(rng.choice(game.num_states, p=game.initial))
         steps_to_within = inside_since
+        # the reported policy: the same stage game, refined to a product team strategy when an optimal
+        # one exists (the MG-SPA's policies are products); flagged in the result otherwise
+        sol = self.solver.solve(self.q, product=True)
+        solves += 1
+        max_gap = max(max_gap, sol.gap)
         wall = time.perf_counter() - t0
         q_value = np.stack([self._stage_value(sol, x) for x in range(game.num_states)], axis=1)
         if sol.formulation == "per_state":
