@@ -127,8 +127,9 @@ def part_figure(args) -> dict:
         "RE (exact: uniform)": [np.full((2, 2), 0.5), np.full((2, 2), 0.5)],
         # the paper's NE pi*_1: player 1 always 1; player 2: 1 in s0, 0 in s1
         "NE of the unperturbed game": [_det({0: 1, 1: 1}), _det({0: 1, 1: 0})],
-        # a deterministic baseline in which both players react to what they observe
-        "deterministic baseline": [_det({0: 0, 1: 1}), _det({0: 0, 1: 0})],
+        # the paper does not define its deterministic baseline; this one ignores the observation
+        # (every optimal deterministic pair has exactly one reacting player, i.e. is an NE like pi*_1)
+        "deterministic baseline (both always 0)": [_det({0: 0, 1: 0}), _det({0: 0, 1: 0})],
     }
     ps = np.linspace(0, 1, 11)
     rows = []
