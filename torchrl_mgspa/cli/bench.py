@@ -1,12 +1,89 @@
-"""`mgspa bench`: NOT IMPLEMENTED YET (placeholder so the CLI parser builds while work is in progress)."""
+"""``mgspa bench``: train and test the paper's grid (RMAAC f1/f2, MADDPG, M3DDPG × scenarios × seeds)."""
 
 from __future__ import annotations
 
+import argparse
+import json
+import shlex
+import sys
+
+__all__ = ["register"]
+
+# Listed here (checked against torchrl_mgspa.bench by a test) so that `mgspa --help` does not import torch.
+PROFILES = ("quick", "paper")
+ALGOS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg")
+
 
 def register(subparsers, name: str) -> None:
-    p = subparsers.add_parser(name, help="(not implemented yet)")
+    p = subparsers.add_parser(
+        name, help="run the paper's benchmark grid (resumable; local pool or Ray)",
+        description="Train every method on every scenario and seed, test each run under the paper's conditions "
+                    "and the worst-case attacks, and write results.jsonl/csv, report.md and figures to --out. "
+                    "Finished jobs are not redone; failed jobs are reported and do not stop the others.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--profile", choices=PROFILES, default="quick")
+    p.add_argument("--scenarios", default=None, help="comma-separated (default: the profile's)")
+    p.add_argument("--algos", default=None, help=f"comma-separated of {', '.join(ALGOS)} (default: all)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the profile's)")
+    p.add_argument("--conditions", default=None, help="comma-separated test conditions (default: the profile's)")
+    p.add_argument("--train-episodes", type=int, default=None, help="override the profile's training episodes")
+    p.add_argument("--eval-episodes", type=int, default=None, help="override the profile's test episodes")
+    p.add_argument("--br-episodes", type=int, default=None,
+                   help="override the best-response attack's training budget (episodes)")
+    p.add_argument("--history", type=int, default=None, help="h of the history ablation; 0 disables it")
+    p.add_argument("--backend", choices=("local", "ray"), default="local")
+    p.add_argument("--workers", type=int, default=1,
+                   help="local processes (one torch thread each); 1 = in this process")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: a local Ray instance)")
+    p.add_argument("--dry-run", action="store_true", help="list the jobs and exit")
+    p.add_argument("--out", required=True, help="benchmark directory")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     p.set_defaults(func=_run)
 
 
-def _run(args) -> int:
-    raise NotImplementedError("mgspa bench is not implemented yet")
+def _run(args: argparse.Namespace) -> int:
+    from torchrl_mgspa.bench import CONDITIONS, PROFILES as P, build_grid, run_bench
+    from torchrl_mgspa.bench.grid import ALGO_VARIANTS, parse_list
+
+    if args.workers < 1:
+        raise ValueError(f"--workers must be an integer >= 1; got {args.workers}")
+    kw = {}
+    if args.scenarios is not None:
+        kw["scenarios"] = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    if args.algos is not None:
+        kw["algos"] = parse_list(args.algos, ALGO_VARIANTS, "--algos")
+    if args.conditions is not None:
+        kw["conditions"] = parse_list(args.conditions, CONDITIONS, "--conditions")
+    if args.seeds is not None:
+        kw["seeds"] = args.seeds
+    if args.train_episodes is not None:
+        kw["train_overrides"] = {"episodes": args.train_episodes}
+    if args.eval_episodes is not None:
+        kw["eval_episodes"] = args.eval_episodes
+    if args.br_episodes is not None:
+        kw["best_response"] = {"max_episodes": args.br_episodes}
+    if args.history is not None:
+        kw["history"] = args.history
+    jobs = build_grid(P[args.profile], args.out, **kw)
+    if args.dry_run:
+        for j in jobs:
+            print(j.id)
+        print(f"{len(jobs)} jobs ({sum(j.kind == 'train' for j in jobs)} training)")
+        return 0
+    command = "mgspa " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else None
+    res = run_bench(args.out, profile=args.profile, backend=args.backend, workers=args.workers,
+                    ray_address=args.ray_address, jobs=jobs, command=command,
+                    log=None if args.json else print)
+    status = {}
+    for rec in res["records"].values():
+        status[rec["status"]] = status.get(rec["status"], 0) + 1
+    summary = {"out": args.out, "jobs": len(jobs), "status": status, "rows": len(res["rows"]),
+               "failures": res["failures"], "wall_s": round(res["wall_s"], 1),
+               **{k: str(v) for k, v in res["paths"].items()}}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{len(jobs)} jobs: {status}; {len(res['rows'])} rows in {res['wall_s']:.0f} s")
+        print(f"rows:   {res['paths']['jsonl']}, {res['paths']['csv']}")
+        print(f"report: {res['paths']['report']}")
+    return 1 if res["failures"] else 0
