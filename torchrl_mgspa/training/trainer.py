@@ -311,13 +311,22 @@ class Trainer:
         # (num_envs, T) on batched envs, (T,) on a single env: one episode per env either way.
         episodes = batch.unbind(0) if batch.batch_dims == 2 else [batch]
         self.frames += batch.numel()
-        self.buffer.extend(batch.reshape(-1).exclude("collector"))
+        self.buffer.extend(self._stored(batch.reshape(-1)))
         for ep in episodes:
             self._log_episode(ep)
         self.frames_since_update += batch.numel()
         while self.frames >= cfg.warmup_frames and self.frames_since_update >= cfg.frames_per_update:
             self.frames_since_update -= cfg.frames_per_update
             self._update_round()
+
+    def _stored(self, transitions: TensorDictBase) -> TensorDictBase:
+        """The part of collected transitions the buffer keeps: only what the loss reads (its
+        ``in_keys``, plus the root done flags it falls back on). Smaller storage, and a cheaper extend
+        and sample, than keeping every entry the env and the policy wrote."""
+        keys = getattr(self, "_stored_keys", None)
+        if keys is None:
+            keys = self._stored_keys = list(self.parts.loss.in_keys) + [("next", "done"), ("next", "terminated")]
+        return transitions.select(*keys, strict=False)
 
     def _log_episode(self, ep: TensorDictBase) -> None:
         from torchrl_mgspa.loggers import episode_record_from_tensordict
