@@ -127,12 +127,15 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
                            device=config.device)
     loss = _make_loss(config, actors, critics, adversaries, psets)
     loss.make_value_estimator(gamma=config.gamma)
+    # fused=True: one kernel for all parameters instead of a Python loop over them (the same Adam
+    # update; about 4x cheaper per step for these small networks, docs/performance.md).
+    fused = {"fused": True} if torch.device(config.device).type in ("cpu", "cuda") else {}
     optimizers = {
-        "critic": torch.optim.Adam(list(loss.critic_parameters()), lr=config.lr),
-        "actor": torch.optim.Adam(list(loss.actor_parameters()), lr=config.lr),
+        "critic": torch.optim.Adam(list(loss.critic_parameters()), lr=config.lr, **fused),
+        "actor": torch.optim.Adam(list(loss.actor_parameters()), lr=config.lr, **fused),
     }
     if adversaries:
-        optimizers["adversary"] = torch.optim.Adam(list(loss.adversary_parameters()), lr=config.adv_lr)
+        optimizers["adversary"] = torch.optim.Adam(list(loss.adversary_parameters()), lr=config.adv_lr, **fused)
     updater = SoftUpdate(loss, tau=config.tau)
     return Components(env=env, specs=base_specs, psets=psets, actors=actors, adversaries=adversaries,
                       exploration=exploration, policy=policy, loss=loss, optimizers=optimizers, updater=updater)
