@@ -17,6 +17,18 @@ from torchrl_mgspa.perturbations import PERTURBATION_FORMATS, gaussian, linear, 
 __all__ = ["RMAACLoss"]
 
 
+class _ReverseGrad(torch.autograd.Function):
+    """Identity forward, negated gradient backward (lets one backward serve ascent and descent)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        return -grad
+
+
 class RMAACLoss(MultiGroupLoss):
     """RMAAC with deterministic policies (the paper's Algorithm "RMAAC with deterministic policies").
 
@@ -292,6 +304,40 @@ class RMAACLoss(MultiGroupLoss):
             total = total + self._reduce_per_agent(q, nb)
             meta[g] = {"adversary_value": q.detach().mean(), "perturbation_size": b[g].detach().abs().amax(-1).mean()}
         return total, meta
+
+    def loss_actor_and_adversary(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """The actor and the state-adversary loss from ONE evaluation of q_i(s, π_i(f(s_i, ρ_i(s_i))), ρ_i(s_i)).
+
+        The paper's Algorithm updates θ and ω with gradients taken at the same point (a_i = π_i(s̃_i),
+        b_i = ρ_i(s_i)); :meth:`loss_actor` and :meth:`loss_adversary` evaluate that point twice (b,
+        π and q forward, then again with the roles swapped). Here b flows into q through a gradient
+        reversal, so ``loss_actor.backward()`` alone gives θ the gradient of ``loss_actor`` AND ω the
+        gradient of ``loss_adversary`` (+q): every path from ω to q passes through b. One forward
+        and one backward instead of two of each. The critic is not trained by it; with
+        ``reg=False`` the path b → s̃ → π is cut as in :meth:`loss_adversary`.
+
+        Args:
+            tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Returns:
+            ``(loss_actor, loss_adversary, metadata)``; ``loss_adversary`` is ``-loss_actor``,
+            detached (for logging): call ``backward`` on ``loss_actor`` only, once.
+        """
+        self._check_layout()
+        nb = tensordict.batch_dims
+        b = self._perturbations(self.adversary_network_params, tensordict)
+        b_rev = {g: _ReverseGrad.apply(x) for g, x in b.items()}
+        s_tilde = self._perceived(tensordict, b_rev if self.reg else {g: x.detach() for g, x in b.items()})
+        a = self._actions(self.actor_network_params, tensordict, self._actor_inputs(tensordict, s_tilde))
+        total = 0.0
+        meta: dict = {}
+        for g in self.groups:
+            q = self._q(self._cached_detached_value_params, g, tensordict, self._own_inputs(g, tensordict, a[g], b_rev[g]))
+            total = total - self._reduce_per_agent(q, nb)
+            value = q.detach().mean()
+            meta[g] = {"actor_value": value, "adversary_value": value,
+                       "perturbation_size": b[g].detach().abs().amax(-1).mean()}
+        return total, -total.detach(), meta
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The critic, actor and state-adversary losses and their diagnostics.
