@@ -23,6 +23,7 @@ ALGOS = ("rmaac", "maddpg", "m3ddpg")
 BACKENDS = ("mpe2", "vmas")
 PERTURBATIONS = ("linear", "gaussian")
 NORMS = ("linf", "l2")
+ADVERSARY_UPDATES = ("sequential", "simultaneous")
 
 
 def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
@@ -82,6 +83,9 @@ class TrainConfig:
         max_grad_norm: gradient-norm clip per optimiser step (``0`` disables it).
         eps_opp / eps_team: M3DDPG's step sizes for opponents' and teammates' actions.
         reg: RMAAC's regulariser path through the agent's policy (``False`` = the public code).
+        adversary_update: RMAAC's actor and state-adversary steps, ``"sequential"`` (the adversary
+            step sees the just-updated actor) or ``"simultaneous"`` (both gradients at the same
+            point, as the paper's Algorithm writes them, from one forward/backward pass: cheaper).
         checkpoint_every: episodes between checkpoints (``0`` = only at exit).
         save_buffer: checkpoint the replay buffer too (exact resume).
         log_trajectories: log per-step true/perceived positions (off in training by default).
@@ -118,6 +122,7 @@ class TrainConfig:
     eps_opp: float = 1e-3
     eps_team: float = 1e-5
     reg: bool = True
+    adversary_update: str = "sequential"
     checkpoint_every: int = 500
     save_buffer: bool = True
     log_trajectories: bool = False
@@ -129,6 +134,7 @@ class TrainConfig:
         _choice("backend", self.backend, BACKENDS)
         _choice("perturbation", self.perturbation, PERTURBATIONS)
         _choice("norm", self.norm, NORMS)
+        _choice("adversary_update", self.adversary_update, ADVERSARY_UPDATES)
         if not isinstance(self.scenario, str) or not self.scenario:
             raise ValueError(f"scenario must be a non-empty string; got {self.scenario!r}")
         from torchrl_mgspa.envs.scenarios import resolve_scenario  # cheap: no torch import
