@@ -355,25 +355,62 @@ class Trainer:
         opt.step()
         return float(norm)
 
-    def _update_round(self) -> None:
-        """One critic step, then ``iterations`` actor (and state-adversary) steps, then the target update."""
+    def _joint_step(self, name: str, loss: torch.Tensor, params_of: tuple[str, ...]) -> list[float]:
+        """One backward, then one step of each optimiser in ``params_of`` (RMAAC's simultaneous
+        actor and state-adversary update); no step is applied unless every gradient is finite."""
+        if not torch.isfinite(loss):
+            raise NonFiniteError(f"{name} is {loss.item()} at update round {self.rounds}")
+        opts = [self.parts.optimizers[k] for k in params_of]
+        for opt in opts:
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        max_norm = self.config.max_grad_norm if self.config.max_grad_norm > 0 else math.inf
+        norms = []
+        for key, opt in zip(params_of, opts):
+            norm = torch.nn.utils.clip_grad_norm_([q for g in opt.param_groups for q in g["params"]], max_norm)
+            if not torch.isfinite(norm):
+                for o in opts:
+                    o.zero_grad(set_to_none=True)
+                raise NonFiniteError(f"the {key} gradient of {name} is {norm.item()} at update round {self.rounds}")
+            norms.append(float(norm))
+        for opt in opts:
+            opt.step()
+        return norms
+
+    def _gradient_round(self, batch: TensorDictBase) -> tuple[dict[str, float], dict[str, float], Any]:
+        """One critic step, then ``iterations`` actor (and state-adversary) steps on ``batch``, then the
+        target update. Returns ``(losses, grad_norms, critic metadata)``."""
         cfg, loss = self.config, self.parts.loss
-        batch = self.buffer.sample()
         grad_norms: dict[str, float] = {}
         losses: dict[str, float] = {}
+        meta = None
         for _ in range(cfg.critic_steps):
             value, meta = loss.loss_value(batch)
             grad_norms["critic"] = self._step("loss_value", value, "critic")
             losses["loss_value"] = float(value.detach())
+        has_adversary = "adversary" in self.parts.optimizers
+        simultaneous = has_adversary and cfg.adversary_update == "simultaneous"
         for _ in range(cfg.iterations):
+            if simultaneous:
+                actor, adv, _ = loss.loss_actor_and_adversary(batch)
+                grad_norms["actor"], grad_norms["adversary"] = self._joint_step(
+                    "loss_actor", actor, ("actor", "adversary"))
+                losses["loss_actor"], losses["loss_adversary"] = float(actor.detach()), float(adv)
+                continue
             actor, _ = loss.loss_actor(batch)
             grad_norms["actor"] = self._step("loss_actor", actor, "actor")
             losses["loss_actor"] = float(actor.detach())
-            if "adversary" in self.parts.optimizers:
+            if has_adversary:
                 adv, _ = loss.loss_adversary(batch)
                 grad_norms["adversary"] = self._step("loss_adversary", adv, "adversary")
                 losses["loss_adversary"] = float(adv.detach())
         self.parts.updater.step()
+        return losses, grad_norms, meta
+
+    def _update_round(self) -> None:
+        """A fresh replay minibatch, its :meth:`_gradient_round`, then the update record."""
+        batch = self.buffer.sample()
+        losses, grad_norms, meta = self._gradient_round(batch)
         self.rounds += 1
         from torchrl_mgspa.loggers import update_record
 
