@@ -1,0 +1,460 @@
+"""Throughput of our training loop (``Trainer``) on issue 6's CN workloads W1-W3.
+
+Every workload is CN (simple_spread, 3 agents, 25-step episodes), batch 1024, 2×64 ReLU, lr 0.01,
+γ 0.95, τ 0.01, a 1e6-transition replay buffer, seed 0:
+
+* W1 collection-bound: VMAS, 60 envs, 120k frames, 60 gradient steps per 6000 frames.
+* W2 update-bound: the same with 1200 gradient steps per 6000 frames (60k frames).
+* W3 the paper's protocol: mpe2, 10k episodes (250k frames), one update round every 100 env
+  steps (after the default 1024×25-frame warm-up), each round one critic step and 20 actor steps
+  (RMAAC: and 20 state-adversary steps).
+
+What "one gradient step" is (W1/W2): BenchMARL's MADDPG optimizer step, i.e. a FRESH replay
+minibatch, one critic update, one actor update, then the soft target update. Our ``Trainer``
+does exactly that in one update round when ``critic_steps=1, iterations=1``; so W1 is
+``frames_per_update=100`` (6000/60) and W2 ``frames_per_update=5`` (6000/1200), and no
+``warmup_frames`` (BenchMARL's ``off_policy_init_random_frames=0``: it trains after its first
+batch). Our collector gathers one episode per env per batch (1500 frames on 60 envs) and the
+Trainer runs the rounds that are due after each batch, so the number of gradient steps per frame,
+and in total, is the same as BenchMARL's (1200 on W1, 12000 on W2).
+
+The run is ``Trainer.run()`` itself (MCAP logging included, checkpoints only at the end, no buffer
+checkpoint), instrumented by wrapping its parts: collector iteration (env stepping with the
+policy), replay-buffer extend and sample, gradient steps (the update rounds less their sampling
+and logging) and logging. Then each part is measured ALONE on fresh components (a bare collector,
+a bare buffer, a bare gradient-step loop on one fixed minibatch) on ``--alone-fraction`` of the
+run's work and scaled to the run's counts; ``loop_overhead`` is the run's wall time over that sum
+of parts minus 1 (issue 6: at most 15 %).
+
+Memory: the buffer's size is computed before the run (bytes per stored transition × capacity)
+and the whole storage is written once right after its first write (``prefault``), so the peak
+RSS (``ru_maxrss``) is that of a FULL 1e6-transition buffer even on a short run; the benchmark
+checks the storage's real size against the prediction.
+
+Examples:
+    python benchmarks/throughput.py --workload W1 --algo maddpg
+    python benchmarks/throughput.py --workload W2 --algo rmaac --frames 6000 --json
+    python benchmarks/throughput.py --workload W3 --algo maddpg --frames 25000 --out w3.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import platform
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["WORKLOADS", "QUICK_FRAMES", "workload_config", "run_workload", "main"]
+
+#: frames, backend, envs and the update schedule of each workload (issue 6)
+WORKLOADS: dict[str, dict[str, Any]] = {
+    "W1": {"backend": "vmas", "num_envs": 60, "frames": 120_000, "frames_per_update": 100,
+           "critic_steps": 1, "iterations": 1, "warmup_frames": 0},
+    "W2": {"backend": "vmas", "num_envs": 60, "frames": 60_000, "frames_per_update": 5,
+           "critic_steps": 1, "iterations": 1, "warmup_frames": 0},
+    # 4 serial mpe2 envs: one collector batch = 4 episodes = 100 frames = exactly one update round.
+    "W3": {"backend": "mpe2", "num_envs": 4, "frames": 250_000, "frames_per_update": 100,
+           "critic_steps": 1, "iterations": 20, "warmup_frames": 1024 * 25},
+}
+#: ``--quick`` sizes, the ones peer_benchmarl.py's --quick gives BenchMARL (W1 12k, W2 3k frames)
+QUICK_FRAMES = {"W1": 12_000, "W2": 3_000, "W3": 2_000}
+MAX_STEPS = 25
+
+
+def _log(msg: str) -> None:
+    print(f"[throughput] {msg}", file=sys.stderr, flush=True)
+
+
+def workload_config(workload: str, algo: str, *, frames: int | None = None, batch_size: int = 1024,
+                    buffer_size: int = 1_000_000, seed: int = 0, warmup_frames: int | None = None,
+                    adversary_update: str = "sequential"):
+    """The :class:`~torchrl_mgspa.training.TrainConfig` of ``workload`` for ``algo``.
+
+    Args:
+        workload: ``"W1"``, ``"W2"`` or ``"W3"``.
+        algo: ``"maddpg"``, ``"m3ddpg"`` or ``"rmaac"``.
+
+    Keyword Args:
+        frames: run length; rounded down to whole collector batches (``num_envs`` × 25 frames).
+        batch_size / buffer_size / seed: as in TrainConfig.
+        warmup_frames: overrides the workload's warm-up (toy runs of W3).
+        adversary_update: RMAAC's ``"sequential"`` (default) or ``"simultaneous"`` actor and
+            state-adversary steps (TrainConfig.adversary_update).
+    """
+    from torchrl_mgspa.training import TrainConfig
+
+    if workload not in WORKLOADS:
+        raise ValueError(f"workload must be one of {', '.join(WORKLOADS)}; got {workload!r}")
+    w = WORKLOADS[workload]
+    frames = w["frames"] if frames is None else frames
+    per_batch = w["num_envs"] * MAX_STEPS
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < per_batch:
+        raise ValueError(f"frames must be an integer >= {per_batch} (one batch of {workload}); got {frames!r}")
+    episodes = (frames // per_batch) * w["num_envs"]
+    return TrainConfig(
+        algo=algo, scenario="cn", backend=w["backend"], num_envs=w["num_envs"], episodes=episodes,
+        max_steps=MAX_STEPS, seed=seed, lr=0.01, gamma=0.95, tau=0.01, batch_size=batch_size,
+        buffer_size=buffer_size, hidden=64, depth=2, iterations=w["iterations"],
+        critic_steps=w["critic_steps"], frames_per_update=w["frames_per_update"],
+        warmup_frames=w["warmup_frames"] if warmup_frames is None else warmup_frames,
+        checkpoint_every=0, save_buffer=False, adversary_update=adversary_update,
+    )
+
+
+class _Clock:
+    """Accumulates wall time per named part."""
+
+    def __init__(self) -> None:
+        self.t: dict[str, float] = {}
+        self.n: dict[str, int] = {}
+
+    @contextlib.contextmanager
+    def part(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.t[name] = self.t.get(name, 0.0) + time.perf_counter() - t0
+            self.n[name] = self.n.get(name, 0) + 1
+
+    def wrap(self, name: str, fn):
+        def wrapped(*args, **kwargs):
+            with self.part(name):
+                return fn(*args, **kwargs)
+
+        return wrapped
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def _peak_rss_bytes() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
+
+
+def _storage_tensors(buffer):
+    storage = buffer.storage._storage
+    return [t for t in storage.values(True, True)]
+
+
+def _prefault(buffer, written: int) -> None:
+    """Writes zeros into the not-yet-used slots so the whole preallocated storage is resident.
+
+    torch.empty only reserves address space; without this a short run's RSS would show only the
+    slots it filled. Slots past the write cursor are never sampled before they are written.
+    """
+    for t in _storage_tensors(buffer):
+        t[written:].zero_()
+
+
+def stored_bytes_per_transition(td) -> int:
+    """Bytes of one stored transition (``td``: a batch of transitions as the Trainer stores them)."""
+    n = td.numel()
+    return sum(v.numel() * v.element_size() for v in td.values(True, True)) // n
+
+
+def _collector_class(clock: _Clock):
+    from torchrl.collectors import Collector
+
+    class TimedCollector(Collector):
+        # Times every batch the Trainer pulls: env stepping with the policy, as the loop sees it.
+        def __iter__(self):
+            it = super().__iter__()
+            while True:
+                with clock.part("collect"):
+                    try:
+                        batch = next(it)
+                    except StopIteration:
+                        return
+                yield batch
+
+    return TimedCollector
+
+
+def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
+    import torch
+
+    import torchrl_mgspa.training.trainer as trainer_mod
+    from torchrl_mgspa.training.trainer import Trainer
+
+    clock = _Clock()
+    t0 = time.perf_counter()
+    trainer = Trainer(cfg, out_dir)
+    setup_s = time.perf_counter() - t0
+    rss_before_buffer = _rss_bytes()
+    buf = trainer.buffer
+    mem: dict[str, Any] = {}
+    extend, sample = buf.extend, buf.sample
+
+    def timed_extend(data, *a, **k):
+        first = not mem
+        if first:
+            mem["bytes_per_transition"] = stored_bytes_per_transition(data)
+            mem["predicted_buffer_bytes"] = mem["bytes_per_transition"] * cfg.buffer_size
+        with clock.part("buffer_extend"):
+            out = extend(data, *a, **k)
+        if first:
+            with clock.part("prefault"):
+                _prefault(buf, len(buf))
+            mem["allocated_buffer_bytes"] = sum(t.numel() * t.element_size() for t in _storage_tensors(buf))
+            mem["rss_delta_after_prefault_bytes"] = _rss_bytes() - rss_before_buffer
+        return out
+
+    buf.extend = timed_extend
+    buf.sample = clock.wrap("buffer_sample", sample)
+    trainer._update_round = clock.wrap("update_round", trainer._update_round)
+    trainer._on_batch = clock.wrap("on_batch", trainer._on_batch)
+    trainer.logger.log_episode = clock.wrap("log", trainer.logger.log_episode)
+    trainer.logger.log_update = clock.wrap("log_update", trainer.logger.log_update)
+    trainer.save_checkpoint = clock.wrap("checkpoint", trainer.save_checkpoint)
+    original = trainer_mod.Collector
+    trainer_mod.Collector = _collector_class(clock)
+    try:
+        t1 = time.perf_counter()
+        summary = trainer.run()
+        wall = time.perf_counter() - t1
+    finally:
+        trainer_mod.Collector = original
+    t = clock.t
+    gradient = t.get("update_round", 0.0) - t.get("buffer_sample", 0.0) - t.get("log_update", 0.0)
+    logging = t.get("log", 0.0) + t.get("log_update", 0.0) + t.get("checkpoint", 0.0)
+    split = {
+        "env_with_policy_s": t.get("collect", 0.0),
+        "buffer_s": t.get("buffer_extend", 0.0) + t.get("buffer_sample", 0.0),
+        "gradient_s": gradient,
+        "logging_s": logging,
+        "prefault_s": t.get("prefault", 0.0),
+    }
+    split["other_s"] = wall - sum(split.values())
+    n_last = cfg.num_envs
+    recent = list(trainer.recent)
+    return {
+        "wall_s": wall, "setup_s": setup_s, "split": split, "counts": dict(clock.n),
+        "frames": int(trainer.frames), "episodes": int(trainer.episodes), "update_rounds": int(trainer.rounds),
+        "final_mean_episode_reward": (sum(recent[-n_last:]) / len(recent[-n_last:])) if recent else None,
+        "first_mean_episode_reward": None, "memory": mem, "summary_recent_mean": summary["recent_mean_reward"],
+        "torch_threads": torch.get_num_threads(), "_trainer": trainer,
+    }
+
+
+def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
+    """Each part on fresh components, on ``fraction`` of the run's work, scaled to the run's counts."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+
+    from torchrl_mgspa.training.build import make_buffer
+    from torchrl_mgspa.training.trainer import Trainer
+
+    with tempfile.TemporaryDirectory(prefix="throughput_alone_") as tmp:
+        trainer = Trainer(cfg, Path(tmp) / "run")  # fresh parts; its _step is the loop's own step
+        p = trainer.parts
+        per_batch = cfg.num_envs * cfg.max_steps
+        n_batches = run["counts"].get("on_batch", 0)
+        k_batches = max(1, min(n_batches, math.ceil(n_batches * fraction)))
+        collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1,
+                              reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                              auto_register_policy_transforms=False)
+        batches = []
+        it = iter(collector)
+        t0 = time.perf_counter()
+        for _ in range(k_batches):
+            batches.append(next(it))
+        collect_s = (time.perf_counter() - t0) * n_batches / k_batches
+        collector.shutdown()
+        stored = [b.reshape(-1) for b in batches]
+        stored = [trainer._stored(b) for b in stored]  # what the Trainer's buffer keeps
+
+        buf = make_buffer(cfg)
+        buf.extend(stored[0])
+        _prefault(buf, len(buf))
+        rounds = run["update_rounds"]
+        k_rounds = max(1, math.ceil(rounds * fraction)) if rounds else 0
+        t0 = time.perf_counter()
+        for i in range(k_batches - 1):
+            buf.extend(stored[1 + i])
+        extend_s = (time.perf_counter() - t0) * (n_batches - 1) / max(1, k_batches - 1) if k_batches > 1 else 0.0
+        t0 = time.perf_counter()
+        for _ in range(k_rounds):
+            batch = buf.sample()
+        sample_s = (time.perf_counter() - t0) * rounds / k_rounds if k_rounds else 0.0
+
+        gradient_s = 0.0
+        if k_rounds:
+            batch = buf.sample()
+            # The loop's own gradient round (Trainer._gradient_round) on one fixed minibatch.
+            t0 = time.perf_counter()
+            for _ in range(k_rounds):
+                trainer._gradient_round(batch)
+            gradient_s = (time.perf_counter() - t0) * rounds / k_rounds
+        trainer.logger.finish()
+    parts = {"env_with_policy_s": collect_s, "buffer_s": extend_s + sample_s, "gradient_s": gradient_s}
+    return {"fraction": fraction, "batches_measured": k_batches, "rounds_measured": k_rounds,
+            "parts_s": parts, "sum_s": sum(parts.values())}
+
+
+def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_size: int = 1024,
+                 buffer_size: int = 1_000_000, seed: int = 0, alone_fraction: float = 0.25,
+                 warmup_frames: int | None = None, threads: int | None = 1,
+                 adversary_update: str = "sequential") -> dict[str, Any]:
+    """Runs one workload and returns the result record (see the module docstring)."""
+    import torch
+
+    if threads is not None:
+        # 2 cores shared by several processes: one intra-op thread avoids oversubscription, and
+        # these 64-wide matmuls are too small to gain from a second thread.
+        torch.set_num_threads(threads)
+    cfg = workload_config(workload, algo, frames=frames, batch_size=batch_size, buffer_size=buffer_size,
+                          seed=seed, warmup_frames=warmup_frames, adversary_update=adversary_update)
+    with tempfile.TemporaryDirectory(prefix="throughput_") as tmp:
+        run = _instrumented_run(cfg, Path(tmp) / "run")
+        trainer = run.pop("_trainer")
+        per_round = cfg.critic_steps + cfg.iterations * (2 if "adversary" in trainer.parts.optimizers else 1)
+        # (simultaneous: 2 optimizer steps from one backward, still counted as 2)
+        alone = _parts_alone(cfg, run, alone_fraction) if alone_fraction > 0 else None
+    peak = _peak_rss_bytes()
+    wall = run["wall_s"]
+    mem = run["memory"]
+    mem["peak_rss_bytes"] = peak
+    mem["predicted_matches_allocated"] = mem.get("predicted_buffer_bytes") == mem.get("allocated_buffer_bytes")
+    mem["peak_rss_under_3GiB"] = peak < 3 * 2**30
+    split = run["split"]
+    result = {
+        "ours": "torchrl_mgspa",
+        "workload": workload,
+        "algo": algo,
+        "adversary_update": cfg.adversary_update if algo == "rmaac" else None,
+        "frames": run["frames"],
+        "episodes": run["episodes"],
+        "wall_s": wall,
+        "frames_per_s": run["frames"] / wall,
+        "update_rounds": run["update_rounds"],
+        "optimizer_steps": run["update_rounds"] * per_round,
+        # One "gradient step" as BenchMARL counts it: one update round (W1/W2: one critic + one
+        # actor step on a fresh minibatch; W3: one critic + 20 actor steps).
+        "gradient_steps_per_s": run["update_rounds"] / wall,
+        "optimizer_steps_per_s": run["update_rounds"] * per_round / wall,
+        "final_mean_episode_reward": run["final_mean_episode_reward"],
+        "setup_s": run["setup_s"],
+        "split_s": split,
+        "split_fraction": {k: v / wall for k, v in split.items()},
+        "parts_alone": alone,
+        "loop_overhead": (wall / alone["sum_s"] - 1.0) if alone and alone["sum_s"] > 0 else None,
+        "memory": mem,
+        "torch_threads": run["torch_threads"],
+        "config": cfg.to_dict(),
+        "machine": {"nproc": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
+                    "loadavg_at_end": os.getloadavg()},
+        "versions": _versions(),
+    }
+    return result
+
+
+def _cpu_model() -> str | None:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def _versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for name in ("torch", "torchrl", "tensordict", "vmas", "mpe2"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _print_human(r: dict[str, Any]) -> None:
+    gib = 2**30
+    print(f"{r['workload']} {r['algo']}: {r['frames']} frames in {r['wall_s']:.1f} s = "
+          f"{r['frames_per_s']:.0f} frames/s, {r['update_rounds']} update rounds = "
+          f"{r['gradient_steps_per_s']:.1f} gradient steps/s ({r['optimizer_steps_per_s']:.1f} optimizer steps/s)")
+    print(f"  final mean episode reward {r['final_mean_episode_reward']}")
+    print("  split: " + ", ".join(f"{k[:-2]} {v:.2f} s ({100 * r['split_fraction'][k]:.0f}%)"
+                                  for k, v in r["split_s"].items()))
+    a = r["parts_alone"]
+    if a:
+        print("  parts alone (scaled from {:.0%}): ".format(a["fraction"])
+              + ", ".join(f"{k[:-2]} {v:.2f} s" for k, v in a["parts_s"].items())
+              + f"; sum {a['sum_s']:.2f} s -> loop overhead {100 * r['loop_overhead']:+.1f}% (goal <= 15%)")
+    m = r["memory"]
+    if "predicted_buffer_bytes" in m:
+        print(f"  buffer: {m['bytes_per_transition']} B/transition x {r['config']['buffer_size']} = "
+              f"{m['predicted_buffer_bytes'] / gib:.3f} GiB predicted, {m['allocated_buffer_bytes'] / gib:.3f} GiB "
+              f"allocated, RSS +{m['rss_delta_after_prefault_bytes'] / gib:.3f} GiB once written")
+    print(f"  peak RSS {m['peak_rss_bytes'] / gib:.3f} GiB (goal < 3 GiB), torch threads {r['torch_threads']}")
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--workload", required=True, choices=sorted(WORKLOADS))
+    parser.add_argument("--algo", default="maddpg", choices=("maddpg", "m3ddpg", "rmaac"))
+    parser.add_argument("--frames", type=int, default=None, help="override the workload's length (toy runs)")
+    parser.add_argument("--quick", action="store_true", help="peer_benchmarl.py's toy sizes (W1 12k, W2 3k frames)")
+    parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--buffer-size", type=int, default=1_000_000)
+    parser.add_argument("--warmup-frames", type=int, default=None, help="override the warm-up (W3 toy runs)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--adversary-update", choices=("sequential", "simultaneous"), default="sequential",
+                        help="RMAAC's actor/state-adversary steps (TrainConfig.adversary_update)")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0: torch's default)")
+    parser.add_argument("--alone-fraction", type=float, default=0.25,
+                        help="share of the run's work measured again part by part (0 disables)")
+    parser.add_argument("--json", action="store_true", help="print one JSON line (the result) on stdout")
+    parser.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
+    args = parser.parse_args(argv)
+    if args.frames is not None and args.quick:
+        parser.error("--frames and --quick are exclusive")
+    if not 0 <= args.alone_fraction <= 1:
+        parser.error(f"--alone-fraction must be in [0, 1], got {args.alone_fraction}")
+    if args.threads < 0:
+        parser.error(f"--threads must be >= 0, got {args.threads}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(argv)
+    frames = QUICK_FRAMES[args.workload] if args.quick else args.frames
+    try:
+        with contextlib.redirect_stdout(sys.stderr):  # keep stdout for the result
+            result = run_workload(args.workload, args.algo, frames=frames, batch_size=args.batch_size,
+                                  buffer_size=args.buffer_size, seed=args.seed, alone_fraction=args.alone_fraction,
+                                  warmup_frames=args.warmup_frames, threads=args.threads or None,
+                                  adversary_update=args.adversary_update)
+    except ValueError as err:
+        print(f"throughput: error: {err}", file=sys.stderr)
+        return 2
+    result["argv"] = sys.argv[1:] if argv is None else argv
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(result), flush=True)
+    else:
+        _print_human(result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
