@@ -49,7 +49,7 @@ def part_table(args, formulation: str = "regret") -> dict:
     v_star, _, _ = robust_value_iteration(game, formulation=formulation, tol=1e-9)
     runs = []
     for seed in range(args.seeds):
-        res = RMAQ(game, seed=seed, formulation=formulation, reference_value=v_star).run(args.steps)
+        res = RMAQ(game, seed=seed, formulation=formulation, reference_value=v_star, explore=args.explore).run(args.steps)
         d = res.to_dict(game)
         runs.append(
             {
@@ -75,7 +75,7 @@ def part_convergence(args) -> dict:
     v_star, _, _ = robust_value_iteration(game, tol=1e-9)
     out = []
     for seed in range(args.long_seeds):
-        learner = RMAQ(game, seed=seed, reference_value=v_star)
+        learner = RMAQ(game, seed=seed, reference_value=v_star, explore=args.explore)
         t0 = time.perf_counter()
         checkpoints, q_hist = [], []
         done = 0
@@ -94,6 +94,8 @@ def part_convergence(args) -> dict:
                     "wall_seconds": time.perf_counter() - t0,
                 }
             )
+            if args.partial is not None:  # a long run: keep what is done if it dies
+                Path(args.partial).write_text(json.dumps({"seed": seed, "checkpoints": checkpoints}))
             print(f"seed {seed} step {done}: policy {res.policy_value[0].round(3).tolist()} Q {res.q_value[0].round(2).tolist()} "
                   f"max gain {max(ex.values()):.4f} ({time.perf_counter() - t0:.0f}s)", flush=True)
         qh = np.concatenate(q_hist)  # (episodes, N, S)
@@ -121,7 +123,7 @@ def part_figure(args) -> dict:
     import matplotlib.pyplot as plt
 
     game = two_player_game()
-    res = RMAQ(game, seed=0).run(args.steps)
+    res = RMAQ(game, seed=0, explore=args.explore).run(args.steps)
     policies = {
         "RE (RMAQ, 7500 steps)": res.stage.agent_policies,
         "RE (exact: uniform)": [np.full((2, 2), 0.5), np.full((2, 2), 0.5)],
@@ -200,6 +202,8 @@ def main() -> None:
     ap.add_argument("--long-seeds", type=int, default=1)
     ap.add_argument("--long-steps", type=int, default=300000)
     ap.add_argument("--chunk", type=int, default=25000)
+    ap.add_argument("--partial", default=None, help="convergence part: file rewritten after every chunk")
+    ap.add_argument("--explore", type=float, default=1.0)
     ap.add_argument("--episodes", type=int, default=3, help="sampled 1000-step runs per (policy, p) in the figure part")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
@@ -219,7 +223,7 @@ def main() -> None:
         result["wall_seconds_total"] = time.perf_counter() - t0
         result["machine"] = _machine()
         result["command"] = f"python benchmarks/rmaq_two_player.py --part {part} " + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k not in ("part", "out")
+            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k not in ("part", "out", "partial")
         )
         (out / f"rmaq_{part}.json").write_text(json.dumps(result, indent=1))
         print(f"{part}: {result['wall_seconds_total']:.1f} s -> {out / f'rmaq_{part}.json'}", flush=True)

@@ -126,25 +126,29 @@ def test_stage_solution_is_exact_on_random_shared_reward_games(n_agents, n_state
         g = _random_game(rng, n_agents, n_states)
         q = rng.random((n_states, g.num_joint_actions, g.num_joint_perturbations))
         solver = StageGameSolver(g)
-        sol = solver.solve(q, product=True)
+        sol = solver.solve(q)
         assert sol.gap < 1e-9
         # independent check of the correlated equilibrium: no joint team policy and no (s, b) row beats it
         M = solver.payoff(q)
         H = M[solver.rows[:, 0], solver.rows[:, 1]] - sol.reference[solver.rows[:, 0], None]
         lower = (H @ sol.team_mixture).min()
-        best_team = max((H[:, k]).min() for k in range(H.shape[1]))
-        assert lower >= best_team - 1e-9  # at least as good as every deterministic team policy
+        assert lower >= max(H[:, k].min() for k in range(H.shape[1])) - 1e-9
+        y = sol.adversary_joint[solver.rows[:, 0], solver.rows[:, 1]] * sol.state_weights[solver.rows[:, 0]]
+        assert (y @ H).max() <= lower + 1e-9  # nature's strategy caps every deterministic team policy
         # policies see only observations: one table for every true state
         assert np.allclose(sol.team_table, sol.team_table[:1])
+        prod = solver.solve(q, product=True)
         if n_agents == 1:
-            assert sol.team_product and sol.adversary_product
-        if sol.team_product and sol.adversary_product:
-            assert sol.max_exploitability < 1e-7, sol.exploitability
+            assert sol.team_product and sol.adversary_product and prod.product_loss == 0.0
+        assert prod.team_product  # what is reported is a product policy ...
+        if prod.product_loss < 1e-9:
+            assert prod.gap < 1e-8  # ... certified optimal when the loss is zero
+            if prod.adversary_product:
+                assert prod.max_exploitability < 1e-7, prod.exploitability
         else:
-            # a correlated answer is flagged, and its product projection's gains are reported
-            assert set(sol.exploitability) == {f"agent_{i}" for i in range(n_agents)} | {
-                f"adversary_{i}" for i in range(n_agents)
-            }
+            # ... or flagged: it guarantees less than the correlated optimum, by exactly product_loss
+            assert (H @ prod.team_mixture).min() == pytest.approx(lower - prod.product_loss, abs=1e-9)
+            assert prod.max_exploitability > 0.0
 
 
 def test_stage_solver_refuses_non_shared_rewards_and_bad_input():

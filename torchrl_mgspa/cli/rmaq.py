@@ -31,7 +31,7 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--lr", type=float, default=0.1, help="learning rate α (constant)")
     p.add_argument("--epsilon", type=float, default=1.0, help="perturbation radius; < 1 leaves the state adversaries only b = 0")
     p.add_argument("--episode-length", type=int, default=25)
-    p.add_argument("--explore", type=float, default=0.2, help="probability of a uniformly random joint (a, b) per step")
+    p.add_argument("--explore", type=float, default=1.0, help="probability of a uniformly random joint (a, b) per step")
     p.add_argument(
         "--formulation",
         choices=("regret", "worst_state", "weighted", "per_state"),

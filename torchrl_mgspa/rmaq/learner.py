@@ -127,7 +127,7 @@ class RMAQ:
         *,
         lr: float = 0.1,
         episode_length: int = 25,
-        explore: float = 0.2,
+        explore: float = 1.0,
         formulation: str = "regret",
         seed: int | None = 0,
         reference_value: np.ndarray | None = None,

@@ -160,12 +160,17 @@ class MatrixGameSolver:
 
     def _lp(self, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self.lp_calls += 1
-        if _HIGHS is not None:
+        # an affine rescaling leaves the optimal strategies unchanged and keeps HiGHS well conditioned
+        # (the Q-tables reach ~50 while the decisive differences are ~1e-3)
+        lo, hi = float(H.min()), float(H.max())
+        Hn = (H - lo) / (hi - lo) if hi > lo else np.zeros_like(H)
+        errors = []
+        for solve in ((_solve_highs_direct,) if _HIGHS is not None else ()) + (_solve_linprog,):
             try:
-                return _solve_highs_direct(H)
-            except Exception:  # pragma: no cover - API drift of the bindings: use the public path
-                pass
-        return _solve_linprog(H)
+                return solve(Hn)
+            except Exception as err:  # noqa: BLE001 - try the next path, report all if none works
+                errors.append(f"{solve.__name__}: {err}")
+        raise RuntimeError("HiGHS failed on a zero-sum matrix game: " + "; ".join(errors))
 
     def _warm(self, H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         # Re-solve the indifference conditions on the last supports (mapped into the reduced game).

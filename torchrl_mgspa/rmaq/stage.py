@@ -76,6 +76,9 @@ class StageSolution:
         gap: duality gap of the zero-sum team-vs-nature game (0 at an exact equilibrium).
         team_product, adversary_product: whether the correlated strategies equal the product of
             their marginals.
+        product_loss: with ``solve(..., product=True)``: how much guaranteed stage value the reported
+            product team strategy gives up against the correlated optimum (0: it is optimal too, and
+            ``gap`` certifies it); > 0: no product strategy of the searched form is optimal.
         exploitability: (property, computed on first use) per player, gain of a unilateral deviation of
             the PRODUCT policies in the stage game: agents in the formulation's objective weighted by
             nature's state marginal, adversaries per state (max over states).
@@ -95,6 +98,7 @@ class StageSolution:
     gap: float
     team_product: bool
     adversary_product: bool
+    product_loss: float = 0.0
     q: np.ndarray | None = field(default=None, repr=False)
     state_weights: np.ndarray | None = field(default=None, repr=False)
     game: TabularMGSPA | None = field(default=None, repr=False)
@@ -279,21 +283,34 @@ class StageGameSolver:
                 out = self._finish(q, M, x, y_sb, gap, ref)
                 if out.team_product:
                     return out
-                refined = self._product_refinement(H, sol)
-                if refined is not None:
-                    x, gap = refined
+                x_prod, gap_prod, loss = self._product_refinement(H, sol, out)
+                out = self._finish(q, M, x_prod, y_sb, gap_prod, ref)
+                out.product_loss = loss
+                return out
         return self._finish(q, M, x, y_sb, gap, ref)
 
-    def _product_refinement(self, H: np.ndarray, sol, max_profiles: int = 4096):
-        """An optimal team strategy in which every agent but one is deterministic, if one exists.
+    def _product_refinement(self, H: np.ndarray, sol, correlated: StageSolution, max_profiles: int = 4096):
+        """The best product team strategy among: the marginals' product, and every strategy in which all
+        agents but one are deterministic (the remaining agent's best mix, one LP per profile).
 
-        For each agent ``i`` and each deterministic profile of the others, solve the game over ``i``'s
-        policies only; a value equal to the correlated optimum gives a product strategy ``x'`` that,
-        with nature's optimal ``y`` (which already caps every correlated team deviation at the value),
-        is again an exact equilibrium. Certified by the duality gap of ``(x', y)`` on the full game.
+        If one attains the correlated optimum it is, with nature's optimal ``y`` (which already caps
+        every correlated team deviation at the value), again an exact equilibrium, certified by the
+        duality gap of ``(x', y)``. Otherwise the best one is returned with ``product_loss > 0``: the
+        value the product restriction costs, and the solution's exploitability says the rest.
+        Returns ``(x', gap of (x', y), loss)``.
         """
         n = self.game.num_agents
         tol = self._joint_solver.tol * max(1.0, float(np.abs(H).max()))
+        # candidate 0: the product of the marginals, as a distribution over joint pure policies
+        marg = []
+        for i in range(n):
+            pi = correlated.agent_policies[i]  # (S, na)
+            acts = self.pure[i]  # (K_i, S)
+            marg.append(np.prod(pi[np.arange(pi.shape[0])[None, :], acts], axis=1))  # (K_i,)
+        x_best = np.ones(self.K)
+        for i in range(n):
+            x_best = x_best * marg[i][self.kidx[:, i]]
+        best_val = float((H @ x_best).min())
         for i in range(n):
             others = [j for j in range(n) if j != i]
             n_prof = int(np.prod([self.k_sizes[j] for j in others])) if others else 1
@@ -306,14 +323,16 @@ class StageGameSolver:
                     mask &= self.kidx[:, j] == kj
                 cols = np.flatnonzero(mask)
                 sub = MatrixGameSolver(tol=self._joint_solver.tol).solve(H[:, cols])
-                if sub.value >= sol.value - tol:
-                    x = np.zeros(self.K)
-                    x[cols] = sub.x
-                    lower = float((H @ x).min())
-                    gap = float((sol.y @ H).max()) - lower
-                    if gap <= tol:
-                        return x, gap
-        return None
+                if sub.value > best_val:
+                    best_val = sub.value
+                    x_best = np.zeros(self.K)
+                    x_best[cols] = sub.x
+                if best_val >= sol.value - tol:
+                    break
+            if best_val >= sol.value - tol:
+                break
+        gap = float((sol.y @ H).max()) - float((H @ x_best).min())
+        return x_best, gap, max(0.0, float(sol.value - best_val))
 
     def _solve_weighted(self, M: np.ndarray):
         # max sum_s mu_s t_s  s.t.  t_s <= M[s, b] x for allowed b, sum x = 1 (not a single matrix game)
