@@ -127,6 +127,9 @@ def _run(args) -> int:
           + ", ".join(f"{k} {v:.4f}" for k, v in out["exploitability"].items()))
     for k, pol in out["policies"].items():
         print(f"{k}: " + "; ".join(f"{o}: {np.round(p, 3).tolist()}" for o, p in pol.items()))
-    if not res.stage.team_product:
-        print("note: the stage game's correlated team strategy is not a product; the policies above are its marginals")
+    if res.stage.product_loss > 1e-9:
+        print(f"note: no optimal product team strategy was found; the reported one gives up {res.stage.product_loss:.3g} "
+              "of guaranteed stage value (see the gains above)")
+    if not res.stage.adversary_product:
+        print("note: the state adversaries' stage strategy is correlated; the policies above are its marginals")
     return 0

@@ -76,6 +76,7 @@ class RMAQResult:
             "policies": policies,
             "team_policy_is_product": bool(self.stage.team_product),
             "adversary_policy_is_product": bool(self.stage.adversary_product),
+            "product_loss": float(self.stage.product_loss),
             "stage_exploitability": self.stage.exploitability,
             "max_stage_gap": self.max_stage_gap,
             "reference_value": None if self.reference_value is None else {
