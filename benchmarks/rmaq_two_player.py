@@ -58,6 +58,10 @@ def part_table(args, formulation: str = "regret") -> dict:
                 "q_value": d["q_value"],
                 "exploitability": d["exploitability"],
                 "team_policy_is_product": d["team_policy_is_product"],
+                "adversary_policy_is_product": d["adversary_policy_is_product"],
+                "product_loss": d["product_loss"],
+                "exploitability_initial": d["exploitability_initial"],
+                "steps_to_within": d["steps_to_within"],
                 "policies": d["policies"],
                 "max_stage_gap": d["max_stage_gap"],
                 "wall_seconds": res.wall_seconds,
@@ -103,8 +107,40 @@ def part_convergence(args) -> dict:
         # first episode end from which the Q-derived values stay within 1%
         bad = np.flatnonzero(~ok)
         first = None if ok.size == 0 or not ok[-1] else int((bad[-1] + 2 if bad.size else 1) * learner.episode_length)
-        out.append({"seed": seed, "steps_to_within_1pct": first, "checkpoints": checkpoints})
+        out.append({"seed": seed, "steps_to_within_1pct": first, "checkpoints": checkpoints,
+                    "q_value_per_episode": qh[:, 0].tolist()})
+    _plot_convergence(out, v_star, learner.episode_length)
     return {"v_star": v_star.tolist(), "chunk": args.chunk, "runs": out}
+
+
+def _plot_convergence(runs, v_star, episode_length) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for run in runs:
+        qh = np.asarray(run["q_value_per_episode"])  # (episodes, S)
+        steps = (np.arange(len(qh)) + 1) * episode_length
+        axes[0].plot(steps, qh[:, 0], lw=1, label=f"Q-derived value, s0 (seed {run['seed']})")
+        cps = run["checkpoints"]
+        axes[0].plot([c["step"] for c in cps], [c["policy_value"][0] for c in cps], "o-", label=f"exact value of the learned policy, s0 (seed {run['seed']})")
+        axes[1].semilogy([c["step"] for c in cps], [max(c["max_gain"], 1e-6) for c in cps], "o-", label=f"seed {run['seed']}")
+    axes[0].axhline(v_star[0, 0], color="k", ls="--", lw=0.8, label="ṽ* = 50")
+    axes[0].axhline(0.99 * v_star[0, 0], color="gray", ls=":", lw=0.8, label="ṽ* − 1%")
+    axes[0].set_xlabel("RMAQ steps")
+    axes[0].legend(fontsize=7)
+    axes[0].set_title("values (γ = 0.99, lr 0.1)")
+    axes[1].set_xlabel("RMAQ steps")
+    axes[1].set_title("largest best-response gain of any player (real game)")
+    axes[1].legend(fontsize=7)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = ROOT / "docs" / "figures" / "rmaq_convergence.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
 
 
 # ---- figure ------------------------------------------------------------------------------------

@@ -51,7 +51,7 @@ class RMAQResult:
     steps_to_within: int | None
     within_tol: float
     reference_value: np.ndarray | None
-    max_stage_gap: float
+    max_stage_gap: float  # over the stage solves the updates used (the certified correlated equilibria)
     lp_calls: int
     stage_solves: int
     history: dict = field(default_factory=dict)
@@ -232,9 +232,9 @@ class RMAQ:
         steps_to_within = inside_since
         # the reported policy: the same stage game, refined to a product team strategy when an optimal
         # one exists (the MG-SPA's policies are products); flagged in the result otherwise
+        # (its gap is not folded into max_stage_gap: with product_loss > 0 it is that loss, reported apart)
         sol = self.solver.solve(self.q, product=True)
         solves += 1
-        max_gap = max(max_gap, sol.gap)
         wall = time.perf_counter() - t0
         q_value = np.stack([self._stage_value(sol, x) for x in range(game.num_states)], axis=1)
         if sol.formulation == "per_state":
