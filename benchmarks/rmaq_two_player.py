@@ -65,12 +65,14 @@ def part_table(args, formulation: str = "regret") -> dict:
                 "policies": d["policies"],
                 "max_stage_gap": d["max_stage_gap"],
                 "wall_seconds": res.wall_seconds,
+                "cpu_seconds": res.cpu_seconds,
                 "lp_calls": res.lp_calls,
+                "stage_solves": res.stage_solves,
             }
         )
         print(f"[{formulation}] seed {seed}: policy value {res.policy_value[0].round(3).tolist()} "
               f"Q value {res.q_value[0].round(3).tolist()} max gain {max(d['exploitability'].values()):.3f} "
-              f"wall {res.wall_seconds:.1f}s", flush=True)
+              f"wall {res.wall_seconds:.1f}s cpu {res.cpu_seconds:.1f}s", flush=True)
     return {"formulation": formulation, "steps": args.steps, "v_star": v_star.tolist(), "runs": runs}
 
 

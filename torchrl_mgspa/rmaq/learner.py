@@ -48,6 +48,7 @@ class RMAQResult:
     exploitability: dict
     steps: int
     wall_seconds: float
+    cpu_seconds: float  # CPU time of this process (wall time is inflated on a shared machine)
     steps_to_within: int | None
     within_tol: float
     reference_value: np.ndarray | None
@@ -89,6 +90,7 @@ class RMAQResult:
             "stage_solves": self.stage_solves,
             "lp_calls": self.lp_calls,
             "wall_seconds": self.wall_seconds,
+            "cpu_seconds": self.cpu_seconds,
         }
 
 
@@ -184,6 +186,7 @@ class RMAQ:
         steps = _check_positive_int("steps", steps)
         game, rng = self.game, self.rng
         t0 = time.perf_counter()
+        c0 = time.process_time()
         sol = self.solver.solve(self.q)
         solves, max_gap = 1, sol.gap
         s = int(rng.choice(game.num_states, p=game.initial))
@@ -236,6 +239,7 @@ class RMAQ:
         sol = self.solver.solve(self.q, product=True)
         solves += 1
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         q_value = np.stack([self._stage_value(sol, x) for x in range(game.num_states)], axis=1)
         if sol.formulation == "per_state":
             # not an MG-SPA policy: evaluate the state-aware table as is, no exploitability
@@ -252,6 +256,7 @@ class RMAQ:
             exploitability=expl,
             steps=steps,
             wall_seconds=wall,
+            cpu_seconds=cpu,
             steps_to_within=steps_to_within,
             within_tol=self.within_tol,
             reference_value=self.reference_value,
