@@ -27,6 +27,8 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the profile's)")
     p.add_argument("--conditions", default=None, help="comma-separated test conditions (default: the profile's)")
     p.add_argument("--train-episodes", type=int, default=None, help="override the profile's training episodes")
+    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any TrainConfig field of every training run (VALUE parsed as JSON), repeatable")
     p.add_argument("--eval-episodes", type=int, default=None, help="override the profile's test episodes")
     p.add_argument("--br-episodes", type=int, default=None,
                    help="override the best-response attack's training budget (episodes)")
@@ -56,8 +58,23 @@ def _run(args: argparse.Namespace) -> int:
         kw["conditions"] = parse_list(args.conditions, CONDITIONS, "--conditions")
     if args.seeds is not None:
         kw["seeds"] = args.seeds
+    overrides = {}
+    for item in args.train_set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--train-set must be KEY=VALUE; got {item!r}")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    if overrides:
+        from torchrl_mgspa.training import TrainConfig
+
+        TrainConfig.from_dict({**P[args.profile].train, **overrides})  # unknown keys / bad values: one clear error now
     if args.train_episodes is not None:
-        kw["train_overrides"] = {"episodes": args.train_episodes}
+        overrides["episodes"] = args.train_episodes
+    if overrides:
+        kw["train_overrides"] = overrides
     if args.eval_episodes is not None:
         kw["eval_episodes"] = args.eval_episodes
     if args.br_episodes is not None:
