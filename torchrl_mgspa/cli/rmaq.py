@@ -115,7 +115,7 @@ def _run(args) -> int:
         return 0
     names = game.state_names
     print(f"RMAQ on the {args.game} game: {res.steps} steps, formulation {res.stage.formulation}, "
-          f"{res.wall_seconds:.2f} s ({res.stage_solves} stage solves, {res.lp_calls} HiGHS LPs, max duality gap {res.max_stage_gap:.1e})")
+          f"{res.wall_seconds:.2f} s wall, {res.cpu_seconds:.2f} s CPU ({res.stage_solves} stage solves, {res.lp_calls} HiGHS LPs, max duality gap {res.max_stage_gap:.1e})")
     print(f"reference ṽ* (robust value iteration): {np.round(v_star[0], 4).tolist()}")
     for i in range(game.num_agents):
         pv = ", ".join(f"{names[s]} {res.policy_value[i, s]:.4f}" for s in range(game.num_states))
