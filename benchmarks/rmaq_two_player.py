@@ -25,6 +25,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import time
@@ -162,15 +163,21 @@ def part_figure(args) -> dict:
 
     game = two_player_game()
     res = RMAQ(game, seed=0, explore=args.explore).run(args.steps)
-    policies = {
-        "RE (RMAQ, 7500 steps)": res.stage.agent_policies,
+    policies = {f"RE (RMAQ, {args.steps} steps)": res.stage.agent_policies}
+    long_res = None
+    if args.figure_long_steps:
+        long_res = RMAQ(game, seed=0, explore=args.explore).run(args.figure_long_steps)
+        policies[f"RE (RMAQ, {args.figure_long_steps} steps)"] = long_res.stage.agent_policies
+    policies.update({
         "RE (exact: uniform)": [np.full((2, 2), 0.5), np.full((2, 2), 0.5)],
         # the paper's NE pi*_1: player 1 always 1; player 2: 1 in s0, 0 in s1
         "NE of the unperturbed game": [_det({0: 1, 1: 1}), _det({0: 1, 1: 0})],
         # the paper does not define its deterministic baseline; this one ignores the observation
         # (every optimal deterministic pair has exactly one reacting player, i.e. is an NE like pi*_1)
         "deterministic baseline (both always 0)": [_det({0: 0, 1: 0}), _det({0: 0, 1: 0})],
-    }
+    })
+    # the sampled runs start in s0 like the exact ones
+    env_game = dataclasses.replace(game, initial=np.array([1.0, 0.0]))
     ps = np.linspace(0, 1, 11)
     rows = []
     for name, pis in policies.items():
@@ -180,7 +187,7 @@ def part_figure(args) -> dict:
             acc, disc = attacked_returns(game, T, joint_adversary(game, adv), steps=1000, initial=np.array([1.0, 0.0]))
             sampled = []
             if args.episodes > 0:
-                env = TabularMGSPAEnv(game, adversary_policy=np.stack(adv), max_steps=1000, seed=int(1000 * p) + 7)
+                env = TabularMGSPAEnv(env_game, adversary_policy=np.stack(adv), max_steps=1000, seed=int(1000 * p) + 7)
                 rng = np.random.default_rng(0)
                 for _ in range(args.episodes):
                     sampled.append(_play(env, pis, rng))
@@ -209,7 +216,12 @@ def part_figure(args) -> dict:
     fig_path = ROOT / "docs" / "figures" / "rmaq_attack.png"
     fig_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(fig_path, dpi=120)
-    return {"rows": rows, "figure": str(fig_path.relative_to(ROOT)), "re_policies": [p.tolist() for p in res.stage.agent_policies]}
+    out = {"rows": rows, "figure": str(fig_path.relative_to(ROOT)), "re_policies": [p.tolist() for p in res.stage.agent_policies]}
+    if long_res is not None:
+        out["re_long_policies"] = [p.tolist() for p in long_res.stage.agent_policies]
+        out["re_long_exploitability"] = long_res.exploitability["per_state"]
+    out["re_exploitability"] = res.exploitability["per_state"]
+    return out
 
 
 def _play(env: TabularMGSPAEnv, pis, rng) -> tuple[float, float]:
@@ -240,6 +252,7 @@ def main() -> None:
     ap.add_argument("--long-seeds", type=int, default=1)
     ap.add_argument("--long-steps", type=int, default=300000)
     ap.add_argument("--chunk", type=int, default=25000)
+    ap.add_argument("--figure-long-steps", type=int, default=0, help="figure part: also a longer-trained RE")
     ap.add_argument("--partial", default=None, help="convergence part: file rewritten after every chunk")
     ap.add_argument("--explore", type=float, default=1.0)
     ap.add_argument("--episodes", type=int, default=3, help="sampled 1000-step runs per (policy, p) in the figure part")
