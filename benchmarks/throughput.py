@@ -160,10 +160,15 @@ def _prefault(buffer, written: int) -> None:
         t[written:].zero_()
 
 
+#: TensorDictReplayBuffer writes each transition's storage index (int64) into the storage too
+RB_INDEX_BYTES = 8
+
+
 def stored_bytes_per_transition(td) -> int:
-    """Bytes of one stored transition (``td``: a batch of transitions as the Trainer stores them)."""
+    """Bytes of one stored transition (``td``: a batch of transitions as the Trainer hands them to
+    the buffer), plus the buffer's own int64 ``index`` entry."""
     n = td.numel()
-    return sum(v.numel() * v.element_size() for v in td.values(True, True)) // n
+    return sum(v.numel() * v.element_size() for v in td.values(True, True)) // n + RB_INDEX_BYTES
 
 
 def _collector_class(clock: _Clock):

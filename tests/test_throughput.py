@@ -1,0 +1,146 @@
+"""benchmarks/throughput.py at toy size (so it cannot rot), and the maths its optimisations keep."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from torchrl.data import Bounded
+from torchrl.modules import MultiAgentMLP
+
+from torchrl_mgspa.modules.actors import FusedMultiAgentMLP, GroupSpec, make_actors
+from torchrl_mgspa.modules.adversary import StateAdversary
+from torchrl_mgspa.modules.critics import make_critics
+from torchrl_mgspa.objectives import RMAACLoss
+from torchrl_mgspa.objectives.synthetic import random_batch
+from torchrl_mgspa.perturbations import PerturbationSet
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "throughput.py"
+MIXED = {"adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))), "agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5)))}
+
+
+def _run(*args: str, tmp_path: Path) -> tuple[int, dict | None, str]:
+    out = tmp_path / "result.json"
+    proc = subprocess.run([sys.executable, str(SCRIPT), *args, "--json", "--out", str(out)],
+                          capture_output=True, text=True, timeout=240)
+    lines = [ln for ln in proc.stdout.strip().splitlines() if ln.startswith("{")]
+    result = json.loads(lines[-1]) if lines else None
+    if result is not None:
+        assert json.loads(out.read_text())["frames"] == result["frames"]  # --out holds the same record
+    return proc.returncode, result, proc.stderr
+
+
+def _check_split(r: dict) -> None:
+    split, wall = r["split_s"], r["wall_s"]
+    assert all(v >= 0 for k, v in split.items() if k != "other_s"), split
+    # The parts are timed without overlap inside the run, so they add up to the wall time; the
+    # rest ("other": the loop's own code) is small even at toy size.
+    assert sum(split.values()) == pytest.approx(wall, rel=1e-6)
+    assert -0.01 * wall <= split["other_s"] <= 0.35 * wall, split
+    assert split["env_with_policy_s"] > 0 and split["gradient_s"] > 0 and split["buffer_s"] > 0
+
+
+def test_w1_toy_run_counts_frames_and_splits_the_time(tmp_path):
+    rc, r, err = _run("--workload", "W1", "--algo", "maddpg", "--frames", "3000", "--batch-size", "64",
+                      "--buffer-size", "5000", "--alone-fraction", "0.5", tmp_path=tmp_path)
+    assert rc == 0, err[-3000:]
+    # 60 VMAS envs x 25 steps = 1500 frames per batch; one update round per 100 frames, no warm-up.
+    assert (r["frames"], r["episodes"], r["update_rounds"]) == (3000, 120, 30)
+    assert r["optimizer_steps"] == 60  # one critic + one actor step per round
+    assert r["frames_per_s"] == pytest.approx(r["frames"] / r["wall_s"])
+    assert r["gradient_steps_per_s"] == pytest.approx(r["update_rounds"] / r["wall_s"])
+    assert r["frames_per_s"] > 0 and r["gradient_steps_per_s"] > 0
+    assert isinstance(r["final_mean_episode_reward"], float)
+    _check_split(r)
+    alone = r["parts_alone"]
+    assert alone["sum_s"] == pytest.approx(sum(alone["parts_s"].values()))
+    assert all(v > 0 for v in alone["parts_s"].values())
+    assert r["loop_overhead"] == pytest.approx(r["wall_s"] / alone["sum_s"] - 1)
+    mem = r["memory"]
+    # Known in advance: bytes per stored transition x capacity is exactly what the storage holds.
+    assert mem["predicted_buffer_bytes"] == mem["bytes_per_transition"] * 5000 == mem["allocated_buffer_bytes"]
+    assert mem["peak_rss_bytes"] > mem["allocated_buffer_bytes"]
+    assert r["config"]["critic_steps"] == 1 and r["config"]["iterations"] == 1
+    assert r["config"]["frames_per_update"] == 100 and r["config"]["warmup_frames"] == 0
+
+
+def test_w3_toy_run_rmaac_simultaneous(tmp_path):
+    # mpe2, 4 envs: a batch is 100 frames = one round of 1 critic + 20 actor + 20 state-adversary steps.
+    rc, r, err = _run("--workload", "W3", "--algo", "rmaac", "--adversary-update", "simultaneous",
+                      "--frames", "400", "--warmup-frames", "200", "--batch-size", "32", "--buffer-size", "1000",
+                      "--alone-fraction", "0", tmp_path=tmp_path)
+    assert rc == 0, err[-3000:]
+    # The rounds due during the warm-up are run when it ends (the Trainer's schedule): 400 / 100.
+    assert (r["frames"], r["episodes"], r["update_rounds"]) == (400, 16, 4)
+    assert r["optimizer_steps"] == 4 * (1 + 2 * 20)
+    assert r["adversary_update"] == "simultaneous" and r["parts_alone"] is None
+    _check_split(r)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("--workload", "W1", "--frames", "100"), "frames must be an integer >= 1500"),
+    (("--workload", "W9"), "invalid choice"),
+    (("--workload", "W1", "--alone-fraction", "2"), "--alone-fraction"),
+])
+def test_bad_input_is_refused(tmp_path, args, needle):
+    rc, r, err = _run(*args, tmp_path=tmp_path)
+    assert rc == 2 and r is None
+    assert needle in err
+
+
+# ---------------------------------------------------------------- the optimisations keep the maths
+@pytest.mark.parametrize("shared_rows", [False, True])
+def test_fused_multiagent_mlp_equals_torchrl_vmap(shared_rows):
+    kw = dict(n_agent_inputs=7, n_agent_outputs=3, n_agents=4, centralized=False, share_params=False,
+              depth=2, num_cells=[16, 16], activation_class=torch.nn.ReLU)
+    fused, ref = FusedMultiAgentMLP(**kw), MultiAgentMLP(**kw)
+    ref.params.data.update_(fused.params.data)
+    x = torch.randn(5, 6, 1 if shared_rows else 4, 7)
+    x = x.expand(5, 6, 4, 7) if shared_rows else x  # a stride-0 agent dim takes the single-matmul path
+    x = x.clone().requires_grad_(True) if not shared_rows else x
+    y, y_ref = fused(x), ref(x)
+    torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-6)
+    g = torch.autograd.grad(y.square().sum(), list(fused.params.values(True, True)))
+    g_ref = torch.autograd.grad(y_ref.square().sum(), list(ref.params.values(True, True)))
+    for a, b in zip(g, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("reg", [True, False])
+def test_rmaac_joint_step_gives_each_loss_its_own_gradient(reg):
+    advs = {g: StateAdversary(PerturbationSet(0.5), group=g, n_agents=s.n_agents, obs_dim=s.obs_dim)
+            for g, s in MIXED.items()}
+    loss = RMAACLoss(make_actors(MIXED, num_cells=(16, 16)), make_critics(MIXED, with_perturbation=True,
+                     num_cells=(16, 16)), advs, reg=reg)
+    batch = random_batch(MIXED, 32)
+    actor_p, adv_p, critic_p = loss.actor_parameters(), loss.adversary_parameters(), loss.critic_parameters()
+    la, _ = loss.loss_actor(batch)
+    g_actor = torch.autograd.grad(la, actor_p)
+    lb, _ = loss.loss_adversary(batch)
+    g_adv = torch.autograd.grad(lb, adv_p)
+    joint_actor, joint_adv, _ = loss.loss_actor_and_adversary(batch)
+    joint_actor.backward()
+    torch.testing.assert_close(joint_actor.detach(), la.detach())
+    torch.testing.assert_close(joint_adv, lb.detach())
+    for g, p in zip(g_actor, actor_p):
+        torch.testing.assert_close(p.grad, g)
+    for g, p in zip(g_adv, adv_p):
+        torch.testing.assert_close(p.grad, g)  # +q's gradient although backward ran on -q
+    assert all(p.grad is None for p in critic_p)  # the critic is not trained by either
+
+
+def test_detached_critic_context_restores_requires_grad():
+    from torchrl_mgspa.objectives import MADDPGLoss
+
+    actors, critics = make_actors(MIXED, num_cells=(8,)), make_critics(MIXED, state_key="observation", num_cells=(8,))
+    loss = MADDPGLoss(actors, critics)
+    batch = random_batch(MIXED, 8)
+    la, _ = loss.loss_actor(batch)
+    la.backward()
+    assert all(p.grad is None for p in loss.critic_parameters())
+    assert all(p.requires_grad for p in loss.critic_parameters())  # the critic trains again afterwards
+    assert all(p.grad is not None for p in loss.actor_parameters())
