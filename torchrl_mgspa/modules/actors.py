@@ -166,7 +166,7 @@ def group_specs(
         for g, spec in out.items():
             _check_group_spec(g, spec)
         return out
-    group_map = getattr(env_or_specs, "group_map", None)
+    group_map = _group_map(env_or_specs, action_key)
     if not group_map:
         raise ValueError(
             "env_or_specs must be a multi-agent torchrl env with a group_map (PettingZooWrapper, VmasEnv) "
@@ -187,6 +187,30 @@ def group_specs(
         _check_group_spec(g, spec)
         out[g] = spec
     return out
+
+
+def _group_map(env: Any, action_key: str) -> dict[str, list[str]] | None:
+    """The env's group map; for a batched env (mpe2's SerialEnv), read from the action spec.
+
+    A SerialEnv forwards unknown attributes to its sub-envs, which do not exist before it starts:
+    ``group_map`` then recurses without end. Its specs are known without starting it, and the
+    groups' sizes are all the factories need.
+    """
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.batched_envs import BatchedEnvBase
+
+    base = env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    if not isinstance(base, BatchedEnvBase):
+        return getattr(env, "group_map", None)
+    spec = env.full_action_spec_unbatched
+    out = {}
+    for g in spec.keys():
+        sub = spec[g]
+        if isinstance(sub, Composite) and action_key in sub.keys():
+            out[g] = [f"{g}_{i}" for i in range(sub[action_key].shape[0])]
+    return out or None
 
 
 def make_actors(
