@@ -58,10 +58,18 @@ class TrainingStopped(RuntimeError):
 
 def _env_rngs(env) -> list[Any]:
     """numpy Generators of the mpe2 envs under ``env`` (VMAS draws from torch's global RNG)."""
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.batched_envs import BatchedEnvBase
+
     base = env
-    while hasattr(base, "base_env"):
+    while isinstance(base, TransformedEnv):
         base = base.base_env
-    envs = getattr(base, "_envs", None) or [base]  # SerialEnv keeps its sub-envs in _envs
+    if isinstance(base, BatchedEnvBase):
+        # SerialEnv keeps its sub-envs in _envs; read it from __dict__: attribute lookup on a SerialEnv
+        # that is closed (after the collector's shutdown) or not started yet recurses without end.
+        envs = base.__dict__.get("_envs") or []
+    else:
+        envs = [base]
     gens = []
     for e in envs:
         while hasattr(e, "base_env"):
