@@ -311,7 +311,7 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
 
 
 def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_size: int = 1024,
-                 buffer_size: int = 1_000_000, seed: int = 0, alone_fraction: float = 0.25,
+                 buffer_size: int = 1_000_000, seed: int = 0, alone_fraction: float = 0.1,
                  warmup_frames: int | None = None, threads: int | None = 1,
                  adversary_update: str = "sequential") -> dict[str, Any]:
     """Runs one workload and returns the result record (see the module docstring)."""
@@ -424,7 +424,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--adversary-update", choices=("sequential", "simultaneous"), default="sequential",
                         help="RMAAC's actor/state-adversary steps (TrainConfig.adversary_update)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0: torch's default)")
-    parser.add_argument("--alone-fraction", type=float, default=0.25,
+    parser.add_argument("--alone-fraction", type=float, default=0.1,
                         help="share of the run's work measured again part by part (0 disables)")
     parser.add_argument("--json", action="store_true", help="print one JSON line (the result) on stdout")
     parser.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
