@@ -104,8 +104,12 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path, algo):
             break
         time.sleep(0.05)
     assert q.poll() is None, "the run ended before it could be killed"
+    logged = len(read_mcap(run).episodes)
     q.send_signal(signal.SIGKILL)
     q.wait()
+    # the killed run's log is truncated, yet every episode it had logged is recovered
+    killed = read_mcap(run)
+    assert not killed.clean_close and len(killed.episodes) >= logged >= 6
     assert p.wait() == 0, p.stderr.read()
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0
     assert episode_rewards(run) == episode_rewards(ref)
@@ -280,3 +284,14 @@ def test_m3ddpg_teams_follow_mpe_sides():
     assert pd["adversary"] != pd["agent"]
     wc = m3ddpg_teams(["leadadversary", "adversary", "agent"])
     assert wc["leadadversary"] == wc["adversary"] != wc["agent"]
+
+
+def test_vmas_backend_trains_vectorised_and_evaluates(tmp_path):
+    out = tmp_path / "run"
+    summary = Trainer(toy("rmaac", backend="vmas", num_envs=4, scenario="pd"), out).run()
+    assert summary["episodes"] == 8 and summary["frames"] == 8 * 25
+    assert read_mcap(out).channels["/train/episode"] == 8
+    from torchrl_mgspa.evaluation import evaluate
+
+    res = evaluate(out, attack="trained", episodes=2)
+    assert set(res["teams"]) == {"adversary", "agent"}

@@ -194,6 +194,8 @@ def evaluate(
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for ep in range(episodes):
                 rollout = env.rollout(cfg.max_steps, policy, break_when_any_done=True)
+                if rollout.batch_dims == 2:  # VMAS keeps a batch of one env in front of time
+                    rollout = rollout[0]
                 for g, v in _team_returns(rollout, groups).items():
                     returns[g].append(float(v))
                 if logger is not None:
