@@ -66,7 +66,13 @@ class RMAQResult:
 
         policies = {}
         for i, pi in enumerate(self.stage.agent_policies):
-            policies[f"agent_{i}"] = {f"observed_{names[o]}": [float(p) for p in pi[o]] for o in range(len(names))}
+            if pi.ndim == 3:  # "per_state": a table per TRUE state (not an MG-SPA policy)
+                policies[f"agent_{i}"] = {
+                    f"true_{names[s]}_observed_{names[o]}": [float(p) for p in pi[s, o]]
+                    for s in range(len(names)) for o in range(len(names))
+                }
+            else:
+                policies[f"agent_{i}"] = {f"observed_{names[o]}": [float(p) for p in pi[o]] for o in range(len(names))}
         for i, rho in enumerate(self.stage.adversary_policies):
             policies[f"adversary_{i}"] = {f"true_{names[s]}": [float(p) for p in rho[s]] for s in range(len(names))}
         return {

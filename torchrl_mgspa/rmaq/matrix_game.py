@@ -44,13 +44,13 @@ def _lp_matrix(H: np.ndarray) -> np.ndarray:
     return A
 
 
-def _solve_linprog(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _solve_linprog(H: np.ndarray, method: str = "highs") -> tuple[np.ndarray, np.ndarray]:
     m, k = H.shape
     A = _lp_matrix(H)
     c = np.zeros(k + 1)
     c[-1] = -1.0
     res = linprog(
-        c, A_ub=A[:m], b_ub=np.zeros(m), A_eq=A[m:], b_eq=[1.0], bounds=[(0, None)] * k + [(None, None)], method="highs"
+        c, A_ub=A[:m], b_ub=np.zeros(m), A_eq=A[m:], b_eq=[1.0], bounds=[(0, None)] * k + [(None, None)], method=method
     )
     if res.status != 0:
         raise RuntimeError(f"HiGHS failed on a zero-sum matrix game ({H.shape}): {res.message}")
@@ -95,11 +95,14 @@ def _solve_highs_direct(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     h.clearModel()
     h.passModel(lp)
     h.run()
-    if h.getModelStatus() != ModelStatus.kOptimal:
-        raise RuntimeError(f"HiGHS status {h.modelStatusToString(h.getModelStatus())}")
+    # A non-optimal status (HiGHS reports "Unknown" on some near-degenerate games) is not fatal by
+    # itself: whatever primal/dual pair comes back is only used if the caller's duality-gap check
+    # passes; otherwise the next solver path is tried.
     sol = h.getSolution()
-    x = np.clip(np.asarray(sol.col_value)[:k], 0, None)
-    y = np.clip(-np.asarray(sol.row_dual)[:m], 0, None)
+    x = np.clip(np.asarray(sol.col_value, dtype=float)[:k], 0, None)
+    y = np.clip(-np.asarray(sol.row_dual, dtype=float)[:m], 0, None)
+    if x.shape != (k,) or y.shape != (m,) or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))) or x.sum() <= 0 or y.sum() <= 0:
+        raise RuntimeError(f"HiGHS status {h.modelStatusToString(h.getModelStatus())}, no usable solution")
     return x / x.sum(), y / y.sum()
 
 
@@ -155,22 +158,27 @@ class MatrixGameSolver:
         self._proj: np.ndarray | None = None
         self._calls = 0
         self._last_hit = False
+        self.lp_errors: list = []
         self.lp_calls = 0
         self.warm_hits = 0
 
-    def _lp(self, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _lp(self, H: np.ndarray) -> list:
+        """Candidate ``(x, y)`` pairs, lazily, from HiGHS through several paths (checked by the caller)."""
         self.lp_calls += 1
         # an affine rescaling leaves the optimal strategies unchanged and keeps HiGHS well conditioned
         # (the Q-tables reach ~50 while the decisive differences are ~1e-3)
         lo, hi = float(H.min()), float(H.max())
         Hn = (H - lo) / (hi - lo) if hi > lo else np.zeros_like(H)
+        paths = [lambda: _solve_linprog(Hn), lambda: _solve_linprog(Hn, "highs-ipm")]
+        if _HIGHS is not None:
+            paths.insert(0, lambda: _solve_highs_direct(Hn))
         errors = []
-        for solve in ((_solve_highs_direct,) if _HIGHS is not None else ()) + (_solve_linprog,):
+        for path in paths:
             try:
-                return solve(Hn)
+                yield path()
             except Exception as err:  # noqa: BLE001 - try the next path, report all if none works
-                errors.append(f"{solve.__name__}: {err}")
-        raise RuntimeError("HiGHS failed on a zero-sum matrix game: " + "; ".join(errors))
+                errors.append(str(err))
+        self.lp_errors = errors
 
     def _warm(self, H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         # Re-solve the indifference conditions on the last supports (mapped into the reduced game).
@@ -235,28 +243,31 @@ class MatrixGameSolver:
                 warm = self._warm(Hr)
                 if warm is not None:
                     candidates.append(("warm", warm, rows, cols))
-        for attempt in ("warm", "reduced", "full"):
-            if attempt == "warm":
-                if not candidates:
-                    continue
-                _, (x, y), rr, cc = candidates[0]
-            elif attempt == "reduced":
-                (x, y), rr, cc = self._lp(Hr), rows, cols
-            else:
-                (x, y), rr, cc = self._lp(H), np.arange(H.shape[0]), np.arange(H.shape[1])
-            x_full = np.zeros(H.shape[1])
-            y_full = np.zeros(H.shape[0])
-            x_full[cc] = x
-            y_full[rr] = y
-            lower, gap = _gap(H, x_full, y_full)
-            if attempt == "warm":
-                self._last_hit = gap <= tol
-            if gap <= (tol if attempt == "warm" else max(tol, 1e-7 * scale)):
+        attempts = []
+        if candidates:
+            attempts.append(("warm", iter([candidates[0][1]]), rows, cols))
+        attempts.append(("reduced", self._lp(Hr), rows, cols))
+        attempts.append(("full", self._lp(H), np.arange(H.shape[0]), np.arange(H.shape[1])))
+        best_gap = np.inf
+        for attempt, gen, rr, cc in attempts:
+            for x, y in gen:
+                x_full = np.zeros(H.shape[1])
+                y_full = np.zeros(H.shape[0])
+                x_full[cc] = x
+                y_full[rr] = y
+                lower, gap = _gap(H, x_full, y_full)
+                best_gap = min(best_gap, gap)
                 if attempt == "warm":
-                    self.warm_hits += 1
-                self._support = (np.flatnonzero(y_full > 1e-12), np.flatnonzero(x_full > 1e-12))
-                return MatrixGameSolution(x_full, y_full, lower, gap, attempt != "warm")
-        raise RuntimeError(f"HiGHS returned a zero-sum solution with duality gap {gap:.3g} > tolerance {tol:.3g}")
+                    self._last_hit = gap <= tol
+                if gap <= (tol if attempt == "warm" else max(tol, 1e-7 * scale)):
+                    if attempt == "warm":
+                        self.warm_hits += 1
+                    self._support = (np.flatnonzero(y_full > 1e-12), np.flatnonzero(x_full > 1e-12))
+                    return MatrixGameSolution(x_full, y_full, lower, gap, attempt != "warm")
+        raise RuntimeError(
+            f"no HiGHS path gave a zero-sum solution with duality gap <= {max(tol, 1e-7 * scale):.3g} "
+            f"(best {best_gap:.3g}) on a {H.shape} game"
+        )
 
     def _rk(self, n: int) -> np.ndarray:
         if self._proj is None or len(self._proj) < n:
