@@ -124,10 +124,13 @@ def _plot_convergence(runs, v_star, episode_length) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for run in runs:
-        qh = np.asarray(run["q_value_per_episode"])  # (episodes, S)
-        steps = (np.arange(len(qh)) + 1) * episode_length
-        axes[0].plot(steps, qh[:, 0], lw=1, label=f"Q-derived value, s0 (seed {run['seed']})")
         cps = run["checkpoints"]
+        if "q_value_per_episode" in run:
+            qh = np.asarray(run["q_value_per_episode"])  # (episodes, S)
+            steps = (np.arange(len(qh)) + 1) * episode_length
+            axes[0].plot(steps, qh[:, 0], lw=1, label=f"Q-derived value, s0 (seed {run['seed']})")
+        else:
+            axes[0].plot([c["step"] for c in cps], [c["q_value"][0] for c in cps], "s-", label=f"Q-derived value, s0 (seed {run['seed']})")
         axes[0].plot([c["step"] for c in cps], [c["policy_value"][0] for c in cps], "o-", label=f"exact value of the learned policy, s0 (seed {run['seed']})")
         axes[1].semilogy([c["step"] for c in cps], [max(c["max_gain"], 1e-6) for c in cps], "o-", label=f"seed {run['seed']}")
     axes[0].axhline(v_star[0, 0], color="k", ls="--", lw=0.8, label="ṽ* = 50")
@@ -140,6 +143,7 @@ def _plot_convergence(runs, v_star, episode_length) -> None:
     axes[1].legend(fontsize=7)
     for ax in axes:
         ax.grid(alpha=0.3)
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:.0f}k")
     fig.tight_layout()
     path = ROOT / "docs" / "figures" / "rmaq_convergence.png"
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -246,7 +250,7 @@ def _play(env: TabularMGSPAEnv, pis, rng) -> tuple[float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", choices=("all", "table", "formulations", "convergence", "figure"), default="all")
+    ap.add_argument("--part", choices=("all", "table", "formulations", "convergence", "figure", "plot-convergence"), default="all")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--steps", type=int, default=7500)
     ap.add_argument("--long-seeds", type=int, default=1)
@@ -269,6 +273,10 @@ def main() -> None:
             result = {f: part_table(args, formulation=f) for f in ("worst_state", "weighted", "per_state")}
         elif part == "convergence":
             result = part_convergence(args)
+        elif part == "plot-convergence":  # re-plot from a --partial file (a run that did not finish)
+            run = json.loads(Path(args.partial).read_text())
+            _plot_convergence([run], np.full((2, 2), 50.0), 25)
+            continue
         else:
             result = part_figure(args)
         result["wall_seconds_total"] = time.perf_counter() - t0
