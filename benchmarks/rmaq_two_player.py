@@ -72,7 +72,7 @@ def part_table(args, formulation: str = "regret") -> dict:
             }
         )
         print(f"[{formulation}] seed {seed}: policy value {res.policy_value[0].round(3).tolist()} "
-              f"Q value {res.q_value[0].round(3).tolist()} max gain {max(d['exploitability'].values()):.3f} "
+              f"Q value {res.q_value[0].round(3).tolist()} max gain {max(d['exploitability'].values(), default=float('nan')):.3f} "
               f"wall {res.wall_seconds:.1f}s cpu {res.cpu_seconds:.1f}s", flush=True)
     return {"formulation": formulation, "steps": args.steps, "v_star": v_star.tolist(), "runs": runs}
 
