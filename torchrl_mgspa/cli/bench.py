@@ -19,7 +19,8 @@ def register(subparsers, name: str) -> None:
         name, help="run the paper's benchmark grid (resumable; local pool or Ray)",
         description="Train every method on every scenario and seed, test each run under the paper's conditions "
                     "and the worst-case attacks, and write results.jsonl/csv, report.md and figures to --out. "
-                    "Finished jobs are not redone; failed jobs are reported and do not stop the others.",
+                    "Finished jobs are not redone; failed jobs are reported and do not stop the others. "
+                    "Exit code 0 when every job succeeded, 1 when some failed or were skipped.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--profile", choices=PROFILES, default="quick")
     p.add_argument("--scenarios", default=None, help="comma-separated (default: the profile's)")
