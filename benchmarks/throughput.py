@@ -105,7 +105,9 @@ def workload_config(workload: str, algo: str, *, frames: int | None = None, batc
         buffer_size=buffer_size, hidden=64, depth=2, iterations=w["iterations"],
         critic_steps=w["critic_steps"], frames_per_update=w["frames_per_update"],
         warmup_frames=w["warmup_frames"] if warmup_frames is None else warmup_frames,
-        checkpoint_every=0, save_buffer=False, adversary_update=adversary_update,
+        checkpoint_every=0, save_buffer=False,
+        # passed only when it matters, so the script also drives a checkout older than the option
+        **({"adversary_update": adversary_update} if adversary_update != "sequential" else {}),
     )
 
 
@@ -340,7 +342,7 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         "ours": "torchrl_mgspa",
         "workload": workload,
         "algo": algo,
-        "adversary_update": cfg.adversary_update if algo == "rmaac" else None,
+        "adversary_update": getattr(cfg, "adversary_update", "sequential") if algo == "rmaac" else None,
         "frames": run["frames"],
         "episodes": run["episodes"],
         "wall_s": wall,
@@ -365,6 +367,79 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         "versions": _versions(),
     }
     return result
+
+
+ALGO_VARIANTS = (("maddpg", "sequential"), ("m3ddpg", "sequential"), ("rmaac", "sequential"),
+                 ("rmaac", "simultaneous"))
+
+
+def round_costs(workload: str, *, blocks: int = 5, rounds_per_block: int = 10, batches_per_block: int = 1,
+                batch_size: int = 1024, seed: int = 0, threads: int | None = 1) -> dict[str, Any]:
+    """Per-algorithm cost of one update round and one collector batch, measured INTERLEAVED.
+
+    Whole runs of different algorithms, one after the other, see different machine load (this
+    machine is shared); here one process builds every algorithm's Trainer and times them in
+    alternating blocks (maddpg, m3ddpg, rmaac, rmaac-simultaneous, maddpg, ...), so a load change
+    hits all of them alike. Each block runs ``rounds_per_block`` of the loop's own
+    ``Trainer._gradient_round`` on a fixed replay minibatch and ``batches_per_block`` collector
+    batches. The workload cost of an algorithm is then ``batches × batch cost + rounds × round
+    cost`` with the workload's counts; ``ratio_vs_maddpg`` compares those.
+    """
+    import statistics
+
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+
+    from torchrl_mgspa.training.trainer import Trainer
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    w = WORKLOADS[workload]
+    per_batch = w["num_envs"] * MAX_STEPS
+    n_batches = w["frames"] // per_batch
+    n_rounds = w["frames"] // w["frames_per_update"]
+    setups = {}
+    with tempfile.TemporaryDirectory(prefix="round_costs_") as tmp:
+        for algo, mode in ALGO_VARIANTS:
+            name = algo if algo != "rmaac" else f"rmaac-{mode}"
+            cfg = workload_config(workload, algo, frames=per_batch * 2, batch_size=batch_size,
+                                  buffer_size=max(4 * per_batch, batch_size), seed=seed, adversary_update=mode)
+            trainer = Trainer(cfg, Path(tmp) / name)
+            p = trainer.parts
+            collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1,
+                                  reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                                  auto_register_policy_transforms=False)
+            it = iter(collector)
+            trainer.buffer.extend(trainer._stored(next(it).reshape(-1)))
+            setups[name] = (trainer, collector, it, trainer.buffer.sample())
+            trainer._gradient_round(setups[name][3])  # warm-up
+        times: dict[str, dict[str, list[float]]] = {n: {"round": [], "batch": []} for n in setups}
+        for _ in range(blocks):
+            for name, (trainer, _, it, batch) in setups.items():
+                t0 = time.perf_counter()
+                for _ in range(rounds_per_block):
+                    trainer._gradient_round(batch)
+                times[name]["round"].append((time.perf_counter() - t0) / rounds_per_block)
+                t0 = time.perf_counter()
+                for _ in range(batches_per_block):
+                    next(it)
+                times[name]["batch"].append((time.perf_counter() - t0) / batches_per_block)
+        for trainer, collector, _, _ in setups.values():
+            collector.shutdown()
+            trainer.logger.finish()
+    out: dict[str, Any] = {"workload": workload, "blocks": blocks, "rounds_per_block": rounds_per_block,
+                           "batches_per_block": batches_per_block, "workload_batches": n_batches,
+                           "workload_rounds": n_rounds, "algos": {}}
+    for name, t in times.items():
+        r, b = statistics.median(t["round"]), statistics.median(t["batch"])
+        out["algos"][name] = {"round_s_median": r, "round_s_min": min(t["round"]), "batch_s_median": b,
+                              "batch_s_min": min(t["batch"]), "workload_s": n_batches * b + n_rounds * r}
+    base = out["algos"]["maddpg"]
+    for a in out["algos"].values():
+        a["ratio_vs_maddpg"] = a["workload_s"] / base["workload_s"]
+        a["round_ratio_vs_maddpg"] = a["round_s_median"] / base["round_s_median"]
+    return out
 
 
 def _cpu_model() -> str | None:
@@ -426,6 +501,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0: torch's default)")
     parser.add_argument("--alone-fraction", type=float, default=0.1,
                         help="share of the run's work measured again part by part (0 disables)")
+    parser.add_argument("--round-costs", action="store_true",
+                        help="instead of a run: every algorithm's round and batch cost, interleaved (see round_costs)")
+    parser.add_argument("--blocks", type=int, default=5, help="--round-costs: alternating blocks per algorithm")
     parser.add_argument("--json", action="store_true", help="print one JSON line (the result) on stdout")
     parser.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
     args = parser.parse_args(argv)
@@ -441,6 +519,24 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
     frames = QUICK_FRAMES[args.workload] if args.quick else args.frames
+    if args.round_costs:
+        if args.blocks < 1:
+            print(f"throughput: error: --blocks must be >= 1, got {args.blocks}", file=sys.stderr)
+            return 2
+        with contextlib.redirect_stdout(sys.stderr):
+            costs = round_costs(args.workload, blocks=args.blocks, batch_size=args.batch_size, seed=args.seed,
+                                threads=args.threads or None)
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(costs, indent=2) + "\n")
+        if args.json:
+            print(json.dumps(costs), flush=True)
+        else:
+            for name, a in costs["algos"].items():
+                print(f"{costs['workload']} {name:20s} round {1e3 * a['round_s_median']:7.1f} ms  batch "
+                      f"{1e3 * a['batch_s_median']:7.1f} ms  workload {a['workload_s']:7.1f} s  "
+                      f"x{a['ratio_vs_maddpg']:.2f} of maddpg (rounds alone x{a['round_ratio_vs_maddpg']:.2f})")
+        return 0
     try:
         with contextlib.redirect_stdout(sys.stderr):  # keep stdout for the result
             result = run_workload(args.workload, args.algo, frames=frames, batch_size=args.batch_size,
