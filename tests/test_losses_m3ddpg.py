@@ -23,7 +23,9 @@ def _pair(specs=MIXED, **kw):
     actors = make_actors(specs, num_cells=(16, 16))
     critics = make_critics(specs, num_cells=(16, 16))
     kw = {"epsilon_opponent": EPS_OPP, "epsilon_team": EPS_TEAM, **kw}
-    return M3DDPGLoss(actors, critics, **kw), MADDPGLoss(actors, critics)
+    # the actor regulariser is tested in test_actor_reg.py; here both losses are the papers' −q alone
+    kw.setdefault("actor_reg", 0.0)
+    return M3DDPGLoss(actors, critics, **kw), MADDPGLoss(actors, critics, actor_reg=0.0)
 
 
 def _buffer_actions(loss, td):

@@ -22,6 +22,8 @@ SINGLE = {"agents": GroupSpec(3, 6, Bounded(-1.0, 1.0, (3, 2)))}
 
 
 def _loss(specs, **kw):
+    # the actor regulariser is tested in test_actor_reg.py; here the loss is the paper's −q alone
+    kw.setdefault("actor_reg", 0.0)
     actors = make_actors(specs, num_cells=(16, 16))
     critics = make_critics(specs, num_cells=(16, 16))
     return MADDPGLoss(actors, critics, **kw), actors, critics

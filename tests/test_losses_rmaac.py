@@ -52,7 +52,8 @@ def _small(perturbation="linear", reg=True, sigma=1.0, specs=SMALL):
     actors = make_actors(specs, num_cells=(8,), activation_class=nn.Tanh)
     critics = make_critics(specs, with_perturbation=True, num_cells=(8,), activation_class=nn.Tanh)
     advs = _plain_adversaries(specs)
-    loss = RMAACLoss(actors, critics, advs, perturbation=perturbation, reg=reg, sigma=sigma).double()
+    # actor_reg=0: these tests check the paper's gradients of q alone (the regulariser: test_actor_reg.py)
+    loss = RMAACLoss(actors, critics, advs, perturbation=perturbation, reg=reg, sigma=sigma, actor_reg=0.0).double()
     return loss, actors, critics, advs
 
 
@@ -262,7 +263,7 @@ def test_history_dependent_actor_gets_its_newest_frame_recomputed():
     actors = make_actors(hist_specs, num_cells=(8,), obs_key="observation_history")
     critics = make_critics(SMALL, with_perturbation=True, num_cells=(8,))
     advs = _plain_adversaries(SMALL)
-    loss = RMAACLoss(actors, critics, advs).double()
+    loss = RMAACLoss(actors, critics, advs, actor_reg=0.0).double()
     td = random_batch(SMALL, 5, dtype=torch.float64)
     td[G, "observation_history"] = torch.randn(5, 2, h * d, dtype=torch.float64)
     td["next", G, "observation_history"] = torch.randn(5, 2, h * d, dtype=torch.float64)

@@ -339,7 +339,8 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
     in_shapes = {**{(g, "true_observation"): (s.n_agents, s.obs_dim) for g, s in specs.items()},
                  **{(g, "perturbation"): (s.n_agents, s.obs_dim) for g, s in specs.items()}}
     critics = {g: CentralisedCritic(g, in_shapes, n_agents=s.n_agents, num_cells=cells) for g, s in specs.items()}
-    loss = MADDPGLoss(advs, critics)
+    # The state adversaries squash inside StateAdversary (no pre-squash output to penalise).
+    loss = MADDPGLoss(advs, critics, actor_reg=0.0)
     loss.set_keys(observation="true_observation", action="perturbation", reward="attacker_reward")
     loss.make_value_estimator(gamma=cfg.gamma)
     critic_opt = torch.optim.Adam(loss.critic_parameters(), lr=opts.lr)

@@ -9,6 +9,8 @@ critic of every agent of every group reads all groups' states and actions, so th
 
 from __future__ import annotations
 
+import math
+
 import contextlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -84,6 +86,8 @@ class MultiGroupLoss(LossModule):
                 (truncation does not). If the group has none, the root ``("next", terminated)`` is
                 expanded to the group (VMAS puts done flags at the root).
             state_action_value: the critics' output leaf.
+            action_param: the actors' pre-squash output (``make_actors`` writes it), penalised by
+                ``actor_reg``.
         """
 
         observation: NestedKey = "observation"
@@ -93,6 +97,7 @@ class MultiGroupLoss(LossModule):
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
         state_action_value: NestedKey = "state_action_value"
+        action_param: NestedKey = "action_param"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -111,8 +116,12 @@ class MultiGroupLoss(LossModule):
         critics: Mapping[str, TensorDictModuleBase],
         *,
         loss_function: str = "l2",
+        actor_reg: float = 1e-3,
     ) -> None:
         super().__init__()
+        if isinstance(actor_reg, bool) or not isinstance(actor_reg, (int, float)) or not math.isfinite(actor_reg) or actor_reg < 0:
+            raise ValueError(f"actor_reg must be a finite number >= 0, got {actor_reg!r}")
+        self.actor_reg = float(actor_reg)
         if not isinstance(actors, Mapping) or not actors:
             raise ValueError("actors must be a non-empty mapping group -> actor module")
         if not isinstance(critics, Mapping) or set(critics) != set(actors):
@@ -316,10 +325,34 @@ class MultiGroupLoss(LossModule):
     ) -> dict[str, torch.Tensor]:
         """Every group's action π_g under ``params``; ``overrides[g]`` replaces some of group g's actor inputs."""
         out = {}
+        self._last_action_params = {}
         for g in self.groups:
             ov = overrides.get(g) if overrides is not None else None
-            out[g] = self._run(self.actor_network, params, g, src, ov).get(self._gk(g, self.tensor_keys.action))
+            td = self._run(self.actor_network, params, g, src, ov)
+            out[g] = td.get(self._gk(g, self.tensor_keys.action))
+            self._last_action_params[g] = td.get(self._gk(g, self.tensor_keys.action_param), None)
         return out
+
+    def _actor_penalty(self, nb: int) -> torch.Tensor | float:
+        """openai/maddpg's actor regulariser, ``actor_reg · Σ_i mean(pre-squash output_i²)``.
+
+        Without it the deterministic actors drive their tanh into saturation within a few update
+        rounds (lr 0.01, 20 iteration steps per minibatch), after which the actions no longer depend
+        on the observation and no state perturbation can matter. Uses the pre-squash outputs of the
+        last :meth:`_actions` call.
+        """
+        if self.actor_reg == 0:
+            return 0.0
+        total = 0.0
+        for g, param in self._last_action_params.items():
+            if param is None:
+                raise ValueError(
+                    f"actor_reg={self.actor_reg} needs the actor of group {g!r} to write "
+                    f"{self._gk(g, self.tensor_keys.action_param)} (its pre-squash output); pass actor_reg=0 otherwise"
+                )
+            per_agent = param.pow(2).mean(-1)  # (*B, n)
+            total = total + per_agent.mean(dim=tuple(range(nb))).sum()
+        return self.actor_reg * total
 
     def _q(self, params: TensorDictParams, g: str, src: TensorDictBase, overrides: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
         """q_g with ``params``: critic inputs from ``overrides`` (shared or per-row), else from ``src``."""

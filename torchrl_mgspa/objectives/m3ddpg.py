@@ -58,6 +58,8 @@ class M3DDPGLoss(MADDPGLoss):
             group is its own team (right for mpe2's "adversary" vs "agent" groups); give e.g.
             ``{"speaker": 0, "listener": 0}`` for a cooperative task split into several groups.
         loss_function: critic distance, ``"l2"`` (default), ``"l1"`` or ``"smooth_l1"``.
+        actor_reg: weight of openai/maddpg's actor regulariser Σ_i mean(pre-squash output²)
+            (default 1e-3, as there; 0 disables it). Keeps the tanh out of saturation.
 
     Per-step call pattern: the same as :class:`~torchrl_mgspa.objectives.MADDPGLoss`
     (``loss_value``, then ``iterations`` × ``loss_actor``, then ``SoftUpdate.step()``).
@@ -86,8 +88,9 @@ class M3DDPGLoss(MADDPGLoss):
         epsilon_team: float = 1e-5,
         teams: Mapping[str, Hashable] | None = None,
         loss_function: str = "l2",
+        actor_reg: float = 1e-3,
     ) -> None:
-        super().__init__(actors, critics, loss_function=loss_function)
+        super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg)
         self.epsilon_opponent = _check_eps(epsilon_opponent, "epsilon_opponent")
         self.epsilon_team = _check_eps(epsilon_team, "epsilon_team")
         if teams is None:

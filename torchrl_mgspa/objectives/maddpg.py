@@ -48,6 +48,8 @@ class MADDPGLoss(MultiGroupLoss):
 
     Keyword Args:
         loss_function: ``"l2"`` (default), ``"l1"`` or ``"smooth_l1"`` for the critic.
+        actor_reg: weight of openai/maddpg's actor regulariser Σ_i mean(pre-squash output²)
+            (default 1e-3, as there; 0 disables it). Keeps the tanh out of saturation.
 
     Per-step call pattern (the paper's Algorithm: one critic step, then K "iteration steps" of the
     actors, then the soft target update)::
@@ -100,8 +102,9 @@ class MADDPGLoss(MultiGroupLoss):
         critics: Mapping[str, TensorDictModuleBase],
         *,
         loss_function: str = "l2",
+        actor_reg: float = 1e-3,
     ) -> None:
-        super().__init__(actors, critics, loss_function=loss_function)
+        super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg)
 
     # ------------------------------------------------------------------ hook (M3DDPG overrides it)
     def _actor_action_inputs(self, g: str, tensordict: TensorDictBase, own: torch.Tensor) -> dict[NestedKey, torch.Tensor]:
@@ -123,6 +126,7 @@ class MADDPGLoss(MultiGroupLoss):
         self._check_layout()
         nb = tensordict.batch_dims
         own = self._actions(self.actor_network_params, tensordict)
+        penalty = self._actor_penalty(nb)
         total = 0.0
         meta: dict = {}
         for g in self.groups:
@@ -130,7 +134,7 @@ class MADDPGLoss(MultiGroupLoss):
             q = self._q(self._cached_detached_value_params, g, tensordict, inputs)
             total = total - self._reduce_per_agent(q, nb)
             meta[g] = {"actor_value": q.detach().mean()}
-        return total, meta
+        return total + penalty, meta
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Both losses and their diagnostics.

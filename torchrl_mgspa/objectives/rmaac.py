@@ -74,6 +74,8 @@ class RMAACLoss(MultiGroupLoss):
         sigma: f2's noise std (default 1.0, Σ = I as in the paper); ignored by f1.
         reg: keep the adversary-gradient path through the agent's policy (default ``True``, the paper).
         loss_function: critic distance, ``"l2"`` (default), ``"l1"`` or ``"smooth_l1"``.
+        actor_reg: weight of openai/maddpg's actor regulariser Σ_i mean(pre-squash output²)
+            (default 1e-3, as there; 0 disables it). Keeps the tanh out of saturation.
 
     Per-step call pattern (the paper's Algorithm: one critic step, then ``iterations`` steps of the
     actors and the state adversaries, then the soft update of all targets)::
@@ -142,8 +144,9 @@ class RMAACLoss(MultiGroupLoss):
         sigma: float = 1.0,
         reg: bool = True,
         loss_function: str = "l2",
+        actor_reg: float = 1e-3,
     ) -> None:
-        super().__init__(actors, critics, loss_function=loss_function)
+        super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg)
         if not isinstance(adversaries, Mapping) or set(adversaries) != set(self.groups):
             got = sorted(adversaries) if isinstance(adversaries, Mapping) else type(adversaries).__name__
             raise ValueError(
@@ -270,13 +273,14 @@ class RMAACLoss(MultiGroupLoss):
             b = self._perturbations(self.adversary_network_params, tensordict)
             s_tilde = self._perceived(tensordict, b)
         a = self._actions(self.actor_network_params, tensordict, self._actor_inputs(tensordict, s_tilde))
+        penalty = self._actor_penalty(nb)
         total = 0.0
         meta: dict = {}
         for g in self.groups:
             q = self._q(self._cached_detached_value_params, g, tensordict, self._own_inputs(g, tensordict, a[g], b[g]))
             total = total - self._reduce_per_agent(q, nb)
             meta[g] = {"actor_value": q.detach().mean()}
-        return total, meta
+        return total + penalty, meta
 
     def loss_adversary(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """State adversaries' loss Σ_i mean +q_i(s, π_i(f(s_i, ρ_i(s_i))), ρ_i(s_i)) (descent on the agents' value).
@@ -329,6 +333,12 @@ class RMAACLoss(MultiGroupLoss):
         b_rev = {g: _ReverseGrad.apply(x) for g, x in b.items()}
         s_tilde = self._perceived(tensordict, b_rev if self.reg else {g: x.detach() for g, x in b.items()})
         a = self._actions(self.actor_network_params, tensordict, self._actor_inputs(tensordict, s_tilde))
+        penalty = 0.0
+        if self.actor_reg:
+            # The regulariser trains θ only: evaluate it where b cannot carry its (reversed) gradient to ω.
+            self._actions(self.actor_network_params, tensordict,
+                          self._actor_inputs(tensordict, {g: x.detach() for g, x in s_tilde.items()}))
+            penalty = self._actor_penalty(nb)
         total = 0.0
         meta: dict = {}
         for g in self.groups:
@@ -337,7 +347,7 @@ class RMAACLoss(MultiGroupLoss):
             value = q.detach().mean()
             meta[g] = {"actor_value": value, "adversary_value": value,
                        "perturbation_size": b[g].detach().abs().amax(-1).mean()}
-        return total, -total.detach(), meta
+        return total + penalty, -total.detach(), meta
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The critic, actor and state-adversary losses and their diagnostics.

@@ -155,9 +155,9 @@ def _make_loss(config, actors, critics, adversaries, psets):
     import torchrl_mgspa.objectives as objectives
 
     if config.algo == "maddpg":
-        return objectives.MADDPGLoss(actors, critics)
+        return objectives.MADDPGLoss(actors, critics, actor_reg=config.actor_reg)
     if config.algo == "m3ddpg":
         return objectives.M3DDPGLoss(actors, critics, epsilon_opponent=config.eps_opp, epsilon_team=config.eps_team,
-                                     teams=m3ddpg_teams(list(actors)))
+                                     teams=m3ddpg_teams(list(actors)), actor_reg=config.actor_reg)
     return objectives.RMAACLoss(actors, critics, adversaries, perturbation=config.perturbation, sigma=config.sigma,
-                     reg=config.reg)
+                     reg=config.reg, actor_reg=config.actor_reg)

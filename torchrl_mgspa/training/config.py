@@ -83,6 +83,8 @@ class TrainConfig:
         max_grad_norm: gradient-norm clip per optimiser step (``0`` disables it).
         eps_opp / eps_team: M3DDPG's step sizes for opponents' and teammates' actions.
         reg: RMAAC's regulariser path through the agent's policy (``False`` = the public code).
+        actor_reg: weight of openai/maddpg's penalty on the actors' pre-squash outputs (keeps the
+            deterministic actors out of tanh saturation; 0 disables it).
         adversary_update: RMAAC's actor and state-adversary steps, ``"sequential"`` (the adversary
             step sees the just-updated actor) or ``"simultaneous"`` (both gradients at the same
             point, as the paper's Algorithm writes them, from one forward/backward pass: cheaper).
@@ -122,6 +124,7 @@ class TrainConfig:
     eps_opp: float = 1e-3
     eps_team: float = 1e-5
     reg: bool = True
+    actor_reg: float = 1e-3
     adversary_update: str = "sequential"
     checkpoint_every: int = 500
     save_buffer: bool = True
@@ -158,6 +161,7 @@ class TrainConfig:
         _finite("max_grad_norm", self.max_grad_norm, low=0)
         _finite("eps_opp", self.eps_opp, low=0)
         _finite("eps_team", self.eps_team, low=0)
+        _finite("actor_reg", self.actor_reg, low=0)
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size ({self.batch_size}) must be <= buffer_size ({self.buffer_size})")
         if not isinstance(self.scenario_kwargs, dict):
