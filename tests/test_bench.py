@@ -171,3 +171,41 @@ def test_cli_constants_match_the_package():
     from torchrl_mgspa.cli import bench as cli_bench
 
     assert tuple(cli_bench.PROFILES) == tuple(PROFILES) and tuple(cli_bench.ALGOS) == tuple(ALGO_VARIANTS)
+
+
+def test_interrupted_training_job_resumes_from_its_checkpoint(tmp_path):
+    """A bench training job killed mid-run continues from its checkpoint and ends as if never stopped."""
+    import torch
+
+    from torchrl_mgspa.bench.grid import Job
+    from torchrl_mgspa.bench.runner import _train
+    from torchrl_mgspa.training import TrainConfig
+    from torchrl_mgspa.training.trainer import Trainer
+
+    cfg = TrainConfig(algo="maddpg", scenario="cn", episodes=8, warmup_frames=50, batch_size=32, iterations=2,
+                      hidden=16, buffer_size=2000, checkpoint_every=4, frames_per_update=50)
+    ref = tmp_path / "ref"
+    Trainer(cfg, ref).run()
+
+    class Killed(Exception):
+        pass
+
+    run = tmp_path / "run"
+    tr = Trainer(cfg, run)
+    log_episode = tr._log_episode
+
+    def dies_after_six(ep):
+        log_episode(ep)
+        if tr.episodes == 6:
+            raise Killed
+
+    tr._log_episode = dies_after_six
+    with pytest.raises(Killed):
+        tr.run()
+    tr.logger._closed = True  # as if the process had died: no clean close
+    job = Job(id="t", kind="train", scenario="cn", variant="maddpg", seed=0, run_dir=str(run), train=cfg.to_dict())
+    out = _train(job)
+    assert out["summary"]["episodes"] == 8
+    a = torch.load(ref / "checkpoint.pt", weights_only=False)["loss"]
+    b = torch.load(run / "checkpoint.pt", weights_only=False)["loss"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
