@@ -235,6 +235,7 @@ def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
         wall = time.perf_counter() - t1
     finally:
         trainer_mod.Collector = original
+    mem["peak_rss_bytes"] = _peak_rss_bytes()  # before the parts-alone phase builds more
     t = clock.t
     gradient = t.get("update_round", 0.0) - t.get("buffer_sample", 0.0) - t.get("log_update", 0.0)
     logging = t.get("log", 0.0) + t.get("log_update", 0.0) + t.get("checkpoint", 0.0)
@@ -331,10 +332,10 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         per_round = cfg.critic_steps + cfg.iterations * (2 if "adversary" in trainer.parts.optimizers else 1)
         # (simultaneous: 2 optimizer steps from one backward, still counted as 2)
         alone = _parts_alone(cfg, run, alone_fraction) if alone_fraction > 0 else None
-    peak = _peak_rss_bytes()
     wall = run["wall_s"]
     mem = run["memory"]
-    mem["peak_rss_bytes"] = peak
+    mem["peak_rss_bytes_incl_parts_alone"] = _peak_rss_bytes()
+    peak = mem["peak_rss_bytes"]
     mem["predicted_matches_allocated"] = mem.get("predicted_buffer_bytes") == mem.get("allocated_buffer_bytes")
     mem["peak_rss_under_3GiB"] = peak < 3 * 2**30
     split = run["split"]
