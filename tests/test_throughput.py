@@ -30,7 +30,7 @@ def _run(*args: str, tmp_path: Path) -> tuple[int, dict | None, str]:
     lines = [ln for ln in proc.stdout.strip().splitlines() if ln.startswith("{")]
     result = json.loads(lines[-1]) if lines else None
     if result is not None:
-        assert json.loads(out.read_text())["frames"] == result["frames"]  # --out holds the same record
+        assert json.loads(out.read_text()) == result  # --out holds the same record
     return proc.returncode, result, proc.stderr
 
 
@@ -144,3 +144,14 @@ def test_detached_critic_context_restores_requires_grad():
     assert all(p.grad is None for p in loss.critic_parameters())
     assert all(p.requires_grad for p in loss.critic_parameters())  # the critic trains again afterwards
     assert all(p.grad is not None for p in loss.actor_parameters())
+
+
+def test_round_costs_interleaves_every_algorithm(tmp_path):
+    rc, r, err = _run("--workload", "W1", "--round-costs", "--blocks", "1", "--batch-size", "32", tmp_path=tmp_path)
+    assert rc == 0, err[-3000:]
+    assert set(r["algos"]) == {"maddpg", "m3ddpg", "rmaac-sequential", "rmaac-simultaneous"}
+    assert (r["workload_batches"], r["workload_rounds"]) == (80, 1200)
+    for a in r["algos"].values():
+        assert a["round_s_median"] > 0 and a["batch_s_median"] > 0
+        assert a["workload_s"] == pytest.approx(80 * a["batch_s_median"] + 1200 * a["round_s_median"])
+    assert r["algos"]["maddpg"]["ratio_vs_maddpg"] == 1.0
