@@ -35,6 +35,8 @@ Examples:
     python benchmarks/throughput.py --workload W1 --algo maddpg
     python benchmarks/throughput.py --workload W2 --algo rmaac --frames 6000 --json
     python benchmarks/throughput.py --workload W3 --algo maddpg --frames 25000 --out w3.json
+    python benchmarks/throughput.py --workload W1 --round-costs
+    python benchmarks/throughput.py --workload W1 --algo maddpg --profile actor
 """
 
 from __future__ import annotations
@@ -443,6 +445,60 @@ def round_costs(workload: str, *, blocks: int = 5, rounds_per_block: int = 10, b
     return out
 
 
+def profile_steps(workload: str, algo: str, part: str, *, steps: int = 20, batch_size: int = 1024,
+                  top: int = 25, threads: int | None = 1) -> str:
+    """cProfile of ``steps`` optimiser steps of one loss (``part``: ``value``, ``actor`` or
+    ``adversary``) on one 1024 minibatch of a collected batch, after 3 warm-up steps; returns the
+    pstats table (internal time). Runs on older checkouts too (``PYTHONPATH=<checkout>``)."""
+    import cProfile
+    import io
+    import pstats
+
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+
+    from torchrl_mgspa.training.trainer import Trainer
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    w = WORKLOADS[workload]
+    per_batch = w["num_envs"] * MAX_STEPS
+    cfg = workload_config(workload, algo, frames=2 * per_batch, batch_size=batch_size,
+                          buffer_size=max(4 * per_batch, batch_size))
+    with tempfile.TemporaryDirectory(prefix="profile_") as tmp:
+        trainer = Trainer(cfg, Path(tmp) / "run")
+        p = trainer.parts
+        collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1,
+                              reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                              auto_register_policy_transforms=False)
+        batch = next(iter(collector)).reshape(-1)
+        collector.shutdown()
+        stored = getattr(trainer, "_stored", None)
+        trainer.buffer.extend(stored(batch) if stored else batch.exclude("collector"))
+        sample = trainer.buffer.sample()
+        fn, opt = {"value": ("loss_value", "critic"), "actor": ("loss_actor", "actor"),
+                   "adversary": ("loss_adversary", "adversary")}[part]
+        if opt not in p.optimizers:
+            raise ValueError(f"--profile {part} needs an algorithm with that loss; {algo} has {sorted(p.optimizers)}")
+
+        def step():
+            loss, _ = getattr(p.loss, fn)(sample)
+            trainer._step(fn, loss, opt)
+
+        for _ in range(3):
+            step()
+        prof = cProfile.Profile()
+        prof.enable()
+        for _ in range(steps):
+            step()
+        prof.disable()
+        trainer.logger.finish()
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(top)
+    return out.getvalue()
+
+
 def _cpu_model() -> str | None:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -505,6 +561,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--round-costs", action="store_true",
                         help="instead of a run: every algorithm's round and batch cost, interleaved (see round_costs)")
     parser.add_argument("--blocks", type=int, default=5, help="--round-costs: alternating blocks per algorithm")
+    parser.add_argument("--profile", choices=("value", "actor", "adversary"), default=None,
+                        help="instead of a run: cProfile of 20 steps of this loss (see profile_steps)")
     parser.add_argument("--json", action="store_true", help="print one JSON line (the result) on stdout")
     parser.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
     args = parser.parse_args(argv)
@@ -520,6 +578,16 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
     frames = QUICK_FRAMES[args.workload] if args.quick else args.frames
+    if args.profile is not None:
+        try:
+            with contextlib.redirect_stdout(sys.stderr):
+                table = profile_steps(args.workload, args.algo, args.profile, batch_size=args.batch_size,
+                                      threads=args.threads or None)
+        except ValueError as err:
+            print(f"throughput: error: {err}", file=sys.stderr)
+            return 2
+        print(table)
+        return 0
     if args.round_costs:
         if args.blocks < 1:
             print(f"throughput: error: --blocks must be >= 1, got {args.blocks}", file=sys.stderr)

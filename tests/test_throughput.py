@@ -155,3 +155,13 @@ def test_round_costs_interleaves_every_algorithm(tmp_path):
         assert a["round_s_median"] > 0 and a["batch_s_median"] > 0
         assert a["workload_s"] == pytest.approx(80 * a["batch_s_median"] + 1200 * a["round_s_median"])
     assert r["algos"]["maddpg"]["ratio_vs_maddpg"] == 1.0
+
+
+def test_profile_mode_prints_the_hot_path():
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W1", "--algo", "maddpg", "--profile", "actor",
+                           "--batch-size", "32"], capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "function calls" in proc.stdout and "run_backward" in proc.stdout
+    bad = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W1", "--algo", "maddpg", "--profile", "adversary",
+                          "--batch-size", "32"], capture_output=True, text=True, timeout=240)
+    assert bad.returncode == 2 and "needs an algorithm with that loss" in bad.stderr
