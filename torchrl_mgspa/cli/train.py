@@ -23,6 +23,7 @@ _FIELDS = {
     "warmup_frames": "warmup_frames", "action_noise": "action_noise",
     "adversary_noise": "adversary_noise", "max_grad_norm": "max_grad_norm", "eps_opp": "eps_opp",
     "eps_team": "eps_team", "checkpoint_every": "checkpoint_every", "actor_reg": "actor_reg",
+    "adversary_update": "adversary_update",
 }
 
 
@@ -74,6 +75,8 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--eps-team", type=float, default=d.eps_team, help="M3DDPG step for teammates")
     p.add_argument("--actor-reg", type=float, default=d.actor_reg,
                    help="penalty on the actors' pre-squash outputs (openai/maddpg's 1e-3); 0 disables")
+    p.add_argument("--adversary-update", choices=("simultaneous", "sequential"), default=d.adversary_update,
+                   help="RMAAC: actor and state-adversary steps at the same point (the paper's Algorithm) or one after the other")
     p.add_argument("--no-reg", action="store_true", help="RMAAC without the regulariser through π (the public code)")
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="episodes; 0 = only at exit")
     p.add_argument("--no-save-buffer", action="store_true", help="do not checkpoint the replay buffer")

@@ -17,8 +17,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModuleBase
 from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
-from torchrl.modules import MultiAgentMLP
 
+from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
 from torchrl_mgspa.perturbations import PerturbationSet, validate_sigma
 
 __all__ = ["StateAdversary", "make_state_adversaries"]
@@ -134,7 +134,8 @@ class StateAdversary(TensorDictModuleBase):
         self.share_params = bool(share_params)
         self.stochastic = bool(stochastic)
         self.default_exploration_type = default_exploration_type
-        self.net = MultiAgentMLP(
+        # FusedMultiAgentMLP: MultiAgentMLP's parameters and state dict, batched matmuls instead of vmap.
+        self.net = FusedMultiAgentMLP(
             n_agent_inputs=obs_dim,
             n_agent_outputs=2 * obs_dim if stochastic else obs_dim,
             n_agents=n_agents,

@@ -85,9 +85,9 @@ class TrainConfig:
         reg: RMAAC's regulariser path through the agent's policy (``False`` = the public code).
         actor_reg: weight of openai/maddpg's penalty on the actors' pre-squash outputs (keeps the
             deterministic actors out of tanh saturation; 0 disables it).
-        adversary_update: RMAAC's actor and state-adversary steps, ``"sequential"`` (the adversary
-            step sees the just-updated actor) or ``"simultaneous"`` (both gradients at the same
-            point, as the paper's Algorithm writes them, from one forward/backward pass: cheaper).
+        adversary_update: RMAAC's actor and state-adversary steps, ``"simultaneous"`` (default: both
+            gradients at the same point, as the paper's Algorithm writes them, from one
+            forward/backward pass) or ``"sequential"`` (the adversary step sees the just-updated actor).
         checkpoint_every: episodes between checkpoints (``0`` = only at exit).
         save_buffer: checkpoint the replay buffer too (exact resume).
         log_trajectories: log per-step true/perceived positions (off in training by default).
@@ -125,7 +125,7 @@ class TrainConfig:
     eps_team: float = 1e-5
     reg: bool = True
     actor_reg: float = 1e-3
-    adversary_update: str = "sequential"
+    adversary_update: str = "simultaneous"
     checkpoint_every: int = 500
     save_buffer: bool = True
     log_trajectories: bool = False
