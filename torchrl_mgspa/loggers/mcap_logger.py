@@ -369,18 +369,20 @@ class MCAPLogger(Logger):
         return time.monotonic() - self._t0
 
     # ------------------------------------------------------- project API
-    def log_episode(self, record: Mapping[str, Any], *, topic: str = "/train/episode") -> None:
+    def log_episode(self, record: Mapping[str, Any], *, topic: str = "/train/episode", flush: bool = True) -> None:
         """Write one finished episode and flush (the episode then survives a SIGKILL).
 
         Args:
             record: an :data:`EPISODE_SCHEMA` record (see :func:`episode_record`); ``wall_time`` is
                 filled in if absent.
             topic: ``"/train/episode"`` or ``"/eval/episode"``.
+            flush: ``False`` defers the flush to the caller, for episodes that end together (a
+                vectorised env's batch): flush once after the last of them.
         """
         if topic not in EPISODE_TOPICS:
             raise ValueError(f"topic must be one of {EPISODE_TOPICS}; got {topic!r} (use log_record for others)")
         record = self._checked(record, _EPISODE_KEYS, ("episode", "frames", "reward", "team_reward"), "episode")
-        self._write(topic, record, flush=True)
+        self._write(topic, record, flush=flush)
 
     def log_update(self, record: Mapping[str, Any]) -> None:
         """Write one update round (:data:`UPDATE_SCHEMA`, see :func:`update_record`) on ``/train/update``."""

@@ -320,8 +320,11 @@ class Trainer:
         episodes = batch.unbind(0) if batch.batch_dims == 2 else [batch]
         self.frames += batch.numel()
         self.buffer.extend(self._stored(batch.reshape(-1)))
-        for ep in episodes:
-            self._log_episode(ep)
+        # A vectorised batch's episodes all end together: one flush after the last keeps every one
+        # of them crash-safe at a fraction of the cost (60 envs: 60 flushes -> 1).
+        for ep in episodes[:-1]:
+            self._log_episode(ep, flush=False)
+        self._log_episode(episodes[-1])
         self.frames_since_update += batch.numel()
         while self.frames >= cfg.warmup_frames and self.frames_since_update >= cfg.frames_per_update:
             self.frames_since_update -= cfg.frames_per_update
@@ -336,12 +339,12 @@ class Trainer:
             keys = self._stored_keys = list(self.parts.loss.in_keys) + [("next", "done"), ("next", "terminated")]
         return transitions.select(*keys, strict=False)
 
-    def _log_episode(self, ep: TensorDictBase) -> None:
+    def _log_episode(self, ep: TensorDictBase, *, flush: bool = True) -> None:
         from torchrl_mgspa.loggers import episode_record_from_tensordict
 
         rec = episode_record_from_tensordict(ep, episode=self.episodes, frames=self.frames,
                                              groups=list(self.parts.specs), perturbation_norm=self.config.norm)
-        self.logger.log_episode(rec)
+        self.logger.log_episode(rec, flush=flush)
         self.episodes += 1
         mean_team = sum(rec["team_reward"].values()) / len(rec["team_reward"])
         self.recent.append(mean_team)
