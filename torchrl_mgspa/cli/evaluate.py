@@ -43,6 +43,9 @@ def register(subparsers, name: str) -> None:
                    help="plateau rule: stop when the moving-average improvement is below this fraction (default 0.02)")
     w.add_argument("--br-window", type=int, default=None, help="plateau rule: rounds per moving average (default 5)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads; the 2x64 networks gain nothing from more, and on a busy "
+                        "2-core machine 2 threads made collection 8x slower")
     p.set_defaults(func=_run)
 
 
@@ -78,7 +81,13 @@ def _run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
     if not (run_dir / "config.json").is_file():
         raise ValueError(f"RUN_DIR {run_dir} is not a training run (no config.json)")
+    if args.threads < 1:
+        raise ValueError(f"--threads must be an integer >= 1; got {args.threads}")
+    import torch
+
     from torchrl_mgspa.evaluation import evaluate
+
+    torch.set_num_threads(args.threads)
 
     options = attack_options_from_args(args)
     log = Path(args.log) if args.log else _default_log(run_dir, args.attack, args.seed)

@@ -83,6 +83,9 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--out", default=None, help="run directory (default runs/ALGO-SCENARIO-sSEED)")
     p.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads; the 2x64 networks gain nothing from more, and on a busy "
+                        "2-core machine 2 threads made collection 8x slower")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -104,8 +107,14 @@ def _run(args: argparse.Namespace) -> int:
         config = config_from_args(args)
         run_dir = Path(args.out or f"runs/{config.algo}-{config.scenario}-s{config.seed}")
         resume = False
+    if args.threads < 1:
+        raise ValueError(f"--threads must be an integer >= 1; got {args.threads}")
     # Everything above is cheap and validated; only now pay for importing the training stack.
+    import torch
+
     from torchrl_mgspa.training.trainer import Trainer, TrainingStopped
+
+    torch.set_num_threads(args.threads)
 
     trainer = Trainer(config, run_dir, progress=not (args.no_progress or args.json), resume=resume)
     try:
