@@ -285,6 +285,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--workloads", nargs="+", default=list(WORKLOADS), choices=WORKLOADS)
     parser.add_argument("--repeats", type=int, default=3, help="A/B pairs per workload (>= 1)")
     parser.add_argument("--out", type=Path, default=Path("peer_benchmarl.json"))
+    parser.add_argument("--share-params", action="store_true",
+                        help="our side with one network per group, as BenchMARL's MADDPG shares its policy and critic")
     parser.add_argument("--quick", action="store_true", help="toy sizes: W1 12k, W2 3k frames")
     parser.add_argument("--peer-only", action="store_true", help="run only the BenchMARL side")
     parser.add_argument("--venv", type=Path, default=DEFAULT_VENV)
@@ -341,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
                 "peer": [peer_python, str(RUNNER), "--workload", workload, *quick],
                 "ours": [
                     sys.executable, str(OURS), "--workload", workload, "--algo", "maddpg",
-                    "--json", *quick,
+                    "--json", *quick, *(["--share-params"] if args.share_params else []),
                 ],
             }
             sides = ("peer",) if args.peer_only else ("peer", "ours")

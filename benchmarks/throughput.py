@@ -77,7 +77,7 @@ def _log(msg: str) -> None:
 
 def workload_config(workload: str, algo: str, *, frames: int | None = None, batch_size: int = 1024,
                     buffer_size: int = 1_000_000, seed: int = 0, warmup_frames: int | None = None,
-                    adversary_update: str = "sequential"):
+                    adversary_update: str = "simultaneous", share_params: bool = False):
     """The :class:`~torchrl_mgspa.training.TrainConfig` of ``workload`` for ``algo``.
 
     Args:
@@ -88,7 +88,7 @@ def workload_config(workload: str, algo: str, *, frames: int | None = None, batc
         frames: run length; rounded down to whole collector batches (``num_envs`` × 25 frames).
         batch_size / buffer_size / seed: as in TrainConfig.
         warmup_frames: overrides the workload's warm-up (toy runs of W3).
-        adversary_update: RMAAC's ``"sequential"`` (default) or ``"simultaneous"`` actor and
+        adversary_update: RMAAC's ``"simultaneous"`` (default, as TrainConfig) or ``"sequential"`` actor and
             state-adversary steps (TrainConfig.adversary_update).
     """
     from torchrl_mgspa.training import TrainConfig
@@ -108,8 +108,8 @@ def workload_config(workload: str, algo: str, *, frames: int | None = None, batc
         critic_steps=w["critic_steps"], frames_per_update=w["frames_per_update"],
         warmup_frames=w["warmup_frames"] if warmup_frames is None else warmup_frames,
         checkpoint_every=0, save_buffer=False,
-        # passed only when it matters, so the script also drives a checkout older than the option
-        **({"adversary_update": adversary_update} if adversary_update != "sequential" else {}),
+        adversary_update=adversary_update,
+        share_params=share_params,
     )
 
 
@@ -318,7 +318,7 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
 def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_size: int = 1024,
                  buffer_size: int = 1_000_000, seed: int = 0, alone_fraction: float = 0.1,
                  warmup_frames: int | None = None, threads: int | None = 1,
-                 adversary_update: str = "sequential") -> dict[str, Any]:
+                 adversary_update: str = "simultaneous", share_params: bool = False) -> dict[str, Any]:
     """Runs one workload and returns the result record (see the module docstring)."""
     import torch
 
@@ -327,7 +327,8 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         # these 64-wide matmuls are too small to gain from a second thread.
         torch.set_num_threads(threads)
     cfg = workload_config(workload, algo, frames=frames, batch_size=batch_size, buffer_size=buffer_size,
-                          seed=seed, warmup_frames=warmup_frames, adversary_update=adversary_update)
+                          seed=seed, warmup_frames=warmup_frames, adversary_update=adversary_update,
+                          share_params=share_params)
     with tempfile.TemporaryDirectory(prefix="throughput_") as tmp:
         run = _instrumented_run(cfg, Path(tmp) / "run")
         trainer = run.pop("_trainer")
@@ -553,7 +554,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--buffer-size", type=int, default=1_000_000)
     parser.add_argument("--warmup-frames", type=int, default=None, help="override the warm-up (W3 toy runs)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--adversary-update", choices=("sequential", "simultaneous"), default="sequential",
+    parser.add_argument("--share-params", action="store_true",
+                        help="one network per group (BenchMARL's MADDPG default) instead of one per agent")
+    parser.add_argument("--adversary-update", choices=("sequential", "simultaneous"), default="simultaneous",
                         help="RMAAC's actor/state-adversary steps (TrainConfig.adversary_update)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0: torch's default)")
     parser.add_argument("--alone-fraction", type=float, default=0.1,
@@ -611,7 +614,7 @@ def main(argv: list[str] | None = None) -> int:
             result = run_workload(args.workload, args.algo, frames=frames, batch_size=args.batch_size,
                                   buffer_size=args.buffer_size, seed=args.seed, alone_fraction=args.alone_fraction,
                                   warmup_frames=args.warmup_frames, threads=args.threads or None,
-                                  adversary_update=args.adversary_update)
+                                  adversary_update=args.adversary_update, share_params=args.share_params)
     except ValueError as err:
         print(f"throughput: error: {err}", file=sys.stderr)
         return 2

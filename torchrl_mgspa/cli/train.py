@@ -65,6 +65,8 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--iterations", type=int, default=d.iterations, help="actor/adversary steps per critic step")
     p.add_argument("--hidden", type=int, default=d.hidden)
     p.add_argument("--depth", type=int, default=d.depth)
+    p.add_argument("--share-params", action="store_true",
+                   help="one network per group (actors, critics, state adversaries) instead of one per agent")
     p.add_argument("--frames-per-update", type=int, default=d.frames_per_update)
     p.add_argument("--critic-steps", type=int, default=d.critic_steps)
     p.add_argument("--warmup-frames", type=int, default=d.warmup_frames)
@@ -93,7 +95,7 @@ def register(subparsers, name: str) -> None:
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The TrainConfig of parsed ``mgspa train`` arguments (validation happens in TrainConfig)."""
     kw = {field: getattr(args, flag) for flag, field in _FIELDS.items()}
-    return TrainConfig(reg=not args.no_reg, save_buffer=not args.no_save_buffer, **kw)
+    return TrainConfig(reg=not args.no_reg, save_buffer=not args.no_save_buffer, share_params=args.share_params, **kw)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -111,6 +111,7 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
     if config.has_state_adversaries:
         adversaries = {
             g: StateAdversary(psets[g], group=g, n_agents=s.n_agents, obs_dim=s.obs_dim, num_cells=cells,
+                              share_params=config.share_params,
                               exploration_sigma=config.adversary_noise * config.epsilon, device=config.device)
             for g, s in base_specs.items()
         }
@@ -120,10 +121,12 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
     # Actors read the perturbed observation (stacked for history policies); critics the true one.
     obs_key = "observation_history" if config.history > 1 else "observation"
     actor_specs = group_specs(env, obs_key=obs_key)
-    actors = make_actors(actor_specs, num_cells=cells, obs_key=obs_key, device=config.device)
+    actors = make_actors(actor_specs, num_cells=cells, obs_key=obs_key, share_params=config.share_params,
+                         device=config.device)
     exploration = make_exploration(actor_specs, sigma_init=config.action_noise, device=config.device)
     policy = TensorDictSequential(*[m for g in actor_specs for m in (actors[g], exploration[g])])
     critics = make_critics(base_specs, with_perturbation=config.algo == "rmaac", num_cells=cells,
+                           share_params=config.share_params,
                            device=config.device)
     loss = _make_loss(config, actors, critics, adversaries, psets)
     loss.make_value_estimator(gamma=config.gamma)

@@ -75,6 +75,8 @@ class TrainConfig:
         tau: soft target-update rate.
         iterations: actor (and state-adversary) gradient steps per critic step.
         hidden: hidden units per layer; depth: hidden layers.
+        share_params: one network per group for the actors, critics and state adversaries
+            (BenchMARL's default) instead of one per agent (the paper's MADDPG, the default).
         frames_per_update: env frames collected between two update rounds.
         critic_steps: critic gradient steps per update round.
         warmup_frames: frames collected before the first update.
@@ -115,6 +117,7 @@ class TrainConfig:
     iterations: int = 20
     hidden: int = 64
     depth: int = 2
+    share_params: bool = False
     frames_per_update: int = 100
     critic_steps: int = 1
     warmup_frames: int = 1024 * 25
@@ -164,6 +167,9 @@ class TrainConfig:
         _finite("actor_reg", self.actor_reg, low=0)
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size ({self.batch_size}) must be <= buffer_size ({self.buffer_size})")
+        for name in ("share_params", "reg", "save_buffer", "log_trajectories"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False; got {getattr(self, name)!r}")
         if not isinstance(self.scenario_kwargs, dict):
             raise ValueError(f"scenario_kwargs must be a dict; got {type(self.scenario_kwargs).__name__}")
 
