@@ -165,3 +165,23 @@ def test_profile_mode_prints_the_hot_path():
     bad = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W1", "--algo", "maddpg", "--profile", "adversary",
                           "--batch-size", "32"], capture_output=True, text=True, timeout=240)
     assert bad.returncode == 2 and "needs an algorithm with that loss" in bad.stderr
+
+
+def test_shared_params_identical_rows_are_evaluated_once_with_the_same_values_and_gradients():
+    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+
+    torch.manual_seed(0)
+    net = FusedMultiAgentMLP(n_agent_inputs=7, n_agent_outputs=1, n_agents=3, centralized=False,
+                             share_params=True, depth=2, num_cells=16)
+    row = torch.randn(5, 7, requires_grad=True)
+    seen = []
+    hook = net._empty_net.register_forward_pre_hook(lambda mod, args: seen.append(tuple(args[0].shape)))
+    fast = net(row.unsqueeze(-2).expand(5, 3, 7))  # stride 0: the one-row path
+    slow = net(row.unsqueeze(-2).repeat(1, 3, 1))  # materialised copies: torchrl's own shared path
+    hook.remove()
+    assert seen == [(5, 7), (5, 3, 7)]  # the identical rows were evaluated once
+    assert fast.shape == slow.shape == (5, 3, 1)
+    assert torch.allclose(fast, slow, atol=1e-6)
+    g_fast = torch.autograd.grad((fast * torch.arange(1.0, 4.0).view(1, 3, 1)).sum(), [row, *net.parameters()])
+    g_slow = torch.autograd.grad((slow * torch.arange(1.0, 4.0).view(1, 3, 1)).sum(), [row, *net.parameters()])
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_fast, g_slow))

@@ -297,3 +297,13 @@ def test_vmas_backend_trains_vectorised_and_evaluates(tmp_path):
 
     res = evaluate(out, attack="trained", episodes=2)
     assert set(res["teams"]) == {"adversary", "agent"}
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "rmaac"])
+def test_shared_parameters_train(tmp_path, algo):
+    tr = Trainer(toy(algo, share_params=True, episodes=4), tmp_path / "run")
+    n_shared = sum(p.numel() for p in tr.parts.loss.actor_parameters())
+    per_agent = Trainer(toy(algo, episodes=4), tmp_path / "other")
+    assert 3 * n_shared == sum(p.numel() for p in per_agent.parts.loss.actor_parameters())
+    summary = tr.run()
+    assert summary["update_rounds"] > 0 and math.isfinite(summary["recent_mean_reward"])

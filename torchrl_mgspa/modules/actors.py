@@ -45,7 +45,9 @@ class FusedMultiAgentMLP(MultiAgentMLP):
     every agent (an ``expand`` along the agent dimension, stride 0 — a centralised critic's joint
     vector) runs the first layer as a single ``(B, D) @ (D, n·out)`` matmul.
 
-    Anything else (shared parameters, centralised input, several inputs) falls back to the parent.
+    With shared parameters, an input whose rows are identical (stride 0) is evaluated once and the
+    output expanded to every agent. Anything else (other shared-parameter inputs, centralised input,
+    several inputs) falls back to the parent.
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -63,6 +65,15 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         self._plan = plan if (plan and not self.share_params and not self.centralized and self.agent_dim == -2) else None
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        if self.share_params and not self.centralized and len(inputs) == 1 and self.agent_dim == -2:
+            x = inputs[0]
+            if x.ndim >= 2 and x.shape[-2] == self.n_agents and x.stride(-2) == 0:
+                # Shared parameters and identical rows (a centralised critic's joint vector in the
+                # critic loss): every agent's output is the same, so compute one row and expand it.
+                # The expand's backward sums the agents' gradients, as n identical rows would.
+                with self.params.to_module(self._empty_net, preserve_module_state=False):
+                    out = self._empty_net(x.select(-2, 0))
+                return out.unsqueeze(-2).expand(*x.shape[:-2], self.n_agents, out.shape[-1])
         if self._plan is None or len(inputs) != 1:
             return super().forward(*inputs)
         x = inputs[0]
