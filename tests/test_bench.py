@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.machinery
 import json
 import math
 import sys
@@ -84,6 +85,10 @@ def test_local_process_pool(tmp_path):
 
 def _fake_ray(calls):
     mod = types.ModuleType("ray")
+    # torchrl probes importlib.util.find_spec("ray") when its modules are first imported, which
+    # raises on a module without a spec: give the fake one, so the test does not depend on whether
+    # an earlier test in the same worker imported torchrl already.
+    mod.__spec__ = importlib.machinery.ModuleSpec("ray", loader=None)
     state = {"init": False}
 
     class Ref:
