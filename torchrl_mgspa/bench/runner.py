@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -26,16 +25,10 @@ BACKENDS = ("local", "ray")
 
 
 def versions() -> dict[str, str]:
-    """Versions of the stack a result was produced with."""
-    from importlib import metadata
+    """Versions of the stack a result was produced with (the same record the MCAP logs carry)."""
+    from torchrl_mgspa.loggers import collect_versions
 
-    out = {"python": sys.version.split()[0]}
-    for pkg in ("torch", "torchrl", "tensordict", "mpe2", "pettingzoo", "vmas", "torchrl_mgspa"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
+    return collect_versions()
 
 
 def job_file(out_dir: str | Path, job_id: str) -> Path:
