@@ -77,7 +77,8 @@ def _log(msg: str) -> None:
 
 def workload_config(workload: str, algo: str, *, frames: int | None = None, batch_size: int = 1024,
                     buffer_size: int = 1_000_000, seed: int = 0, warmup_frames: int | None = None,
-                    adversary_update: str = "simultaneous", share_params: bool = False):
+                    adversary_update: str = "simultaneous", share_params: bool = False,
+                    other_actions: str = "buffer"):
     """The :class:`~torchrl_mgspa.training.TrainConfig` of ``workload`` for ``algo``.
 
     Args:
@@ -90,6 +91,7 @@ def workload_config(workload: str, algo: str, *, frames: int | None = None, batc
         warmup_frames: overrides the workload's warm-up (toy runs of W3).
         adversary_update: RMAAC's ``"simultaneous"`` (default, as TrainConfig) or ``"sequential"`` actor and
             state-adversary steps (TrainConfig.adversary_update).
+        share_params / other_actions: as in TrainConfig (BenchMARL's MADDPG: ``True`` / ``"policy"``).
     """
     from torchrl_mgspa.training import TrainConfig
 
@@ -110,6 +112,7 @@ def workload_config(workload: str, algo: str, *, frames: int | None = None, batc
         checkpoint_every=0, save_buffer=False,
         adversary_update=adversary_update,
         share_params=share_params,
+        **({"other_actions": other_actions} if other_actions != "buffer" else {}),
     )
 
 
@@ -318,7 +321,8 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
 def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_size: int = 1024,
                  buffer_size: int = 1_000_000, seed: int = 0, alone_fraction: float = 0.1,
                  warmup_frames: int | None = None, threads: int | None = 1,
-                 adversary_update: str = "simultaneous", share_params: bool = False) -> dict[str, Any]:
+                 adversary_update: str = "simultaneous", share_params: bool = False,
+                 other_actions: str = "buffer") -> dict[str, Any]:
     """Runs one workload and returns the result record (see the module docstring)."""
     import torch
 
@@ -328,7 +332,7 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         torch.set_num_threads(threads)
     cfg = workload_config(workload, algo, frames=frames, batch_size=batch_size, buffer_size=buffer_size,
                           seed=seed, warmup_frames=warmup_frames, adversary_update=adversary_update,
-                          share_params=share_params)
+                          share_params=share_params, other_actions=other_actions)
     with tempfile.TemporaryDirectory(prefix="throughput_") as tmp:
         run = _instrumented_run(cfg, Path(tmp) / "run")
         trainer = run.pop("_trainer")
@@ -347,6 +351,8 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         "workload": workload,
         "algo": algo,
         "adversary_update": getattr(cfg, "adversary_update", "sequential") if algo == "rmaac" else None,
+        "share_params": share_params,
+        "other_actions": other_actions,
         "frames": run["frames"],
         "episodes": run["episodes"],
         "wall_s": wall,
@@ -558,6 +564,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                         help="one network per group (BenchMARL's MADDPG default) instead of one per agent")
     parser.add_argument("--adversary-update", choices=("sequential", "simultaneous"), default="simultaneous",
                         help="RMAAC's actor/state-adversary steps (TrainConfig.adversary_update)")
+    parser.add_argument("--other-actions", choices=("buffer", "policy"), default="buffer",
+                        help="MADDPG's actor loss: the other agents' actions from the sample (Lowe et al.) or "
+                             "from their current policies (BenchMARL's MADDPG; TrainConfig.other_actions)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0: torch's default)")
     parser.add_argument("--alone-fraction", type=float, default=0.1,
                         help="share of the run's work measured again part by part (0 disables)")
@@ -614,7 +623,8 @@ def main(argv: list[str] | None = None) -> int:
             result = run_workload(args.workload, args.algo, frames=frames, batch_size=args.batch_size,
                                   buffer_size=args.buffer_size, seed=args.seed, alone_fraction=args.alone_fraction,
                                   warmup_frames=args.warmup_frames, threads=args.threads or None,
-                                  adversary_update=args.adversary_update, share_params=args.share_params)
+                                  adversary_update=args.adversary_update, share_params=args.share_params,
+                                  other_actions=args.other_actions)
     except ValueError as err:
         print(f"throughput: error: {err}", file=sys.stderr)
         return 2

@@ -168,6 +168,8 @@ def test_profile_mode_prints_the_hot_path():
 
 
 def test_shared_params_identical_rows_are_evaluated_once_with_the_same_values_and_gradients():
+    from torchrl.modules import MultiAgentMLP
+
     from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
 
     torch.manual_seed(0)
@@ -175,13 +177,15 @@ def test_shared_params_identical_rows_are_evaluated_once_with_the_same_values_an
                              share_params=True, depth=2, num_cells=16)
     row = torch.randn(5, 7, requires_grad=True)
     seen = []
-    hook = net._empty_net.register_forward_pre_hook(lambda mod, args: seen.append(tuple(args[0].shape)))
+    inner = net._shared_forward
+    net._shared_forward = lambda x: (seen.append(tuple(x.shape)), inner(x))[1]
     fast = net(row.unsqueeze(-2).expand(5, 3, 7))  # stride 0: the one-row path
-    slow = net(row.unsqueeze(-2).repeat(1, 3, 1))  # materialised copies: torchrl's own shared path
-    hook.remove()
+    rows = net(row.unsqueeze(-2).repeat(1, 3, 1))  # materialised copies: the direct shared path
+    del net._shared_forward
+    slow = MultiAgentMLP.forward(net, row.unsqueeze(-2).repeat(1, 3, 1))  # torchrl's own shared path
     assert seen == [(5, 7), (5, 3, 7)]  # the identical rows were evaluated once
-    assert fast.shape == slow.shape == (5, 3, 1)
-    assert torch.allclose(fast, slow, atol=1e-6)
+    assert fast.shape == slow.shape == rows.shape == (5, 3, 1)
+    assert torch.allclose(fast, slow, atol=1e-6) and torch.allclose(rows, slow, atol=1e-6)
     g_fast = torch.autograd.grad((fast * torch.arange(1.0, 4.0).view(1, 3, 1)).sum(), [row, *net.parameters()])
     g_slow = torch.autograd.grad((slow * torch.arange(1.0, 4.0).view(1, 3, 1)).sum(), [row, *net.parameters()])
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_fast, g_slow))

@@ -23,7 +23,7 @@ _FIELDS = {
     "warmup_frames": "warmup_frames", "action_noise": "action_noise",
     "adversary_noise": "adversary_noise", "max_grad_norm": "max_grad_norm", "eps_opp": "eps_opp",
     "eps_team": "eps_team", "checkpoint_every": "checkpoint_every", "actor_reg": "actor_reg",
-    "adversary_update": "adversary_update",
+    "adversary_update": "adversary_update", "other_actions": "other_actions",
 }
 
 
@@ -79,6 +79,9 @@ def register(subparsers, name: str) -> None:
                    help="penalty on the actors' pre-squash outputs (openai/maddpg's 1e-3); 0 disables")
     p.add_argument("--adversary-update", choices=("simultaneous", "sequential"), default=d.adversary_update,
                    help="RMAAC: actor and state-adversary steps at the same point (the paper's Algorithm) or one after the other")
+    p.add_argument("--other-actions", choices=("buffer", "policy"), default=d.other_actions,
+                   help="MADDPG's actor loss: the other agents' actions from the replay sample (Lowe et al.) "
+                        "or from their current policies (torchrl's DDPG, BenchMARL)")
     p.add_argument("--no-reg", action="store_true", help="RMAAC without the regulariser through π (the public code)")
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="episodes; 0 = only at exit")
     p.add_argument("--no-save-buffer", action="store_true", help="do not checkpoint the replay buffer")

@@ -62,18 +62,34 @@ class FusedMultiAgentMLP(MultiAgentMLP):
                 plan = []
                 break
         # Only the plain Linear/activation stack of torchrl's MLP is fused.
-        self._plan = plan if (plan and not self.share_params and not self.centralized and self.agent_dim == -2) else None
+        fusable = bool(plan) and not self.centralized and self.agent_dim == -2
+        self._plan = plan if fusable and not self.share_params else None
+        self._shared_plan = plan if fusable and self.share_params else None
+
+    def _shared_forward(self, x: torch.Tensor) -> torch.Tensor:
+        # The parent runs the shared net under ``params.to_module(...)`` on every call; its
+        # tensordict bookkeeping costs about as much as a 2x64 layer, so read the (possibly
+        # swapped-in target) parameters directly.
+        params = self.params
+        h = x
+        for kind, item in self._shared_plan:
+            if kind == "act":
+                h = item(h)
+            else:
+                h = torch.nn.functional.linear(h, params.get((item, "weight")), params.get((item, "bias")))
+        return h
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        if self.share_params and not self.centralized and len(inputs) == 1 and self.agent_dim == -2:
+        if self._shared_plan is not None and len(inputs) == 1:
             x = inputs[0]
-            if x.ndim >= 2 and x.shape[-2] == self.n_agents and x.stride(-2) == 0:
-                # Shared parameters and identical rows (a centralised critic's joint vector in the
-                # critic loss): every agent's output is the same, so compute one row and expand it.
-                # The expand's backward sums the agents' gradients, as n identical rows would.
-                with self.params.to_module(self._empty_net, preserve_module_state=False):
-                    out = self._empty_net(x.select(-2, 0))
-                return out.unsqueeze(-2).expand(*x.shape[:-2], self.n_agents, out.shape[-1])
+            if x.ndim >= 2 and x.shape[-2] == self.n_agents:
+                if x.stride(-2) == 0:
+                    # Identical rows (a centralised critic's joint vector): every agent's output is
+                    # the same, so compute one row and expand it. The expand's backward sums the
+                    # agents' gradients, as n identical rows would.
+                    out = self._shared_forward(x.select(-2, 0))
+                    return out.unsqueeze(-2).expand(*x.shape[:-2], self.n_agents, out.shape[-1])
+                return self._shared_forward(x)
         if self._plan is None or len(inputs) != 1:
             return super().forward(*inputs)
         x = inputs[0]

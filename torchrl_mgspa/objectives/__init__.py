@@ -10,5 +10,6 @@ from __future__ import annotations
 from torchrl_mgspa.objectives.m3ddpg import M3DDPGLoss
 from torchrl_mgspa.objectives.maddpg import MADDPGLoss
 from torchrl_mgspa.objectives.rmaac import RMAACLoss
+from torchrl_mgspa.objectives.soft_update import FlatSoftUpdate
 
-__all__ = ["M3DDPGLoss", "MADDPGLoss", "RMAACLoss"]
+__all__ = ["FlatSoftUpdate", "M3DDPGLoss", "MADDPGLoss", "RMAACLoss"]

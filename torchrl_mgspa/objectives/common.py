@@ -47,15 +47,35 @@ def replace_own(rows: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
     return torch.where(eye, own.unsqueeze(-3), rows)
 
 
+class _ScaleGrad(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, scale: float) -> torch.Tensor:
+        ctx.scale = scale
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        return grad * ctx.scale, None
+
+
+def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
+    """``x`` itself in the forward pass (bit for bit); its gradient multiplied by ``scale``."""
+    return _ScaleGrad.apply(x, scale)
+
+
 def as_rows(x: torch.Tensor, n_rows: int) -> torch.Tensor:
     """``(*B, n_h, d)`` -> ``(*B, n_rows, n_h, d)``: the same joint entry for every critic agent."""
     return x.unsqueeze(-3).expand(*x.shape[:-2], n_rows, *x.shape[-2:])
 
 
+def _grad_leaves(params: TensorDictParams) -> list[torch.Tensor]:
+    return [p for p in params.values(True, True) if isinstance(p, torch.Tensor) and p.requires_grad]
+
+
 @contextlib.contextmanager
-def _frozen(params: TensorDictParams) -> Iterator[None]:
+def _frozen(params: TensorDictParams, leaves: list[torch.Tensor] | None = None) -> Iterator[None]:
     """The live parameters with ``requires_grad`` off: the same values as ``params.detach()``."""
-    leaves = [p for p in params.values(True, True) if isinstance(p, torch.Tensor) and p.requires_grad]
+    leaves = _grad_leaves(params) if leaves is None else leaves
     for p in leaves:
         p.requires_grad_(False)
     try:
@@ -279,7 +299,12 @@ class MultiGroupLoss(LossModule):
             if params is live:
                 return contextlib.nullcontext()
             if detached is not None and params is cache.get(detached):
-                return _frozen(live)
+                # The leaf list is taken once per parameter set (walking the tensordict every call
+                # costs ~0.1 ms); it is the set of trainable tensors, fixed at construction.
+                leaves = self.__dict__.setdefault("_frozen_leaves", {})
+                if not leaves.get(name):  # (not cached while frozen already: it would be empty)
+                    leaves[name] = _grad_leaves(live)
+                return _frozen(live, leaves[name])
         return None
 
     #: module name -> the ``_cache_values`` key of its detached parameters (torchrl's naming)

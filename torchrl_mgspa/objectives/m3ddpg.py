@@ -151,7 +151,7 @@ class M3DDPGLoss(MADDPGLoss):
         moved = self.minimax_actions(g, nxt, {k: joint[k] for k in self._action_key_groups()}, target=True)
         return {**joint, **moved}
 
-    def _actor_action_inputs(self, g, tensordict, own):
+    def _actor_action_inputs(self, g, tensordict, own, current=None):
         keys = self._action_key_groups()
         own_key = self._gk(g, self.tensor_keys.action)
         base = {k: tensordict.get(k) for k in keys}

@@ -9,9 +9,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_mgspa.objectives.common import MultiGroupLoss, as_rows, replace_own
+from torchrl_mgspa.objectives.common import MultiGroupLoss, as_rows, replace_own, scale_grad
 
-__all__ = ["MADDPGLoss"]
+__all__ = ["MADDPGLoss", "OTHER_ACTIONS"]
+
+#: accepted values of ``MADDPGLoss(other_actions=...)``
+OTHER_ACTIONS = ("buffer", "policy")
 
 
 class MADDPGLoss(MultiGroupLoss):
@@ -50,6 +53,12 @@ class MADDPGLoss(MultiGroupLoss):
         loss_function: ``"l2"`` (default), ``"l1"`` or ``"smooth_l1"`` for the critic.
         actor_reg: weight of openai/maddpg's actor regulariser Σ_i mean(pre-squash output²)
             (default 1e-3, as there; 0 disables it). Keeps the tanh out of saturation.
+        other_actions: where the actor loss takes the OTHER agents' actions from. ``"buffer"``
+            (default): the replay sample's, as in Lowe et al. and openai/maddpg. ``"policy"``: every
+            agent's current-policy action π_j(o_j) (detached: agent i's network still gets only
+            ∂q_i/∂a_i), which is what torchrl's DDPG loss and BenchMARL's MADDPG do. With a
+            shared-parameter critic (``make_critics(..., share_params=True)``) every agent's row is
+            then the same joint vector, so the critic runs once per sample instead of once per agent.
 
     Per-step call pattern (the paper's Algorithm: one critic step, then K "iteration steps" of the
     actors, then the soft target update)::
@@ -103,15 +112,33 @@ class MADDPGLoss(MultiGroupLoss):
         *,
         loss_function: str = "l2",
         actor_reg: float = 1e-3,
+        other_actions: str = "buffer",
     ) -> None:
+        if other_actions not in OTHER_ACTIONS:
+            raise ValueError(f"other_actions must be one of {', '.join(map(repr, OTHER_ACTIONS))}, got {other_actions!r}")
         super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg)
+        self.other_actions = other_actions
 
     # ------------------------------------------------------------------ hook (M3DDPG overrides it)
-    def _actor_action_inputs(self, g: str, tensordict: TensorDictBase, own: torch.Tensor) -> dict[NestedKey, torch.Tensor]:
-        """Critic-g action inputs of the actor loss: row i has a_i = π_i(o_i), the others from the buffer."""
+    def _actor_action_inputs(
+        self, g: str, tensordict: TensorDictBase, own: torch.Tensor, current: Mapping[str, torch.Tensor] | None = None
+    ) -> dict[NestedKey, torch.Tensor]:
+        """Critic-g action inputs of the actor loss: row i has a_i = π_i(o_i), the others from the
+        buffer (``other_actions="buffer"``) or from ``current``, every group's policy actions."""
         key = self._gk(g, self.tensor_keys.action)
-        buffer = tensordict.get(key)
-        return {key: replace_own(as_rows(buffer, own.shape[-2]), own)}
+        if self.other_actions == "buffer":
+            return {key: replace_own(as_rows(tensordict.get(key), own.shape[-2]), own)}
+        inputs = {self._gk(h, self.tensor_keys.action): a.detach() for h, a in current.items() if h != g}
+        n = own.shape[-2]
+        if getattr(getattr(self.value_network[g], "net", None), "share_params", False):
+            # Every row is the same joint vector, so (with shared critic parameters) every q_i is the
+            # same function of it: hand the critic ONE vector (it then runs once per sample) and
+            # scale the gradient into the actions by 1/n. Slot k then receives (1/n)·Σ_i ∂q_i/∂a_k =
+            # ∂q_k/∂a_k, exactly what the per-row form (row i: only a_i live) gives it.
+            inputs[key] = scale_grad(own, 1.0 / n)
+        else:
+            inputs[key] = replace_own(as_rows(own.detach(), n), own)
+        return inputs
 
     # ------------------------------------------------------------------ losses
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
@@ -130,7 +157,7 @@ class MADDPGLoss(MultiGroupLoss):
         total = 0.0
         meta: dict = {}
         for g in self.groups:
-            inputs = self._actor_action_inputs(g, tensordict, own[g])
+            inputs = self._actor_action_inputs(g, tensordict, own[g], own)
             q = self._q(self._cached_detached_value_params, g, tensordict, inputs)
             total = total - self._reduce_per_agent(q, nb)
             meta[g] = {"actor_value": q.detach().mean()}

@@ -20,6 +20,7 @@ from torchrl_mgspa.envs import make_env
 from torchrl_mgspa.modules.actors import GroupSpec, group_specs, make_actors, make_exploration
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.modules.critics import make_critics
+from torchrl_mgspa.objectives.soft_update import FlatSoftUpdate
 from torchrl_mgspa.perturbations import PerturbationSet
 from torchrl_mgspa.training.config import TrainConfig
 from torchrl_mgspa.transforms import StatePerturbation, history_transform
@@ -139,7 +140,7 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
     }
     if adversaries:
         optimizers["adversary"] = torch.optim.Adam(list(loss.adversary_parameters()), lr=config.adv_lr, **fused)
-    updater = SoftUpdate(loss, tau=config.tau)
+    updater = FlatSoftUpdate(loss, tau=config.tau)
     return Components(env=env, specs=base_specs, psets=psets, actors=actors, adversaries=adversaries,
                       exploration=exploration, policy=policy, loss=loss, optimizers=optimizers, updater=updater)
 
@@ -158,7 +159,7 @@ def _make_loss(config, actors, critics, adversaries, psets):
     import torchrl_mgspa.objectives as objectives
 
     if config.algo == "maddpg":
-        return objectives.MADDPGLoss(actors, critics, actor_reg=config.actor_reg)
+        return objectives.MADDPGLoss(actors, critics, actor_reg=config.actor_reg, other_actions=config.other_actions)
     if config.algo == "m3ddpg":
         return objectives.M3DDPGLoss(actors, critics, epsilon_opponent=config.eps_opp, epsilon_team=config.eps_team,
                                      teams=m3ddpg_teams(list(actors)), actor_reg=config.actor_reg)

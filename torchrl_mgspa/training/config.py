@@ -17,13 +17,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ALGOS", "BACKENDS", "NORMS", "PERTURBATIONS", "TrainConfig"]
+__all__ = ["ALGOS", "BACKENDS", "NORMS", "OTHER_ACTIONS", "PERTURBATIONS", "TrainConfig"]
 
 ALGOS = ("rmaac", "maddpg", "m3ddpg")
 BACKENDS = ("mpe2", "vmas")
 PERTURBATIONS = ("linear", "gaussian")
 NORMS = ("linf", "l2")
 ADVERSARY_UPDATES = ("sequential", "simultaneous")
+OTHER_ACTIONS = ("buffer", "policy")
 
 
 def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
@@ -90,6 +91,10 @@ class TrainConfig:
         adversary_update: RMAAC's actor and state-adversary steps, ``"simultaneous"`` (default: both
             gradients at the same point, as the paper's Algorithm writes them, from one
             forward/backward pass) or ``"sequential"`` (the adversary step sees the just-updated actor).
+        other_actions: MADDPG's actor loss takes the other agents' actions from the replay sample
+            (``"buffer"``, Lowe et al., the default) or from their current policies (``"policy"``,
+            torchrl's DDPG and BenchMARL's MADDPG; with ``share_params`` the critic then runs once per
+            sample in the actor loss instead of once per agent).
         checkpoint_every: episodes between checkpoints (``0`` = only at exit).
         save_buffer: checkpoint the replay buffer too (exact resume).
         log_trajectories: log per-step true/perceived positions (off in training by default).
@@ -129,6 +134,7 @@ class TrainConfig:
     reg: bool = True
     actor_reg: float = 1e-3
     adversary_update: str = "simultaneous"
+    other_actions: str = "buffer"
     checkpoint_every: int = 500
     save_buffer: bool = True
     log_trajectories: bool = False
@@ -141,6 +147,10 @@ class TrainConfig:
         _choice("perturbation", self.perturbation, PERTURBATIONS)
         _choice("norm", self.norm, NORMS)
         _choice("adversary_update", self.adversary_update, ADVERSARY_UPDATES)
+        _choice("other_actions", self.other_actions, OTHER_ACTIONS)
+        if self.other_actions != "buffer" and self.algo != "maddpg":
+            raise ValueError(f"other_actions={self.other_actions!r} is a MADDPG option; algo {self.algo!r} "
+                             f"takes the other agents' actions from the buffer (other_actions='buffer')")
         if not isinstance(self.scenario, str) or not self.scenario:
             raise ValueError(f"scenario must be a non-empty string; got {self.scenario!r}")
         from torchrl_mgspa.envs.scenarios import resolve_scenario  # cheap: no torch import
