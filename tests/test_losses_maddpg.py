@@ -10,7 +10,7 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_mgspa.modules.actors import GroupSpec, make_actors, make_collector_policy
 from torchrl_mgspa.modules.critics import make_critics
-from torchrl_mgspa.objectives import MADDPGLoss
+from torchrl_mgspa.objectives import FlatSoftUpdate, MADDPGLoss
 from torchrl_mgspa.objectives.synthetic import random_batch
 
 # simple_adversary's layout: MPE adversary (predator) group of 1 agent (obs 8), agent group of 2 (obs 10).
@@ -142,11 +142,12 @@ def test_per_agent_gradients_are_independent():
     assert all(gr.abs().flatten(1).sum(1).gt(0).all() for gr in grads.values())
 
 
+@pytest.mark.parametrize("updater_cls", [SoftUpdate, FlatSoftUpdate], ids=["torchrl", "flat"])
 @pytest.mark.parametrize("specs", [MIXED, SINGLE], ids=["mixed", "single"])
-def test_targets_follow_soft_update(specs):
+def test_targets_follow_soft_update(specs, updater_cls):
     loss, _, _ = _loss(specs)
     tau = 0.2
-    updater = SoftUpdate(loss, tau=tau)
+    updater = updater_cls(loss, tau=tau)
     opt = torch.optim.Adam(loss.actor_parameters() + loss.critic_parameters(), lr=0.05)
     batch = random_batch(specs, 16)
     for name in ("actor_network", "value_network"):
@@ -160,12 +161,14 @@ def test_targets_follow_soft_update(specs):
         online = getattr(loss, f"{n}_params").data
         assert not torch.allclose(torch.cat([v.flatten() for v in online.values(True, True)]),
                                   torch.cat([v.flatten() for v in old_targets[n].values(True, True)]))
-    updater.step()
-    for n, old in old_targets.items():
-        online = getattr(loss, f"{n}_params").data
-        new = getattr(loss, f"target_{n}_params").data
-        for key, v in new.items(True, True):
-            torch.testing.assert_close(v, (1 - tau) * old[key] + tau * online[key])
+    for _ in range(2):  # twice: FlatSoftUpdate's lists are taken at the first step
+        old_targets = {n: getattr(loss, f"target_{n}_params").data.clone() for n in old_targets}
+        updater.step()
+        for n, old in old_targets.items():
+            online = getattr(loss, f"{n}_params").data
+            new = getattr(loss, f"target_{n}_params").data
+            for key, v in new.items(True, True):
+                torch.testing.assert_close(v, (1 - tau) * old[key] + tau * online[key])
 
 
 def test_collector_policy_shares_the_trained_parameters():
