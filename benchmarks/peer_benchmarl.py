@@ -287,6 +287,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("peer_benchmarl.json"))
     parser.add_argument("--share-params", action="store_true",
                         help="our side with one network per group, as BenchMARL's MADDPG shares its policy and critic")
+    parser.add_argument("--other-actions", choices=("buffer", "policy"), default="buffer",
+                        help="our MADDPG's actor loss: the other agents' actions from the sample (Lowe et al.) or "
+                             "from their current policies, as BenchMARL's MADDPG does (TrainConfig.other_actions)")
     parser.add_argument("--quick", action="store_true", help="toy sizes: W1 12k, W2 3k frames")
     parser.add_argument("--peer-only", action="store_true", help="run only the BenchMARL side")
     parser.add_argument("--venv", type=Path, default=DEFAULT_VENV)
@@ -344,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
                 "ours": [
                     sys.executable, str(OURS), "--workload", workload, "--algo", "maddpg",
                     "--json", *quick, *(["--share-params"] if args.share_params else []),
+                    *(["--other-actions", args.other_actions] if args.other_actions != "buffer" else []),
                 ],
             }
             sides = ("peer",) if args.peer_only else ("peer", "ours")

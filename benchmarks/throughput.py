@@ -29,7 +29,8 @@ of parts minus 1 (issue 6: at most 15 %).
 Memory: the buffer's size is computed before the run (bytes per stored transition × capacity)
 and the whole storage is written once right after its first write (``prefault``), so the peak
 RSS (``ru_maxrss``) is that of a FULL 1e6-transition buffer even on a short run; the benchmark
-checks the storage's real size against the prediction.
+checks the storage's real size against the prediction. The prefault is not part of training, so
+``wall_s`` (and every per-second figure) leaves it out; ``wall_incl_prefault_s`` has it.
 
 Examples:
     python benchmarks/throughput.py --workload W1 --algo maddpg
@@ -339,7 +340,11 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         per_round = cfg.critic_steps + cfg.iterations * (2 if "adversary" in trainer.parts.optimizers else 1)
         # (simultaneous: 2 optimizer steps from one backward, still counted as 2)
         alone = _parts_alone(cfg, run, alone_fraction) if alone_fraction > 0 else None
-    wall = run["wall_s"]
+    # The prefault is this benchmark's own step (the Trainer never writes unused buffer slots), done
+    # only so that the peak RSS is a full buffer's: it is left out of the training wall time that
+    # the throughput figures use, and reported beside it.
+    wall_incl_prefault = run["wall_s"]
+    wall = wall_incl_prefault - run["split"]["prefault_s"]
     mem = run["memory"]
     mem["peak_rss_bytes_incl_parts_alone"] = _peak_rss_bytes()
     peak = mem["peak_rss_bytes"]
@@ -356,6 +361,7 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         "frames": run["frames"],
         "episodes": run["episodes"],
         "wall_s": wall,
+        "wall_incl_prefault_s": wall_incl_prefault,
         "frames_per_s": run["frames"] / wall,
         "update_rounds": run["update_rounds"],
         "optimizer_steps": run["update_rounds"] * per_round,
