@@ -17,6 +17,7 @@ _EXPORTS = {
     "BACKENDS": "factory",
     "group_map_from_names": "factory",
     "make_env": "factory",
+    "MPE2VecEnv": "mpe2_vec",
     "GroupDone": "group_done",
     "GroupInfo": "info",
     "groups_of": "info",
@@ -47,4 +48,5 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from torchrl_mgspa.envs.factory import BACKENDS, group_map_from_names, make_env
     from torchrl_mgspa.envs.group_done import GroupDone
     from torchrl_mgspa.envs.info import GroupInfo, groups_of, scenario_info
+    from torchrl_mgspa.envs.mpe2_vec import MPE2VecEnv
     from torchrl_mgspa.envs.scenarios import SCENARIOS, ScenarioSpec, list_scenarios, resolve_scenario

@@ -10,9 +10,11 @@ with the same group names (mpe2's name prefixes: ``"agent"``, ``"adversary"``, `
 
 Differences that remain (see docs/environments.md):
 
-* batch: mpe2 runs one env per process step; ``num_envs > 1`` stacks copies in a torchrl
-  :class:`~torchrl.envs.SerialEnv` (batch ``(num_envs,)``); ``num_envs == 1`` is the bare wrapper
-  (batch ``()``). VMAS is vectorised: batch ``(num_envs,)`` always.
+* batch: mpe2 runs one env per process step; ``num_envs > 1`` stacks copies (batch
+  ``(num_envs,)``) in :class:`~torchrl_mgspa.envs.MPE2VecEnv` (``vectorized=True``, the default)
+  or torchrl's :class:`~torchrl.envs.SerialEnv` (``vectorized=False``), which agree entry by entry;
+  ``num_envs == 1`` is the bare wrapper (batch ``()``). VMAS is vectorised: batch ``(num_envs,)``
+  always.
 * actions: mpe2's continuous action is ``Box(0, 1)`` over (no-op, ±x, ±y[, comm]); VMAS's is a force
   in ``[-1, 1]²`` (plus comm where the task has one). Observation sizes mostly agree but not always.
 * truncation: VMAS marks the horizon as *terminated*; here VMAS is built without a horizon and a
@@ -110,10 +112,20 @@ def _make_one_mpe2(module, kwargs: dict, *, max_steps: int, seed: int | None, de
         return PettingZooWrapper(pz_env, use_mask=False, categorical_actions=False, seed=seed, device=device)
 
 
-def _make_mpe2(spec, *, num_envs, seed, max_steps, device, scenario_kwargs) -> EnvBase:
+def _make_mpe2(spec, *, num_envs, seed, max_steps, device, scenario_kwargs, vectorized=True) -> EnvBase:
     module, kwargs = _mpe2_kwargs(spec, scenario_kwargs)
     if num_envs == 1:
         return _make_one_mpe2(module, kwargs, max_steps=max_steps, seed=seed, device=device)
+    if vectorized:
+        from torchrl_mgspa.envs.mpe2_vec import MPE2VecEnv
+
+        # Same specs, seeds and rollouts as the SerialEnv below (tests/test_mpe2_vec.py), without
+        # its ~1 ms per copy and step of wrapper overhead.
+        try:
+            return MPE2VecEnv(module, num_envs=num_envs, max_steps=max_steps, seed=seed, device=device, **kwargs)
+        except (AssertionError, TypeError) as err:
+            # mpe2 checks its keyword values with bare asserts
+            raise ValueError(f"invalid scenario keywords {kwargs} for {module.__name__}: {err}") from err
     # SerialEnv, not ParallelEnv: on a 2-core machine the worker processes cost more than the
     # ~1 ms a PettingZoo step takes, and process start-up adds seconds. Each copy gets seed + i.
     fns = [
@@ -166,6 +178,7 @@ def make_env(
     seed: int | None = None,
     max_steps: int = 25,
     device: str | torch.device = "cpu",
+    vectorized: bool = True,
     **scenario_kwargs: Any,
 ) -> EnvBase:
     """Build a particle environment with continuous actions and one nested entry per agent group.
@@ -177,12 +190,17 @@ def make_env(
         backend: ``"mpe2"`` (PettingZoo through torchrl's PettingZooWrapper) or ``"vmas"``
             (vectorised, needs the ``vmas`` extra).
         num_envs: number of environments in the batch. mpe2: ``1`` gives an unbatched env, more
-            gives a :class:`~torchrl.envs.SerialEnv` of copies seeded ``seed, seed+1, ...``; VMAS:
-            the vectorised batch size.
+            gives a batch of copies seeded ``seed, seed+1, ...`` (see ``vectorized``); VMAS: the
+            vectorised batch size.
         seed: seed of the first reset (and of the copies' resets that follow it); ``None``: unseeded.
         max_steps: episode length; the step that reaches it is flagged ``truncated`` (not
             ``terminated``) on both backends.
         device: the device of the returned tensors (VMAS also simulates there).
+        vectorized: mpe2 with ``num_envs > 1`` only: ``True`` steps the copies in one
+            :class:`~torchrl_mgspa.envs.MPE2VecEnv` (one TensorDict a step), ``False`` in torchrl's
+            :class:`~torchrl.envs.SerialEnv` of PettingZooWrappers. Both give the same specs and,
+            for the same seed and actions, the same rollouts; the first is several times faster.
+            Ignored for ``num_envs == 1`` (a bare PettingZooWrapper) and for VMAS.
         **scenario_kwargs: keyword arguments of the backend's scenario, overriding the table's
             (mpe2: ``parallel_env``'s, e.g. ``N=4``; VMAS: the scenario's, e.g. ``n_agents=4``).
 
@@ -190,8 +208,8 @@ def make_env(
         a torchrl :class:`~torchrl.envs.EnvBase`.
 
     Raises:
-        ValueError: unknown ``scenario`` or ``backend``, ``num_envs`` or ``max_steps`` below 1, or a
-            scenario keyword the backend does not know.
+        ValueError: unknown ``scenario`` or ``backend``, ``num_envs`` or ``max_steps`` below 1,
+            ``vectorized`` not a bool, or a scenario keyword the backend does not know.
         ImportError: ``backend="vmas"`` without vmas installed.
 
     Examples:
@@ -210,7 +228,11 @@ def make_env(
     _check_positive_int("max_steps", max_steps)
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
         raise ValueError(f"seed must be an integer or None, got {seed!r}")
+    if not isinstance(vectorized, bool):
+        raise ValueError(f"vectorized must be True or False, got {vectorized!r}")
     spec = resolve_scenario(scenario)
-    build = _make_mpe2 if backend == "mpe2" else _make_vmas
-    return build(spec, num_envs=num_envs, seed=seed, max_steps=max_steps, device=torch.device(device),
-                 scenario_kwargs=scenario_kwargs)
+    common = dict(num_envs=num_envs, seed=seed, max_steps=max_steps, device=torch.device(device),
+                  scenario_kwargs=scenario_kwargs)
+    if backend == "mpe2":
+        return _make_mpe2(spec, vectorized=vectorized, **common)
+    return _make_vmas(spec, **common)

@@ -1,0 +1,301 @@
+"""``MPE2VecEnv``: ``num_envs`` copies of one mpe2 scenario stepped in one process, one TensorDict a step.
+
+Written by hand because torchrl has no vectorised PettingZoo wrapper: the only batched path is a
+:class:`~torchrl.envs.SerialEnv` of :class:`~torchrl.envs.libs.pettingzoo.PettingZooWrapper` s, and
+on CN with 4 copies that adds about 1 ms per copy and step on top of the ~0.3 ms mpe2 itself takes
+(per-agent ``spec.encode`` and ``torch.tensor`` calls, a deepcopy of every observation dict for
+action masks mpe2 does not have, one TensorDict per copy, then SerialEnv's buffer copies). Here the
+copies' outputs are written into a few numpy arrays per step and wrapped once as tensors.
+
+It is a drop-in for that path, checked entry by entry in tests/test_mpe2_vec.py:
+
+* the same specs (built with the same torchrl conversion of the gymnasium spaces) and group map;
+* the same seeding: copy ``i`` is reset once with ``seed + i`` when it is built (what
+  PettingZooWrapper's construction does), later resets draw from each copy's own generator;
+  :meth:`set_seed` chains the seeds as :meth:`SerialEnv.set_seed <torchrl.envs.SerialEnv.set_seed>`
+  does (``seed``, ``seed_generator(seed)``, ...);
+* partial resets through ``"_reset"`` and partial steps through ``"_step"`` touch only the masked
+  copies, and what the other rows carry is what SerialEnv puts there.
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl._utils import seed_generator
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.libs.gym import _gym_to_torchrl_spec_transform, set_gym_backend
+from torchrl.envs.utils import _aggregate_end_of_traj
+
+__all__ = ["MPE2VecEnv"]
+
+
+def _pettingzoo_group_map(agent_names: list[str]) -> dict[str, list[str]]:
+    # PettingZooWrapper._get_default_group_map for parallel envs, verbatim in effect: "name_<int>"
+    # joins group "name", any other name is a group of its own.
+    groups: dict[str, list[str]] = {}
+    for name in agent_names:
+        parts = name.split("_")
+        try:
+            int(parts[-1])
+            follows = len(parts) > 1
+        except ValueError:
+            follows = False
+        group = "_".join(parts[:-1]) if follows else name
+        groups.setdefault(group, []).append(name)
+    return groups
+
+
+def _bool_spec(shape: tuple[int, ...], device) -> Categorical:
+    return Categorical(n=2, shape=torch.Size(shape), dtype=torch.bool, device=device)
+
+
+class MPE2VecEnv(EnvBase):
+    """``num_envs`` PettingZoo parallel envs of one mpe2 scenario with batch size ``(num_envs,)``.
+
+    The layout is PettingZooWrapper's (``use_mask=False``, continuous actions), batched: per group
+    ``g`` of ``n`` agents ``(g, "observation")`` ``(num_envs, n, obs_dim)``, ``(g, "action")``,
+    ``("next", g, "reward")`` ``(num_envs, n, 1)``, ``(g, "done" | "terminated" | "truncated")``
+    ``(num_envs, n, 1)``, and root flags ``(num_envs, 1)`` that are the any-reduction over all
+    agents.
+
+    Args:
+        module: an mpe2 scenario module (``mpe2.simple_spread_v3``) or its import path.
+
+    Keyword Args:
+        num_envs: the number of copies (>= 1).
+        max_steps: episode length, mpe2's ``max_cycles``: the step that reaches it is ``truncated``.
+        seed: copy ``i`` is first reset with ``seed + i``; ``None``: unseeded.
+        device: the device of the returned tensors (mpe2 itself runs in numpy).
+        **scenario_kwargs: keywords of the module's ``parallel_env`` (e.g. ``N=4``).
+
+    Examples:
+        >>> import mpe2.simple_spread_v3 as cn
+        >>> env = MPE2VecEnv(cn, num_envs=4, seed=0)
+        >>> env.group_map
+        {'agent': ['agent_0', 'agent_1', 'agent_2']}
+        >>> env.rollout(25, break_when_any_done=False)["next", "agent", "reward"].shape
+        torch.Size([4, 25, 3, 1])
+    """
+
+    def __init__(
+        self,
+        module: ModuleType | str,
+        *,
+        num_envs: int,
+        max_steps: int = 25,
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+        **scenario_kwargs: Any,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if isinstance(module, str):
+            module = importlib.import_module(module)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]), allow_done_after_reset=True)
+        self.num_envs = num_envs
+        self.seed = seed
+        self._envs = [module.parallel_env(continuous_actions=True, max_cycles=max_steps, **scenario_kwargs)
+                      for _ in range(num_envs)]
+        for i, env in enumerate(self._envs):
+            env.reset(seed=None if seed is None else seed + i)
+        first = self._envs[0]
+        self.possible_agents = list(first.possible_agents)
+        self.group_map = _pettingzoo_group_map(self.possible_agents)
+        self._make_specs(first)
+        self._make_layout()
+
+    # ------------------------------------------------------------------ specs and layout
+    @set_gym_backend("gymnasium")
+    def _make_specs(self, env) -> None:
+        # As PettingZooWrapper._make_specs / _make_group_specs (use_mask=False), then batched as
+        # SerialEnv batches its sub-env's specs.
+        dev = self.device
+        action_spec, observation_spec, reward_spec = Composite(), Composite(), Composite()
+        done_spec = Composite({k: _bool_spec((1,), dev) for k in ("done", "terminated", "truncated")})
+        for group, agents in self.group_map.items():
+            n = len(agents)
+            action_spec[group] = torch.stack([
+                Composite({"action": _gym_to_torchrl_spec_transform(
+                    env.action_space(a), remap_state_to_observation=False, categorical_action_encoding=False,
+                    device=dev)}) for a in agents], dim=0)
+            obs = torch.stack([
+                Composite({"observation": _gym_to_torchrl_spec_transform(
+                    env.observation_space(a), remap_state_to_observation=False, device=dev)}) for a in agents],
+                dim=0)
+            if isinstance(obs["observation"], Composite):
+                raise ValueError(f"{type(env.unwrapped).__module__}: dict observations (action masks) are not "
+                                 f"supported by MPE2VecEnv; use make_env(..., vectorized=False)")
+            observation_spec[group] = obs
+            reward_spec[group] = Composite(
+                {"reward": Unbounded(shape=torch.Size((n, 1)), device=dev, dtype=torch.float32)},
+                shape=torch.Size((n,)))
+            done_spec[group] = Composite({k: _bool_spec((n, 1), dev) for k in ("done", "terminated", "truncated")},
+                                         shape=torch.Size((n,)))
+        b = self.num_envs
+        self.action_spec = action_spec.expand(b)
+        self.observation_spec = observation_spec.expand(b)
+        self.reward_spec = reward_spec.expand(b)
+        self.done_spec = done_spec.expand(b)
+
+    def _make_layout(self) -> None:
+        # Everything the hot path looks up, computed once.
+        self._groups = [(g, names, len(names), int(self.observation_spec[g, "observation"].shape[-1]))
+                        for g, names in self.group_map.items()]
+        self._action_keys = [(g, "action") for g in self.group_map]
+        self._agent_slots = [(k, j, name) for k, (g, names, _, _) in enumerate(self._groups)
+                             for j, name in enumerate(names)]
+        self._group_bs = [torch.Size((self.num_envs, n)) for _, _, n, _ in self._groups]
+        self._obs_dtype = [self.observation_spec[g, "observation"].dtype for g in self.group_map]
+        for dt in self._obs_dtype:
+            if dt != torch.float32:
+                raise ValueError(f"MPE2VecEnv expects float32 observations, got {dt}")
+        # Observations of each copy's last reset: what SerialEnv's buffers hold for the rows a
+        # partial reset leaves alone.
+        self._reset_obs = [np.zeros((self.num_envs, n, d), np.float32) for _, _, n, d in self._groups]
+        # numpy arrays become CPU tensors without a copy; other devices get one transfer per step.
+        self._on_cpu = self.device is None or self.device.type == "cpu"
+        self._td_device = self.device if self._on_cpu else None
+
+    # ------------------------------------------------------------------ the numpy generators
+    def np_random_generators(self) -> list[np.random.Generator]:
+        """Each copy's numpy Generator (mpe2 draws every reset from it), in copy order.
+
+        A seeded reset replaces a copy's Generator: read them again after :meth:`set_seed`.
+        """
+        return [env.unwrapped.np_random for env in self._envs]
+
+    # ------------------------------------------------------------------ seeding
+    def _seed_copies(self, seed: int | None, static_seed: bool) -> int | None:
+        # SerialEnv.set_seed: sub-env i gets the seed its predecessor's set_seed returned; each
+        # PettingZooWrapper.set_seed is a reset(seed=...).
+        for env in self._envs:
+            env.reset(seed=seed)
+            if seed is not None and not static_seed:
+                seed = seed_generator(seed)
+        return seed
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.seed = seed
+        self._seed_copies(seed, False)
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
+        """Reseeds copy ``i`` with the ``i``-th seed of torchrl's chain from ``seed`` (as SerialEnv does).
+
+        Returns:
+            the next seed of the chain, for another env built beside this one.
+        """
+        self.seed = seed
+        return self._seed_copies(seed, static_seed)
+
+    # ------------------------------------------------------------------ reset
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        b = self.num_envs
+        if tensordict is None:
+            rows = range(b)
+        else:
+            # SerialEnv._reset's rule: the root "_reset" if present, else all reset keys together.
+            if "_reset" in tensordict.keys():
+                mask = tensordict.get("_reset")
+            else:
+                mask = _aggregate_end_of_traj(tensordict, reset_keys=self.reset_keys)
+            if mask.ndim > 1:
+                mask = mask.reshape(b, -1).any(-1)
+            elif not mask.ndim:
+                mask = mask.expand(b)
+            rows = mask.nonzero().flatten().tolist()
+        obs = self._reset_obs
+        for i in rows:
+            observations, _ = self._envs[i].reset(**kwargs)
+            for k, j, name in self._agent_slots:
+                obs[k][i, j] = observations[name]
+        out: dict[str, Any] = {}
+        for (g, _, n, _), bs, o in zip(self._groups, self._group_bs, obs):
+            out[g] = TensorDict._new_unsafe(
+                {"observation": torch.from_numpy(o.copy()),
+                 "done": torch.zeros((b, n, 1), dtype=torch.bool),
+                 "terminated": torch.zeros((b, n, 1), dtype=torch.bool),
+                 "truncated": torch.zeros((b, n, 1), dtype=torch.bool)},
+                batch_size=bs, device=self._td_device)
+        for k in ("done", "terminated", "truncated"):
+            out[k] = torch.zeros((b, 1), dtype=torch.bool)
+        return self._finish(TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self._td_device))
+
+    def _finish(self, td: TensorDictBase) -> TensorDictBase:
+        return td if self._on_cpu else td.to(self.device)
+
+    # ------------------------------------------------------------------ step
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        b = self.num_envs
+        partial = tensordict.get("_step", None)
+        if partial is not None and bool(partial.all()):
+            partial = None
+        rows = range(b) if partial is None else partial.reshape(b).nonzero().flatten().tolist()
+        actions = [tensordict.get(key).detach().cpu().numpy() for key in self._action_keys]
+        groups = self._groups
+        obs = [np.zeros((b, n, d), np.float32) for _, _, n, d in groups]
+        rew = [np.zeros((b, n, 1), np.float32) for _, _, n, _ in groups]
+        term = [np.zeros((b, n, 1), np.bool_) for _, _, n, _ in groups]
+        trunc = [np.zeros((b, n, 1), np.bool_) for _, _, n, _ in groups]
+        root_term = np.zeros((b, 1), np.bool_)
+        root_trunc = np.zeros((b, 1), np.bool_)
+        slots = self._agent_slots
+        for i in rows:
+            observations, rewards, terminations, truncations, _ = self._envs[i].step(
+                {name: actions[k][i, j] for k, j, name in slots})
+            if len(observations) != len(slots):
+                # PettingZooWrapper(use_mask=False) refuses this too: a copy stepped past its end.
+                raise ValueError(f"copy {i} of {type(self._envs[i].unwrapped).__module__} has no live agents "
+                                 f"(stepped after its episode ended without a reset)")
+            any_term = any_trunc = False
+            for k, j, name in slots:
+                obs[k][i, j] = observations[name]
+                rew[k][i, j] = rewards[name]
+                te = terminations[name]
+                tr = truncations[name]
+                term[k][i, j] = te
+                trunc[k][i, j] = tr
+                any_term = any_term or te
+                any_trunc = any_trunc or tr
+            root_term[i] = any_term
+            root_trunc[i] = any_trunc
+        out: dict[str, Any] = {}
+        for (g, _, _, _), bs, o, r, te, tr in zip(groups, self._group_bs, obs, rew, term, trunc):
+            out[g] = TensorDict._new_unsafe(
+                {"observation": torch.from_numpy(o), "reward": torch.from_numpy(r),
+                 "done": torch.from_numpy(te | tr), "terminated": torch.from_numpy(te),
+                 "truncated": torch.from_numpy(tr)},
+                batch_size=bs, device=self._td_device)
+        out["done"] = torch.from_numpy(root_term | root_trunc)
+        out["terminated"] = torch.from_numpy(root_term)
+        out["truncated"] = torch.from_numpy(root_trunc)
+        result = self._finish(TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self._td_device))
+        if partial is not None:
+            # SerialEnv's placeholder for the rows not stepped: the input's observation and done
+            # flags, zero reward.
+            keep = ~partial.reshape(b)
+            for key in self._carried_keys:
+                prev = tensordict.get(key, None)
+                if prev is not None:
+                    result.get(key)[keep] = prev[keep].to(self.device)
+        return result
+
+    @property
+    def _carried_keys(self) -> list:
+        keys = [(g, k) for g in self.group_map for k in ("observation", "done", "terminated", "truncated")]
+        return keys + ["done", "terminated", "truncated"]
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        for env in self.__dict__.get("_envs", []):
+            env.close()
+        self.is_closed = True
+
+    def __repr__(self) -> str:
+        name = type(self._envs[0].unwrapped).__module__.rpartition(".")[0] if self.__dict__.get("_envs") else "?"
+        return f"{type(self).__name__}({name}, num_envs={self.num_envs}, groups={list(self.group_map)})"
