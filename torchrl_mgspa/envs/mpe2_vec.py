@@ -52,6 +52,11 @@ def _pettingzoo_group_map(agent_names: list[str]) -> dict[str, list[str]]:
     return groups
 
 
+def _slice(arr: np.ndarray, sl: slice | None) -> torch.Tensor:
+    # sl is None when one group holds every agent: the whole array, no copy.
+    return torch.from_numpy(arr if sl is None else np.ascontiguousarray(arr[:, sl]))
+
+
 def _bool_spec(shape: tuple[int, ...], device) -> Categorical:
     return Categorical(n=2, shape=torch.Size(shape), dtype=torch.bool, device=device)
 
@@ -151,6 +156,10 @@ class MPE2VecEnv(EnvBase):
         self._action_keys = [(g, "action") for g in self.group_map]
         self._agent_slots = [(k, j, name) for k, (g, names, _, _) in enumerate(self._groups)
                              for j, name in enumerate(names)]
+        self._agent_names = [name for _, _, name in self._agent_slots]
+        bounds = np.cumsum([0] + [n for _, _, n, _ in self._groups])
+        self._group_slices = ([None] if len(self._groups) == 1 else
+                              [slice(int(a), int(z)) for a, z in zip(bounds[:-1], bounds[1:])])
         self._group_bs = [torch.Size((self.num_envs, n)) for _, _, n, _ in self._groups]
         self._obs_dtype = [self.observation_spec[g, "observation"].dtype for g in self.group_map]
         for dt in self._obs_dtype:
@@ -238,43 +247,41 @@ class MPE2VecEnv(EnvBase):
             partial = None
         rows = range(b) if partial is None else partial.reshape(b).nonzero().flatten().tolist()
         actions = [tensordict.get(key).detach().cpu().numpy() for key in self._action_keys]
-        groups = self._groups
+        groups, slots, names = self._groups, self._agent_slots, self._agent_names
+        n_all = len(names)
         obs = [np.zeros((b, n, d), np.float32) for _, _, n, d in groups]
-        rew = [np.zeros((b, n, 1), np.float32) for _, _, n, _ in groups]
-        term = [np.zeros((b, n, 1), np.bool_) for _, _, n, _ in groups]
-        trunc = [np.zeros((b, n, 1), np.bool_) for _, _, n, _ in groups]
-        root_term = np.zeros((b, 1), np.bool_)
-        root_trunc = np.zeros((b, 1), np.bool_)
-        slots = self._agent_slots
+        # Rewards and flags of all copies and agents in one flat list each: one numpy conversion a
+        # step instead of one small write per agent.
+        rew = [0.0] * (b * n_all)
+        term = [False] * (b * n_all)
+        trunc = [False] * (b * n_all)
         for i in rows:
             observations, rewards, terminations, truncations, _ = self._envs[i].step(
                 {name: actions[k][i, j] for k, j, name in slots})
-            if len(observations) != len(slots):
+            if len(observations) != n_all:
                 # PettingZooWrapper(use_mask=False) refuses this too: a copy stepped past its end.
                 raise ValueError(f"copy {i} of {type(self._envs[i].unwrapped).__module__} has no live agents "
                                  f"(stepped after its episode ended without a reset)")
-            any_term = any_trunc = False
             for k, j, name in slots:
                 obs[k][i, j] = observations[name]
-                rew[k][i, j] = rewards[name]
-                te = terminations[name]
-                tr = truncations[name]
-                term[k][i, j] = te
-                trunc[k][i, j] = tr
-                any_term = any_term or te
-                any_trunc = any_trunc or tr
-            root_term[i] = any_term
-            root_trunc[i] = any_trunc
+            at = i * n_all
+            rew[at:at + n_all] = [rewards[name] for name in names]
+            term[at:at + n_all] = [terminations[name] for name in names]
+            trunc[at:at + n_all] = [truncations[name] for name in names]
+        rew_a = np.array(rew, np.float32).reshape(b, n_all, 1)
+        term_a = np.array(term, np.bool_).reshape(b, n_all, 1)
+        trunc_a = np.array(trunc, np.bool_).reshape(b, n_all, 1)
+        done_a = term_a | trunc_a
         out: dict[str, Any] = {}
-        for (g, _, _, _), bs, o, r, te, tr in zip(groups, self._group_bs, obs, rew, term, trunc):
+        for (g, _, _, _), bs, sl, o in zip(groups, self._group_bs, self._group_slices, obs):
             out[g] = TensorDict._new_unsafe(
-                {"observation": torch.from_numpy(o), "reward": torch.from_numpy(r),
-                 "done": torch.from_numpy(te | tr), "terminated": torch.from_numpy(te),
-                 "truncated": torch.from_numpy(tr)},
+                {"observation": torch.from_numpy(o), "reward": _slice(rew_a, sl), "done": _slice(done_a, sl),
+                 "terminated": _slice(term_a, sl), "truncated": _slice(trunc_a, sl)},
                 batch_size=bs, device=self._td_device)
-        out["done"] = torch.from_numpy(root_term | root_trunc)
-        out["terminated"] = torch.from_numpy(root_term)
-        out["truncated"] = torch.from_numpy(root_trunc)
+        # PettingZooWrapper's root flags (done_on_any for parallel envs): any agent of any group
+        out["done"] = torch.from_numpy(done_a.any(1))
+        out["terminated"] = torch.from_numpy(term_a.any(1))
+        out["truncated"] = torch.from_numpy(trunc_a.any(1))
         result = self._finish(TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self._td_device))
         if partial is not None:
             # SerialEnv's placeholder for the rows not stepped: the input's observation and done

@@ -64,6 +64,11 @@ def _env_rngs(env) -> list[Any]:
     base = env
     while isinstance(base, TransformedEnv):
         base = base.base_env
+    # MPE2VecEnv (make_env's mpe2 batch) lists its copies' generators itself; read the method from
+    # the class so that no env's attribute forwarding is involved.
+    own = getattr(type(base), "np_random_generators", None)
+    if own is not None:
+        return list(own(base))
     if isinstance(base, BatchedEnvBase):
         # SerialEnv keeps its sub-envs in _envs; read it from __dict__: attribute lookup on a SerialEnv
         # that is closed (after the collector's shutdown) or not started yet recurses without end.

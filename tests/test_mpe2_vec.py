@@ -1,0 +1,189 @@
+"""MPE2VecEnv against the path it replaces: torchrl's SerialEnv of PettingZooWrappers.
+
+Every comparison is entry by entry (``torch.equal``, so dtypes and exact floats), on the same seed and
+the same scripted actions; the off-by-one test shows these comparisons can fail.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_mgspa.envs import MPE2VecEnv, make_env
+from torchrl_mgspa.training.trainer import _env_rngs
+
+SPECS = ("full_observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec", "full_state_spec")
+
+
+def pair(scenario: str, *, num_envs: int = 3, seed: int = 0, **kw):
+    return (make_env(scenario, num_envs=num_envs, seed=seed, **kw),
+            make_env(scenario, num_envs=num_envs, seed=seed, vectorized=False, **kw))
+
+
+def scripted_actions(env, steps: int, *, seed: int = 0) -> dict[str, torch.Tensor]:
+    """(steps, *batch, n, act_dim) per group: uniform on [-0.1, 1.1], so mpe2 also clips some."""
+    gen = torch.Generator().manual_seed(seed)
+    return {g: torch.rand((steps, *spec["action"].shape), generator=gen) * 1.2 - 0.1
+            for g, spec in env.full_action_spec.items()}
+
+
+def scripted_policy(actions: dict[str, torch.Tensor]):
+    counter = itertools.count()
+
+    def policy(td):
+        t = next(counter)
+        for g, a in actions.items():
+            td.set((g, "action"), a[t].clone())
+        return td
+
+    return policy
+
+
+def assert_same(a, b):
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    assert a.batch_size == b.batch_size
+    for key in a.keys(True, True):
+        x, y = a.get(key), b.get(key)
+        assert x.dtype == y.dtype and torch.equal(x, y), key
+
+
+def rollout(env, actions, steps):
+    return env.rollout(steps, policy=scripted_policy(actions), break_when_any_done=False)
+
+
+@pytest.mark.parametrize("scenario", ["cn", "pd", "pp"])
+def test_specs_group_map_and_keys_equal_the_serial_env(scenario):
+    new, old = pair(scenario)
+    assert isinstance(new, MPE2VecEnv) and isinstance(old, SerialEnv)
+    for name in SPECS:
+        assert getattr(new, name) == getattr(old, name), name
+    assert new.batch_size == old.batch_size == (3,)
+    assert new.reset_keys == old.reset_keys and new.done_keys == old.done_keys
+    assert new.group_map == make_env(scenario).group_map  # the bare PettingZooWrapper's
+
+
+@pytest.mark.parametrize("scenario", ["cn", "pd"])  # pd: two groups of different sizes
+def test_rollout_across_episode_boundaries_equals_the_serial_env(scenario):
+    new, old = pair(scenario, seed=7)
+    actions = scripted_actions(new, 60)
+    a, b = rollout(new, actions, 60), rollout(old, actions, 60)
+    assert_same(a, b)
+    # two 25-step episodes ended inside the rollout and the copies were reset
+    assert a["next", "truncated"].squeeze(-1).sum(-1).tolist() == [2, 2, 2]
+    # after the end, the next step starts from the reset observation, not from the last one
+    assert not torch.equal(a["agent", "observation"][:, 25], a["next", "agent", "observation"][:, 24])
+
+
+def test_copy_i_is_seeded_seed_plus_i_and_an_off_by_one_seed_is_caught():
+    new = make_env("pd", num_envs=3, seed=0)
+    shifted = make_env("pd", num_envs=3, seed=1, vectorized=False)  # its copy i is our copy i + 1
+    actions = scripted_actions(new, 30)
+    a = rollout(new, actions, 30)
+    b = rollout(shifted, {g: torch.roll(x, -1, dims=1) for g, x in actions.items()}, 30)
+    assert_same(a[1:], b[:2])
+    with pytest.raises(AssertionError):
+        assert_same(a, b)
+
+
+def test_partial_reset_resets_only_the_masked_copies_like_the_serial_env():
+    new, old = pair("pd", num_envs=4, seed=3)
+    actions = scripted_actions(new, 40)
+    runs = []
+    for env in (new, old):
+        td = env.reset()
+        out = []
+        for t in range(40):
+            if t == 10:
+                before = td.clone()
+                gens = [g.bit_generator.state for g in _env_rngs(env)]
+                td.set("_reset", torch.tensor([[True], [False], [True], [False]]))
+                td = env.reset(td)
+                out.append(("reset", td.clone()))
+                if env is new:
+                    obs, prev = td["agent", "observation"], before["agent", "observation"]
+                    assert torch.equal(obs[[1, 3]], prev[[1, 3]])
+                    assert not torch.equal(obs[0], prev[0]) and not torch.equal(obs[2], prev[2])
+                    after = [g.bit_generator.state for g in _env_rngs(env)]
+                    assert [a == b for a, b in zip(after, gens)] == [False, True, False, True]
+            for g, a in actions.items():
+                td.set((g, "action"), a[t].clone())
+            step, td = env.step_and_maybe_reset(td)
+            out.append((t, step.clone()))
+        runs.append(out)
+    for (tag_a, x), (tag_b, y) in zip(*runs):
+        assert tag_a == tag_b
+        assert_same(x, y)
+    # the copies reset at step 10 end their episode 10 steps after the others (each auto-reset
+    # by step_and_maybe_reset, itself a partial reset)
+    ends = {t: s["next", "truncated"].squeeze(-1).nonzero().flatten().tolist()
+            for t, s in runs[0] if t != "reset" and s["next", "truncated"].any()}
+    assert ends == {24: [1, 3], 34: [0, 2]}
+
+
+def test_partial_step_steps_only_the_masked_copies_like_the_serial_env():
+    new, old = pair("cn", num_envs=3, seed=2)
+    actions = scripted_actions(new, 2)
+    outs = []
+    for env in (new, old):
+        td = env.reset().set(("agent", "action"), actions["agent"][0].clone())
+        td = env.step_mdp(env.step(td)).set(("agent", "action"), actions["agent"][1].clone())
+        before = td.clone()
+        td.set("_step", torch.tensor([True, False, True]))
+        outs.append(env.step(td)["next"])
+    assert_same(*outs)
+    nxt = outs[0]
+    # the copy not stepped keeps its observation and gets no reward
+    assert torch.equal(nxt["agent", "observation"][1], before["agent", "observation"][1])
+    assert not torch.equal(nxt["agent", "observation"][0], before["agent", "observation"][0])
+    assert torch.equal(nxt["agent", "reward"][1], torch.zeros(3, 1))
+
+
+def test_set_seed_chains_like_the_serial_env():
+    new, old = pair("cn", num_envs=3, seed=0)
+    assert new.set_seed(11) == old.set_seed(11)
+    actions = scripted_actions(new, 30, seed=1)
+    a, b = rollout(new, actions, 30), rollout(old, actions, 30)
+    assert_same(a, b)
+    c = make_env("cn", num_envs=3, seed=0)
+    assert not torch.equal(rollout(c, actions, 30)["agent", "observation"], a["agent", "observation"])
+
+
+@pytest.mark.parametrize("scenario", ["cn", "pp"])
+def test_check_env_specs(scenario):
+    check_env_specs(make_env(scenario, num_envs=2, seed=0))
+
+
+def test_vectorized_keyword_picks_the_env_and_rejects_non_bools():
+    assert isinstance(make_env("cn", num_envs=2), MPE2VecEnv)
+    assert isinstance(make_env("cn", num_envs=2, vectorized=False), SerialEnv)
+    single = make_env("cn", vectorized=True)
+    assert isinstance(single, PettingZooWrapper) and single.batch_size == ()
+    for bad in ("yes", 1, None):
+        with pytest.raises(ValueError, match="vectorized must be True or False"):
+            make_env("cn", num_envs=2, vectorized=bad)
+    with pytest.raises(ValueError, match="num_envs"):
+        MPE2VecEnv("mpe2.simple_spread_v3", num_envs=0)
+
+
+def test_scenario_keywords_reach_every_copy_and_bad_ones_are_refused():
+    env = make_env("cn", num_envs=2, seed=0, N=4)
+    assert env.full_observation_spec["agent", "observation"].shape[:2] == (2, 4)
+    with pytest.raises(ValueError, match="unknown scenario keyword"):
+        make_env("cn", num_envs=2, bogus=1)
+
+
+def test_trainer_sees_every_copys_generator_and_restoring_them_replays_the_resets():
+    env = TransformedEnv(make_env("cn", num_envs=3, seed=0))
+    gens = _env_rngs(env)
+    assert len(gens) == 3 and gens == env.base_env.np_random_generators()
+    states = [g.bit_generator.state for g in gens]
+    first = env.reset()["agent", "observation"]
+    for g, s in zip(_env_rngs(env), states):
+        g.bit_generator.state = s
+    assert torch.equal(env.reset()["agent", "observation"], first)
+    assert not torch.equal(env.reset()["agent", "observation"], first)
