@@ -38,8 +38,11 @@ def _check_split(r: dict) -> None:
     split, wall = r["split_s"], r["wall_s"]
     assert all(v >= 0 for k, v in split.items() if k != "other_s"), split
     # The parts are timed without overlap inside the run, so they add up to the wall time; the
-    # rest ("other": the loop's own code) is small even at toy size.
-    assert sum(split.values()) == pytest.approx(wall, rel=1e-6)
+    # rest ("other": the loop's own code) is small even at toy size. The benchmark's own buffer
+    # prefault is a part of the run's time but not of the training wall time the rates use.
+    assert sum(split.values()) == pytest.approx(r["wall_incl_prefault_s"], rel=1e-6)
+    assert wall == pytest.approx(r["wall_incl_prefault_s"] - split["prefault_s"], rel=1e-9)
+    assert split["prefault_s"] > 0
     assert -0.01 * wall <= split["other_s"] <= 0.35 * wall, split
     assert split["env_with_policy_s"] > 0 and split["gradient_s"] > 0 and split["buffer_s"] > 0
 
@@ -189,3 +192,63 @@ def test_shared_params_identical_rows_are_evaluated_once_with_the_same_values_an
     g_fast = torch.autograd.grad((fast * torch.arange(1.0, 4.0).view(1, 3, 1)).sum(), [row, *net.parameters()])
     g_slow = torch.autograd.grad((slow * torch.arange(1.0, 4.0).view(1, 3, 1)).sum(), [row, *net.parameters()])
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_fast, g_slow))
+
+
+def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
+    """The losses call target networks through a private copy holding the target tensors instead of
+    swapping them in with ``to_module`` each call; it must always compute what the swap computes."""
+    from torchrl.data import Bounded
+
+    from torchrl_mgspa.modules.actors import GroupSpec, make_actors
+    from torchrl_mgspa.modules.critics import make_critics
+    from torchrl_mgspa.objectives import FlatSoftUpdate, MADDPGLoss
+    from torchrl_mgspa.objectives.synthetic import random_batch
+
+    def specs():
+        return {"adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))), "agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5)))}
+
+    def build(seed):
+        torch.manual_seed(seed)
+        return MADDPGLoss(make_actors(specs(), num_cells=(8,)), make_critics(specs(), num_cells=(8,), state_key="observation"))
+
+    loss = build(0)
+    updater = FlatSoftUpdate(loss, tau=0.5)
+    batch = random_batch(specs(), 6)
+
+    def by_swap():
+        with loss.target_actor_network_params.to_module(loss.actor_network), \
+                loss.target_value_network_params.to_module(loss.value_network):
+            out = {}
+            for g in specs():
+                td = batch.select(*loss.actor_network[g].in_keys).copy()
+                out[g] = loss.actor_network[g](td)[g, "action"]
+            out["q"] = loss.value_network["agent"](batch.select(*loss.value_network["agent"].in_keys).copy())["agent", "state_action_value"]
+            return out
+
+    def by_copy():
+        out = loss._actions(loss.target_actor_network_params, batch)
+        out["q"] = loss._q(loss.target_value_network_params, "agent", batch, {})
+        return out
+
+    def same():
+        a, b = by_swap(), by_copy()
+        return all(torch.equal(a[k], b[k]) for k in a)
+
+    assert same()
+    with torch.no_grad():
+        for p in loss.actor_parameters() + loss.critic_parameters():
+            p.add_(torch.randn_like(p))
+    before = by_copy()
+    updater.step()
+    assert same() and not torch.equal(before["q"], by_copy()["q"])  # the copy saw the update
+    loss.load_state_dict(build(1).state_dict())
+    assert same()
+    # Replace the target leaves (what loss.to(...) does): the copy is rebuilt, not left stale.
+    target = loss.target_value_network_params
+    for key, leaf in list(target.items(True, True)):
+        target.set(key, leaf.clone() + 1.0, inplace=False)
+        assert target.get(key) is not leaf
+    assert same()
+    # and the live modules never hold target tensors
+    live_q = loss._q(loss.value_network_params, "agent", batch, {})
+    assert not torch.equal(live_q, by_copy()["q"])

@@ -9,9 +9,9 @@ critic of every agent of every group reads all groups' states and actions, so th
 
 from __future__ import annotations
 
-import math
-
 import contextlib
+import copy
+import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
@@ -307,6 +307,43 @@ class MultiGroupLoss(LossModule):
                 return _frozen(live, leaves[name])
         return None
 
+    def _target_modules(self, params: TensorDictParams) -> nn.ModuleDict | None:
+        """A private copy of the modules that HOLDS the target parameters ``params``, or None if
+        ``params`` is no target set.
+
+        ``params.to_module(...)`` around every target call costs about 0.15-0.2 ms on this machine
+        (more than a 2×64 forward at batch 8; docs/performance.md). The copy is made once: its
+        tensors are the target set's own leaves, so SoftUpdate's and ``load_state_dict``'s in-place
+        writes reach it. If the leaves are ever replaced (``loss.to(...)``), the copy is rebuilt.
+        It lives in ``__dict__``, so it is neither a submodule nor part of the state dict.
+        """
+        for name in self._DETACHED_CACHE:
+            target = self._modules.get(f"target_{name}_params")
+            if target is None or params is not target:
+                continue
+            cache = self.__dict__.setdefault("_target_copies", {})
+            entry = cache.get(name)
+            if entry is not None:
+                modules, probe_key, probe = entry
+                if target.get(probe_key) is probe:
+                    return modules
+            modules = copy.deepcopy(getattr(self, name))
+            target.to_module(modules, return_swap=False)
+            probe_key = next(iter(target.keys(True, True)))
+            cache[name] = (modules, probe_key, target.get(probe_key))
+            return modules
+        return None
+
+    def _resolve(self, modules: nn.ModuleDict, params: TensorDictParams):
+        """``(modules to call, context)`` that run ``modules`` with ``params``."""
+        ctx = self._params_context(params)
+        if ctx is not None:
+            return modules, ctx
+        copies = self._target_modules(params)
+        if copies is not None:
+            return copies, contextlib.nullcontext()
+        return modules, params.to_module(modules, preserve_module_state=False)
+
     #: module name -> the ``_cache_values`` key of its detached parameters (torchrl's naming)
     _DETACHED_CACHE = {
         "actor_network": "_cached_detached_actor_params",
@@ -328,6 +365,7 @@ class MultiGroupLoss(LossModule):
         with ``ExplorationType.DETERMINISTIC``: exploration noise (torchrl's exploration modules, the
         state adversaries' own noise) belongs to data collection, not to the losses' gradients.
         """
+        modules, ctx = self._resolve(modules, params)
         module = modules[g]
         td = TensorDict({}, batch_size=src.batch_size, device=src.device)
         for key in module.in_keys:
@@ -336,9 +374,6 @@ class MultiGroupLoss(LossModule):
                 td.set(key, value)
         for key, value in (overrides or {}).items():
             td.set(key, value)
-        ctx = self._params_context(params)
-        if ctx is None:
-            ctx = params.to_module(modules, preserve_module_state=False)
         with ctx, set_exploration_type(ExplorationType.DETERMINISTIC):
             return module(td)
 
@@ -381,14 +416,12 @@ class MultiGroupLoss(LossModule):
 
     def _q(self, params: TensorDictParams, g: str, src: TensorDictBase, overrides: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
         """q_g with ``params``: critic inputs from ``overrides`` (shared or per-row), else from ``src``."""
-        critic = self.value_network[g]
+        modules, ctx = self._resolve(self.value_network, params)
+        critic = modules[g]
         td = TensorDict({}, batch_size=src.batch_size, device=src.device)
         for key in critic.in_keys:
             key = unravel_key(key)
             td.set(key, overrides[key] if key in overrides else src.get(key))
-        ctx = self._params_context(params)
-        if ctx is None:
-            ctx = params.to_module(self.value_network, preserve_module_state=False)
         with ctx:
             critic(td)
         return td.get(self._gk(g, self.tensor_keys.state_action_value))
