@@ -6,6 +6,7 @@ the same scripted actions; the off-by-one test shows these comparisons can fail.
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import pytest
@@ -187,3 +188,61 @@ def test_trainer_sees_every_copys_generator_and_restoring_them_replays_the_reset
         g.bit_generator.state = s
     assert torch.equal(env.reset()["agent", "observation"], first)
     assert not torch.equal(env.reset()["agent", "observation"], first)
+
+
+@pytest.mark.parametrize("history", [1, 4])
+def test_training_env_stack_equals_the_serial_env_path(monkeypatch, history):
+    """State adversaries (StatePerturbation), the history transform and the exploring policy on
+    top: the same rollout on either base env."""
+    from torchrl_mgspa.training import TrainConfig
+    from torchrl_mgspa.training import build as build_mod
+
+    cfg = TrainConfig(algo="rmaac", scenario="pd", num_envs=2, history=history, episodes=4, hidden=16,
+                      batch_size=32, buffer_size=1000, seed=5)
+    new = build_mod.build_components(cfg)
+    monkeypatch.setattr(build_mod, "make_env", functools.partial(make_env, vectorized=False))
+    old = build_mod.build_components(cfg)
+    assert isinstance(new.env.base_env, MPE2VecEnv) and isinstance(old.env.base_env, SerialEnv)
+    rolls = []
+    for parts in (new, old):
+        torch.manual_seed(0)
+        rolls.append(parts.env.rollout(30, parts.policy, break_when_any_done=False))
+    assert_same(*rolls)
+    keys = set(rolls[0].keys(True, True))
+    assert ("agent", "perturbation") in keys
+    assert (("agent", "observation_history") in keys) == (history > 1)
+
+
+class _Crash(RuntimeError):
+    pass
+
+
+def test_training_on_the_vectorised_env_resumes_bit_for_bit(tmp_path, monkeypatch):
+    from torchrl_mgspa.loggers import read_mcap
+    from torchrl_mgspa.training import TrainConfig, Trainer
+    from torchrl_mgspa.training.checkpoint import load_checkpoint
+
+    cfg = TrainConfig(algo="maddpg", scenario="cn", num_envs=2, episodes=8, warmup_frames=50, batch_size=32,
+                      iterations=2, hidden=16, buffer_size=1000, checkpoint_every=4, frames_per_update=50)
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    trainer = Trainer(cfg, ref)
+    assert isinstance(trainer.parts.env.base_env, MPE2VecEnv)
+    trainer.run()
+    # the interrupted run dies in its 4th batch (episodes 7-8), after the checkpoint at episode 4
+    on_batch, seen = Trainer._on_batch, itertools.count()
+
+    def crashing(self, batch):
+        if next(seen) == 3:
+            raise _Crash
+        on_batch(self, batch)
+
+    monkeypatch.setattr(Trainer, "_on_batch", crashing)
+    with pytest.raises(_Crash):
+        Trainer(cfg, run).run()
+    monkeypatch.setattr(Trainer, "_on_batch", on_batch)
+    assert load_checkpoint(run / "checkpoint.pt")["counters"]["episodes"] == 4
+    Trainer(cfg, run, resume=True).run()
+    rewards = [[e["reward"] for e in read_mcap(d).episodes] for d in (ref, run)]
+    assert rewards[0] == rewards[1] and len(rewards[0]) == 8
+    pr, pk = (load_checkpoint(d / "checkpoint.pt")["loss"] for d in (ref, run))
+    assert all(torch.equal(pr[k], pk[k]) for k in pr)

@@ -161,16 +161,14 @@ class MPE2VecEnv(EnvBase):
         self._group_slices = ([None] if len(self._groups) == 1 else
                               [slice(int(a), int(z)) for a, z in zip(bounds[:-1], bounds[1:])])
         self._group_bs = [torch.Size((self.num_envs, n)) for _, _, n, _ in self._groups]
-        self._obs_dtype = [self.observation_spec[g, "observation"].dtype for g in self.group_map]
-        for dt in self._obs_dtype:
-            if dt != torch.float32:
-                raise ValueError(f"MPE2VecEnv expects float32 observations, got {dt}")
+        for g in self.group_map:
+            # the numpy buffers below are float32, as every mpe2 observation space is
+            dtype = self.observation_spec[g, "observation"].dtype
+            if dtype != torch.float32:
+                raise ValueError(f"MPE2VecEnv needs float32 observations; group {g!r} has {dtype}")
         # Observations of each copy's last reset: what SerialEnv's buffers hold for the rows a
         # partial reset leaves alone.
         self._reset_obs = [np.zeros((self.num_envs, n, d), np.float32) for _, _, n, d in self._groups]
-        # numpy arrays become CPU tensors without a copy; other devices get one transfer per step.
-        self._on_cpu = self.device is None or self.device.type == "cpu"
-        self._td_device = self.device if self._on_cpu else None
 
     # ------------------------------------------------------------------ the numpy generators
     def np_random_generators(self) -> list[np.random.Generator]:
@@ -236,8 +234,16 @@ class MPE2VecEnv(EnvBase):
             out[k] = torch.zeros((b, 1), dtype=torch.bool)
         return self._finish(TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self._td_device))
 
+    @property
+    def _td_device(self) -> torch.device | None:
+        # numpy arrays become CPU tensors without a copy; for another device the TensorDict is built
+        # device-less and moved once (_finish). A property, so that env.to(device) is followed.
+        dev = self.device
+        return dev if dev is None or dev.type == "cpu" else None
+
     def _finish(self, td: TensorDictBase) -> TensorDictBase:
-        return td if self._on_cpu else td.to(self.device)
+        dev = self.device
+        return td if dev is None or dev.type == "cpu" else td.to(dev)
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
