@@ -110,9 +110,13 @@ def test_seeding(backend):
     assert not torch.allclose(a[0], a[1])  # the copies of a batch are different episodes
 
 
-def test_mpe2_batch_is_a_serial_env_and_single_env_is_unbatched():
+def test_mpe2_batch_is_vectorised_or_serial_and_single_env_is_unbatched():
+    from torchrl_mgspa.envs import MPE2VecEnv
+
     env = make_env("cn", num_envs=3, seed=0)
-    assert isinstance(env, SerialEnv) and env.batch_size == (3,)
+    assert isinstance(env, MPE2VecEnv) and env.batch_size == (3,)
+    serial = make_env("cn", num_envs=3, seed=0, vectorized=False)
+    assert isinstance(serial, SerialEnv) and serial.batch_size == (3,)
     assert make_env("cn").batch_size == ()
     assert make_env("cn", backend="vmas", num_envs=1).batch_size == (1,)
 
