@@ -15,7 +15,7 @@ from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_mgspa.envs import MPE2VecEnv, make_env
+from torchrl_mgspa.envs import SCENARIOS, MPE2VecEnv, make_env
 from torchrl_mgspa.training.trainer import _env_rngs
 
 SPECS = ("full_observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec", "full_state_spec")
@@ -246,3 +246,169 @@ def test_training_on_the_vectorised_env_resumes_bit_for_bit(tmp_path, monkeypatc
     assert rewards[0] == rewards[1] and len(rewards[0]) == 8
     pr, pk = (load_checkpoint(d / "checkpoint.pt")["loss"] for d in (ref, run))
     assert all(torch.equal(pr[k], pk[k]) for k in pr)
+
+
+# ----------------------------------------------------------------------------- the direct step
+# MPE2VecEnv steps each copy's raw mpe2 env itself (not through PettingZoo's parallel/order/clip
+# wrappers) when every action of the copy is inside its Box. The tests above script actions on
+# [-0.1, 1.1], so they mostly exercise the fallback through the wrappers; these use actions inside
+# the box (what the training policy sends) and check the direct step really ran.
+
+OTHER_MPE2_MODULES = ["collect_treasure_v1", "simple_v3", "simple_crypto_v3", "simple_formation_v1",
+                      "simple_line_v1", "simple_world_comm_v3"]
+
+
+def inbox_actions(env, steps: int, *, seed: int = 0) -> dict[str, torch.Tensor]:
+    """(steps, *batch, n, act_dim) per group, uniform on [0, 1): inside mpe2's Box(0, 1)."""
+    gen = torch.Generator().manual_seed(seed)
+    return {g: torch.rand((steps, *spec["action"].shape), generator=gen)
+            for g, spec in env.full_action_spec.items()}
+
+
+def count_direct_steps(monkeypatch) -> list[int]:
+    calls = []
+    direct = MPE2VecEnv._direct_step
+
+    def counting(self, i, *args):
+        calls.append(i)
+        return direct(self, i, *args)
+
+    monkeypatch.setattr(MPE2VecEnv, "_direct_step", counting)
+    return calls
+
+
+def chain_state(env: MPE2VecEnv, i: int) -> dict:
+    """Everything the wrapper chain's step changes in copy i's raw env and in the wrappers."""
+    par = env._envs[i]
+    raw = par.unwrapped
+    return {
+        "agents": list(raw.agents), "par_agents": list(par.agents), "selection": raw.agent_selection,
+        "selector": (raw._agent_selector._current_agent, raw._agent_selector.selected_agent),
+        "skip": getattr(raw, "_skip_agent_selection", None), "steps": raw.steps,
+        "rewards": dict(raw.rewards), "cumulative": dict(raw._cumulative_rewards),
+        "terminations": dict(raw.terminations), "truncations": dict(raw.truncations),
+        "actions": [None if a is None else a.tolist() for a in raw.current_actions],
+        "world": [(e.state.p_pos.tolist(), e.state.p_vel.tolist()) for e in raw.world.entities],
+        "updated": par.aec_env._has_updated,
+    }
+
+
+@pytest.mark.parametrize("scenario", list(SCENARIOS) + OTHER_MPE2_MODULES)
+def test_direct_step_equals_the_serial_env_for_every_mpe2_scenario(scenario, monkeypatch):
+    calls = count_direct_steps(monkeypatch)
+    new, old = pair(scenario, num_envs=2, seed=3)
+    actions = inbox_actions(new, 30)
+    a, b = rollout(new, actions, 30), rollout(old, actions, 30)
+    assert_same(a, b)
+    assert len(calls) == 2 * 30  # every copy, every step, crossing the episode end at 25
+    assert a["next", "truncated"].squeeze(-1).sum(-1).tolist() == [1, 1]
+
+
+@pytest.mark.parametrize("scenario", ["pd", "cc"])  # pd: two groups; cc: communication actions
+def test_direct_step_leaves_the_wrapper_chain_in_the_state_the_chain_leaves(scenario, monkeypatch):
+    calls = count_direct_steps(monkeypatch)
+    direct, chain = (make_env(scenario, num_envs=2, seed=1) for _ in range(2))
+    chain._direct = False
+    for env in (direct, chain):
+        # copy 1 terminates after 7 steps: the termination branch and the dead-agent cleanup
+        raw = env._envs[1].unwrapped
+        raw.scenario.is_terminal = functools.partial(lambda raw, world: raw.steps == 7, raw)
+    actions = inbox_actions(direct, 30, seed=4)
+    tds = [env.reset() for env in (direct, chain)]
+    terminated, truncated = [], []
+    for t in range(30):
+        steps = []
+        for n, env in enumerate((direct, chain)):
+            for g, act in actions.items():
+                tds[n].set((g, "action"), act[t].clone())
+            step, tds[n] = env.step_and_maybe_reset(tds[n])
+            steps.append(step)
+        assert_same(*steps)
+        for i in range(2):
+            assert chain_state(direct, i) == chain_state(chain, i), (t, i)
+        terminated.append(steps[0]["next", "terminated"].flatten().tolist())
+        truncated.append(steps[0]["next", "truncated"].flatten().tolist())
+    # copy 1 terminated every 7 steps (and was reset), copy 0 ran to the 25-step truncation
+    assert [t for t, f in enumerate(terminated) if f[1]] == [6, 13, 20, 27]
+    assert [t for t, f in enumerate(terminated) if f[0]] == []
+    assert [t for t, f in enumerate(truncated) if any(f)] == [24]
+    assert len(calls) == 2 * 30
+
+
+def test_direct_step_state_at_an_episode_end_before_the_reset():
+    direct, chain = (make_env("cn", num_envs=2, seed=0) for _ in range(2))
+    chain._direct = False
+    actions = inbox_actions(direct, 25)
+    outs = []
+    for env in (direct, chain):
+        td = env.reset()
+        for t in range(25):
+            td.set(("agent", "action"), actions["agent"][t].clone())
+            td = env.step(td)
+            out = td["next"]
+            td = env.step_mdp(td)
+        outs.append(out)
+    assert_same(*outs)
+    assert outs[0]["truncated"].all()
+    for i in range(2):
+        state = chain_state(direct, i)
+        assert state == chain_state(chain, i)
+        assert state["agents"] == [] and state["par_agents"] == []  # the chain removed the dead agents
+    # and a step without reset is refused on both paths
+    for env in (direct, chain):
+        td.set(("agent", "action"), actions["agent"][0].clone())
+        with pytest.raises(ValueError, match="no live agents"):
+            env.step(td)
+
+
+def test_out_of_box_actions_go_through_the_clip_wrapper_per_copy(monkeypatch):
+    calls = count_direct_steps(monkeypatch)
+    new, old = pair("cn", num_envs=3, seed=5)
+    actions = inbox_actions(new, 30)
+    act = actions["agent"]
+    act[3, 1, 0, 2] = 1.25   # copy 1 above the box at step 3
+    act[4, 2, 2, 0] = -0.5   # copy 2 below it at step 4
+    act[5, 0, 1, 4] = 1.0 + 1e-6  # a hair above (float32): still outside
+    a, b = rollout(new, actions, 30), rollout(old, actions, 30)
+    assert_same(a, b)
+    assert len(calls) == 3 * 30 - 3
+    # the clipped action moved copy 1 as the in-box action 1.0 would have
+    clipped = act.clone()
+    clipped[3, 1, 0, 2] = 1.0
+    clipped[4, 2, 2, 0] = 0.0
+    clipped[5, 0, 1, 4] = 1.0
+    c = rollout(make_env("cn", num_envs=3, seed=5), {"agent": clipped}, 30)
+    assert torch.equal(c["next", "agent", "observation"], a["next", "agent", "observation"])
+
+
+def test_a_nan_action_is_refused_as_the_clip_wrapper_refuses_it():
+    for env in pair("cn", num_envs=2, seed=0):
+        td = env.reset()
+        action = torch.rand(2, 3, 5)
+        action[1, 2, 3] = float("nan")
+        with pytest.raises(AssertionError, match="nan action"):
+            env.step(td.set(("agent", "action"), action))
+
+
+def test_other_wrapper_chains_are_stepped_through_the_wrappers():
+    import mpe2.simple_spread_v3 as cn
+    from mpe2._mpe_utils.simple_env import SimpleEnv
+
+    from torchrl_mgspa.envs.mpe2_vec import _direct_steppable
+
+    assert _direct_steppable(cn.parallel_env(continuous_actions=True))
+    assert not _direct_steppable(cn.parallel_env(continuous_actions=True, render_mode="rgb_array"))
+    assert not _direct_steppable(cn.parallel_env(continuous_actions=False))  # AssertOutOfBounds, Discrete
+
+    class Stepping(type(cn.raw_env())):
+        def step(self, action):
+            return SimpleEnv.step(self, action)
+
+    par = cn.parallel_env(continuous_actions=True)
+    par.aec_env.env.env.__class__ = Stepping
+    assert not _direct_steppable(par)
+    env = MPE2VecEnv(cn, num_envs=2, seed=0, render_mode="rgb_array")
+    assert not env._direct
+    ref = make_env("cn", num_envs=2, seed=0)
+    actions = inbox_actions(env, 5)
+    assert_same(rollout(env, actions, 5), rollout(ref, actions, 5))

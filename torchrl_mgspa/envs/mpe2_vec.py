@@ -16,6 +16,15 @@ It is a drop-in for that path, checked entry by entry in tests/test_mpe2_vec.py:
   does (``seed``, ``seed_generator(seed)``, ...);
 * partial resets through ``"_reset"`` and partial steps through ``"_step"`` touch only the masked
   copies, and what the other rows carry is what SerialEnv puts there.
+
+A step drives each copy's raw mpe2 env (``SimpleEnv``, under PettingZoo's AEC-to-parallel, order
+and clip wrappers) directly when that is provably the same computation (:func:`_direct_steppable`):
+the wrapper chain spends about as long on its own bookkeeping (attribute forwarding through two
+wrappers per lookup, a ``last()`` per agent that computes an observation it throws away, a Box
+check per agent) as mpe2 spends on physics. What the chain does to the env's state is reproduced
+in :meth:`MPE2VecEnv._direct_step`; a copy whose actions are not all inside their Box (clipped with
+a warning by the chain, or refused when NaN) is stepped through the chain as before, and so are
+resets and the end-of-episode cleanup of dead agents.
 """
 
 from __future__ import annotations
@@ -34,6 +43,34 @@ from torchrl.envs.libs.gym import _gym_to_torchrl_spec_transform, set_gym_backen
 from torchrl.envs.utils import _aggregate_end_of_traj
 
 __all__ = ["MPE2VecEnv"]
+
+
+def _direct_steppable(par_env: Any) -> bool:
+    """Whether one parallel step of ``par_env`` may be replaced by :meth:`MPE2VecEnv._direct_step`.
+
+    True only for the exact chain mpe2's ``parallel_env`` builds for continuous actions,
+    ``aec_to_parallel_wrapper(OrderEnforcingWrapper(ClipOutOfBoundsWrapper(SimpleEnv)))``, over a
+    ``SimpleEnv`` whose ``step`` and reward bookkeeping are mpe2's / PettingZoo's own (a subclass may
+    override ``_execute_world_step``, ``observe`` or the scenario: those are called, not copied) and
+    that does not render.
+    """
+    from gymnasium.spaces import Box
+    from mpe2._mpe_utils.simple_env import SimpleEnv
+    from pettingzoo.utils.conversions import aec_to_parallel_wrapper
+    from pettingzoo.utils.env import AECEnv
+    from pettingzoo.utils.wrappers import ClipOutOfBoundsWrapper, OrderEnforcingWrapper
+
+    if type(par_env) is not aec_to_parallel_wrapper:
+        return False
+    order = par_env.aec_env
+    if type(order) is not OrderEnforcingWrapper or type(order.env) is not ClipOutOfBoundsWrapper:
+        return False
+    raw = order.env.env
+    cls = type(raw)
+    return (isinstance(raw, SimpleEnv) and cls.step is SimpleEnv.step
+            and cls._clear_rewards is AECEnv._clear_rewards and cls._accumulate_rewards is AECEnv._accumulate_rewards
+            and raw.continuous_actions and raw.render_mode is None
+            and all(type(raw.action_space(a)) is Box for a in raw.possible_agents))
 
 
 def _pettingzoo_group_map(agent_names: list[str]) -> dict[str, list[str]]:
@@ -115,6 +152,10 @@ class MPE2VecEnv(EnvBase):
         self.group_map = _pettingzoo_group_map(self.possible_agents)
         self._make_specs(first)
         self._make_layout()
+        self._raws = [env.unwrapped for env in self._envs]
+        self._direct = all(_direct_steppable(env) for env in self._envs)
+        if self._direct:
+            self._make_direct_layout(first.unwrapped)
 
     # ------------------------------------------------------------------ specs and layout
     @set_gym_backend("gymnasium")
@@ -169,6 +210,38 @@ class MPE2VecEnv(EnvBase):
         # Observations of each copy's last reset: what SerialEnv's buffers hold for the rows a
         # partial reset leaves alone.
         self._reset_obs = [np.zeros((self.num_envs, n, d), np.float32) for _, _, n, d in self._groups]
+
+    def _make_direct_layout(self, raw) -> None:
+        # What _direct_step and its Box check need: each agent's slot in raw.current_actions (mpe2's
+        # world order) and in our arrays, the agents in the order the wrapper observes them, and
+        # per group the Box bounds as arrays (n, act_dim) to check all copies at once.
+        slot_of = {name: (k, j) for k, j, name in self._agent_slots}
+        self._world_slots = [(raw._index_map[name], *slot_of[name]) for name in self.possible_agents]
+        self._obs_slots = [(name, *slot_of[name]) for name in self.possible_agents]
+        self._boxes = []
+        for (_, names, n, _), key in zip(self._groups, self._action_keys):
+            spaces = [raw.action_space(a) for a in names]
+            dtypes = {sp.dtype for sp in spaces}
+            if len(dtypes) != 1:
+                self._direct = False
+                return
+            shape = (self.num_envs, n, *spaces[0].shape)
+            self._boxes.append((dtypes.pop(), shape, np.stack([sp.low for sp in spaces]),
+                                np.stack([sp.high for sp in spaces])))
+
+    def _inside_boxes(self, actions: list[np.ndarray]) -> np.ndarray | None:
+        """Per copy: every agent's action passes ``Box.contains`` (as the clip wrapper checks it).
+
+        ``None`` when no copy may be stepped directly.
+        """
+        if not self._direct:
+            return None
+        ok = np.ones(self.num_envs, dtype=bool)
+        for a, (dtype, shape, low, high) in zip(actions, self._boxes):
+            if a.shape != shape or not np.can_cast(a.dtype, dtype):
+                return None
+            ok &= ((a >= low) & (a <= high)).reshape(self.num_envs, -1).all(1)
+        return ok
 
     # ------------------------------------------------------------------ the numpy generators
     def np_random_generators(self) -> list[np.random.Generator]:
@@ -261,13 +334,15 @@ class MPE2VecEnv(EnvBase):
         rew = [0.0] * (b * n_all)
         term = [False] * (b * n_all)
         trunc = [False] * (b * n_all)
+        direct = self._inside_boxes(actions)
         for i in rows:
+            if direct is not None and direct[i]:
+                self._direct_step(i, actions, obs, rew, term, trunc)
+                continue
             observations, rewards, terminations, truncations, _ = self._envs[i].step(
                 {name: actions[k][i, j] for k, j, name in slots})
             if len(observations) != n_all:
-                # PettingZooWrapper(use_mask=False) refuses this too: a copy stepped past its end.
-                raise ValueError(f"copy {i} of {type(self._envs[i].unwrapped).__module__} has no live agents "
-                                 f"(stepped after its episode ended without a reset)")
+                self._raise_no_live_agents(i)
             for k, j, name in slots:
                 obs[k][i, j] = observations[name]
             at = i * n_all
@@ -298,6 +373,65 @@ class MPE2VecEnv(EnvBase):
                 if prev is not None:
                     result.get(key)[keep] = prev[keep].to(self.device)
         return result
+
+    def _raise_no_live_agents(self, i: int) -> None:
+        # PettingZooWrapper(use_mask=False) refuses this too: a copy stepped past its end.
+        raise ValueError(f"copy {i} of {type(self._raws[i]).__module__} has no live agents "
+                         f"(stepped after its episode ended without a reset)")
+
+    def _direct_step(self, i: int, actions: list[np.ndarray], obs: list[np.ndarray], rew: list, term: list,
+                     trunc: list) -> None:
+        """One parallel step of copy ``i`` on its raw ``SimpleEnv``, as the wrapper chain would do it.
+
+        The chain's ``step`` feeds the agents' actions one by one to ``SimpleEnv.step``, which stores
+        each in ``current_actions``, advances the agent selector (a full cycle leaves it where it
+        was), clears the rewards after every agent but the last and, after the last, runs
+        ``_execute_world_step``, counts the step and sets truncations (``steps >= max_cycles``) or
+        terminations (``scenario.is_terminal``). Each agent's ``_cumulative_rewards`` ends the cycle
+        at ``0 + reward`` and the chain reports rewards summed onto an int 0 (``defaultdict(int)``),
+        so ``+ 0`` here too (it turns a -0.0 into 0.0 as the chain does). The actions reach mpe2 as
+        the same numpy views; the caller has checked they are inside their Box, so the clip wrapper
+        would pass them unchanged. The observations ``last()`` computes before each agent's action
+        are discarded by the chain and not computed (mpe2's observations are pure functions of the
+        world). Dead agents are then removed through the chain itself, exactly as it does.
+        """
+        raw = self._raws[i]
+        if not raw.agents:
+            self._raise_no_live_agents(i)
+        current = raw.current_actions
+        for w, k, j in self._world_slots:
+            current[w] = actions[k][i, j]
+        raw._execute_world_step()
+        raw.steps += 1
+        if raw.steps >= raw.max_cycles:
+            for a in raw.agents:
+                raw.truncations[a] = True
+        elif raw.scenario.is_terminal(raw.world):
+            for a in raw.agents:
+                raw.terminations[a] = True
+        rewards, cumulative = raw.rewards, raw._cumulative_rewards
+        for a in raw.agents:
+            cumulative[a] = 0 + rewards[a]
+        names = self._agent_names
+        n_all = len(names)
+        at = i * n_all
+        rew[at:at + n_all] = [rewards[name] + 0 for name in names]
+        terminations, truncations = raw.terminations, raw.truncations
+        ends = [terminations[name] for name in names]
+        cuts = [truncations[name] for name in names]
+        term[at:at + n_all] = ends
+        trunc[at:at + n_all] = cuts
+        observe = raw.observe
+        for name, k, j in self._obs_slots:
+            obs[k][i, j] = observe(name)
+        par = self._envs[i]
+        order = par.aec_env
+        order._has_updated = True
+        if any(ends) or any(cuts):
+            while order.agents and (order.terminations[order.agent_selection]
+                                    or order.truncations[order.agent_selection]):
+                order.step(None)
+        par.agents = order.agents
 
     @property
     def _carried_keys(self) -> list:
