@@ -17,10 +17,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded, Composite
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 
 __all__ = [
@@ -352,14 +354,90 @@ def make_exploration(
     return out
 
 
+class _DirectCollectorPolicy(TensorDictModuleBase):
+    """The collector policy of :func:`make_actors` / :func:`make_exploration` modules, called directly.
+
+    Computes what ``TensorDictSequential(actor_g, exploration_g, ...)`` computes, group by group in
+    the same order, with the same module objects (shared parameters, the exploration module's live
+    ``sigma``): the actor's network, then :class:`~torchrl.modules.TanhModule`'s map into the box
+    (its own buffers, its formula), then the exploration module's own ``_add_noise`` (so the same
+    ``torch.normal`` draws and projection). What it skips is the per-call tensordict-module
+    machinery (``dispatch``, skip-existing, ``TensorDict.from_any`` on every output, which looks
+    for pandas on the import path each time): on CN's 2x64 actors that is about 3/4 of a policy call,
+    and the collector makes one per env step. Built by :func:`make_collector_policy` only for the
+    exact module layout it checks (:func:`_direct_layout`); tests/test_collector_policy.py checks it
+    entry by entry against the sequential policy.
+    """
+
+    def __init__(self, groups: list[tuple[str, TensorDictSequential, Any]]) -> None:
+        super().__init__()
+        self.actors = nn.ModuleList([actor for _, actor, _ in groups])
+        self.exploration = nn.ModuleList([explore for _, _, explore in groups if explore is not None])
+        plan = []
+        for _, actor, explore in groups:
+            net_module, tanh = actor[0], actor[1]
+            out_key = tanh.out_keys[0]
+            name = out_key if isinstance(out_key, str) else "_".join(out_key)
+            plan.append((net_module.in_keys[0], net_module.out_keys[0], out_key, net_module.module, tanh,
+                         f"{name}_low", f"{name}_high", explore))
+        self._plan = plan
+        self.in_keys = [p[0] for p in plan]
+        self.out_keys = [k for p in plan for k in (p[1], p[2])]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        mode = exploration_type()
+        noisy = mode is ExplorationType.RANDOM or mode is None  # AdditiveGaussianModule.forward's test
+        for in_key, param_key, action_key, net, tanh, low_name, high_name, explore in self._plan:
+            param = net(tensordict.get(in_key))
+            tensordict.set(param_key, param)
+            # TanhModule.forward for one key (clamp=False is checked at construction)
+            feature = param.tanh()
+            if tanh.non_trivial:
+                low, high = getattr(tanh, low_name), getattr(tanh, high_name)
+                feature = low + (high - low) * (feature + 1) / 2
+            if explore is not None and noisy:
+                feature = explore._add_noise(feature)
+            tensordict.set(action_key, feature)
+        return tensordict
+
+
+def _no_hooks(module: nn.Module) -> bool:
+    return not (module._forward_hooks or module._forward_pre_hooks)
+
+
+def _direct_layout(actor: Any, explore: Any) -> bool:
+    """Whether ``actor`` is make_actors' ``TensorDictSequential(TensorDictModule(net), TanhModule)`` and
+    ``explore`` (or ``None``) make_exploration's AdditiveGaussianModule on its action, all unhooked."""
+    if type(actor) is not TensorDictSequential or len(actor.module) != 2 or not _no_hooks(actor):
+        return False
+    net_module, tanh = actor[0], actor[1]
+    if (type(net_module) is not TensorDictModule or type(tanh) is not TanhModule or not _no_hooks(net_module)
+            or not _no_hooks(tanh) or not _no_hooks(net_module.module)):
+        return False
+    if (len(net_module.in_keys) != 1 or len(net_module.out_keys) != 1 or net_module.method is not None
+            or net_module.method_kwargs or net_module._kwargs is not None or net_module.inplace is not True
+            or actor._select_before_return or actor.inplace not in (None, True)):
+        return False
+    if list(tanh.in_keys) != list(net_module.out_keys) or len(tanh.out_keys) != 1 or tanh.clamp:
+        return False
+    if explore is None:
+        return True
+    return (type(explore) is AdditiveGaussianModule and _no_hooks(explore) and not explore.safe
+            and explore.action_key == tanh.out_keys[0])
+
+
 def make_collector_policy(
     actors: Mapping[str, TensorDictModule],
     exploration: Mapping[str, Any] | None = None,
-) -> TensorDictSequential:
-    """The policy a collector runs: every group's actor, then every group's exploration module.
+) -> TensorDictModuleBase:
+    """The policy a collector runs: every group's actor, then that group's exploration module.
 
     Under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the exploration modules are
-    no-ops, so the same object serves for evaluation.
+    no-ops, so the same object serves for evaluation. For the modules :func:`make_actors` and
+    :func:`make_exploration` build, the result computes the same entries as a
+    :class:`~tensordict.nn.TensorDictSequential` of them, with the same random draws, without the
+    per-call tensordict-module overhead (see ``_DirectCollectorPolicy``); for any other modules it is
+    that TensorDictSequential.
 
     Args:
         actors: ``dict[group, actor]`` from :func:`make_actors` (their parameters are shared, not copied:
@@ -368,14 +446,16 @@ def make_collector_policy(
             deterministic policy.
 
     Returns:
-        a :class:`~tensordict.nn.TensorDictSequential` over all groups.
+        a tensordict module over all groups, reading ``(g, obs_key)`` and writing ``(g, "action")``
+        (and the pre-squash ``(g, "action_param")``).
     """
     if not actors:
         raise ValueError("actors must contain at least one group")
-    modules = list(actors.values())
-    if exploration is not None:
-        unknown = set(exploration) - set(actors)
-        if unknown:
-            raise ValueError(f"exploration has groups {sorted(unknown)} that have no actor; actors: {sorted(actors)}")
-        modules += [exploration[g] for g in actors if g in exploration]
-    return TensorDictSequential(*modules)
+    exploration = {} if exploration is None else exploration
+    unknown = set(exploration) - set(actors)
+    if unknown:
+        raise ValueError(f"exploration has groups {sorted(unknown)} that have no actor; actors: {sorted(actors)}")
+    groups = [(g, actors[g], exploration.get(g)) for g in actors]
+    if all(_direct_layout(actor, explore) for _, actor, explore in groups):
+        return _DirectCollectorPolicy(groups)
+    return TensorDictSequential(*[m for _, actor, explore in groups for m in (actor, explore) if m is not None])

@@ -17,7 +17,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.objectives import SoftUpdate
 
 from torchrl_mgspa.envs import make_env
-from torchrl_mgspa.modules.actors import GroupSpec, group_specs, make_actors, make_exploration
+from torchrl_mgspa.modules.actors import GroupSpec, group_specs, make_actors, make_collector_policy, make_exploration
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.modules.critics import make_critics
 from torchrl_mgspa.objectives.soft_update import FlatSoftUpdate
@@ -38,7 +38,7 @@ class Components:
     actors: dict[str, TensorDictModuleBase]
     adversaries: dict[str, StateAdversary]
     exploration: dict[str, TensorDictModuleBase]
-    policy: TensorDictSequential
+    policy: TensorDictModuleBase
     loss: Any
     optimizers: dict[str, torch.optim.Optimizer]
     updater: SoftUpdate
@@ -125,7 +125,7 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
     actors = make_actors(actor_specs, num_cells=cells, obs_key=obs_key, share_params=config.share_params,
                          device=config.device)
     exploration = make_exploration(actor_specs, sigma_init=config.action_noise, device=config.device)
-    policy = TensorDictSequential(*[m for g in actor_specs for m in (actors[g], exploration[g])])
+    policy = make_collector_policy(actors, exploration)
     critics = make_critics(base_specs, with_perturbation=config.algo == "rmaac", num_cells=cells,
                            share_params=config.share_params,
                            device=config.device)
