@@ -358,6 +358,7 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         "adversary_update": getattr(cfg, "adversary_update", "sequential") if algo == "rmaac" else None,
         "share_params": share_params,
         "other_actions": other_actions,
+        "malloc_tuning": _malloc_tuning(),
         "frames": run["frames"],
         "episodes": run["episodes"],
         "wall_s": wall,
@@ -512,6 +513,14 @@ def profile_steps(workload: str, algo: str, part: str, *, steps: int = 20, batch
     return out.getvalue()
 
 
+def _malloc_tuning() -> dict | None:
+    try:
+        from torchrl_mgspa.training.malloc import tune_malloc
+    except ImportError:  # an older checkout on PYTHONPATH
+        return None
+    return tune_malloc()  # idempotent: what Trainer.run() applied
+
+
 def _cpu_model() -> str | None:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -595,6 +604,12 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
+    try:  # what Trainer.run() does first; here for --round-costs / --profile too (absent in old checkouts)
+        from torchrl_mgspa.training.malloc import tune_malloc
+    except ImportError:
+        pass
+    else:
+        tune_malloc()
     frames = QUICK_FRAMES[args.workload] if args.quick else args.frames
     if args.profile is not None:
         try:

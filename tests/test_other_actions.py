@@ -62,16 +62,16 @@ def test_policy_actions_give_each_agent_only_its_own_gradient(specs, share):
 
 def test_shared_critic_runs_once_per_sample_in_the_actor_loss():
     fast, _ = _pair(CN, share=True)
-    seen = []
     net = fast.value_network["agent"].net
-    inner = net._shared_forward
-    net._shared_forward = lambda x: (seen.append(tuple(x.shape)), inner(x))[1]
+    strides = []
+    inner = net.forward_from_first_layer
+    net.forward_from_first_layer = lambda pre: (strides.append(pre.stride(-2)), inner(pre))[1]
     fast.loss_actor(random_batch(CN, 32))
-    assert seen == [(32, 3 * (18 + 5))]  # one joint row per sample, not one per agent
+    assert strides == [0]  # identical rows: the layers after the first run once per sample
     buffer_mode = MADDPGLoss(dict(fast.actor_network), dict(fast.value_network), other_actions="buffer")
-    seen.clear()
+    strides.clear()
     buffer_mode.loss_actor(random_batch(CN, 32))
-    assert seen == [(32, 3, 3 * (18 + 5))]
+    assert len(strides) == 1 and strides[0] != 0  # one row per agent
 
 
 def test_policy_mode_reads_no_buffer_action_and_buffer_mode_does():

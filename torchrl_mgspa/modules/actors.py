@@ -81,6 +81,65 @@ class FusedMultiAgentMLP(MultiAgentMLP):
                 h = torch.nn.functional.linear(h, params.get((item, "weight")), params.get((item, "bias")))
         return h
 
+    # ------------------------------------------------------------ first layer in column blocks
+    @property
+    def supports_split(self) -> bool:
+        """Whether :meth:`first_layer_block` / :meth:`forward_from_first_layer` are available (the
+        fused plain Linear/activation stacks)."""
+        plan = self._plan if self._plan is not None else self._shared_plan
+        return plan is not None and plan[0][0] == "linear"
+
+    def first_layer_block(self, x: torch.Tensor, start: int, stop: int, *, bias: bool) -> torch.Tensor:
+        """The first layer's product with input columns ``start:stop`` only: ``x @ W[:, start:stop]ᵀ``
+        (``+ b`` if ``bias``), shape ``(*B, n_agents, hidden)``.
+
+        The first layer is linear, so the pre-activation of a joint vector ``[x_A, x_B]`` is the sum
+        of its column blocks' products; a block that stays fixed over many calls (a centralised
+        critic's state part during the actor steps) is multiplied once. ``x`` is ``(*B, n, stop -
+        start)``; identical rows (stride 0) are multiplied once.
+        """
+        plan = self._plan if self._plan is not None else self._shared_plan
+        name = plan[0][1]
+        weight = self.params.get((name, "weight"))[..., start:stop]  # (n, H, k) or (H, k)
+        b = self.params.get((name, "bias")) if bias else None
+        n = self.n_agents
+        batch = x.shape[:-2]
+        if self._shared_plan is not None:
+            if x.stride(-2) == 0:
+                out = torch.nn.functional.linear(x.select(-2, 0), weight, b)
+                return out.unsqueeze(-2).expand(*batch, n, out.shape[-1])
+            return torch.nn.functional.linear(x, weight, b)
+        if x.stride(-2) == 0:
+            flat = x.select(-2, 0).reshape(-1, x.shape[-1])
+            out = torch.nn.functional.linear(flat, weight.reshape(-1, weight.shape[-1]),
+                                             None if b is None else b.reshape(-1))
+            return out.view(*batch, n, weight.shape[-2])
+        rows = x.reshape(-1, n, x.shape[-1]).transpose(0, 1)  # (n, B, k)
+        h = torch.bmm(rows, weight.transpose(-1, -2)) if b is None else torch.baddbmm(b.unsqueeze(-2), rows, weight.transpose(-1, -2))
+        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+
+    def forward_from_first_layer(self, pre: torch.Tensor) -> torch.Tensor:
+        """The rest of the network from the first layer's pre-activation ``pre`` ``(*B, n, hidden)``
+        (the sum of :meth:`first_layer_block` over all column blocks, one of them with the bias)."""
+        plan = self._plan if self._plan is not None else self._shared_plan
+        params = self.params
+        n = self.n_agents
+        batch = pre.shape[:-2]
+        if self._shared_plan is not None:
+            h = pre.select(-2, 0) if pre.stride(-2) == 0 else pre  # identical rows: run one
+            for kind, item in plan[1:]:
+                h = item(h) if kind == "act" else torch.nn.functional.linear(
+                    h, params.get((item, "weight")), params.get((item, "bias")))
+            return h.unsqueeze(-2).expand(*batch, n, h.shape[-1]) if pre.stride(-2) == 0 else h
+        h = pre.reshape(-1, n, pre.shape[-1]).transpose(0, 1)  # (n, B, H)
+        for kind, item in plan[1:]:
+            if kind == "act":
+                h = item(h)
+            else:
+                w, b = params.get((item, "weight")), params.get((item, "bias"))
+                h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
+        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         if self._shared_plan is not None and len(inputs) == 1:
             x = inputs[0]

@@ -45,6 +45,9 @@ class CentralisedCritic(TensorDictModuleBase):
         activation_class: hidden activation (default ReLU).
         out_key: default ``(group, "state_action_value")``.
         device: device of the parameters.
+        static_keys: a leading part of ``in_shapes``' keys (make_critics: every group's state) whose
+            first-layer product :meth:`static_features` computes on its own, for losses that evaluate
+            the critic many times on the same states (the actor steps of one update round).
 
     Inputs of shape ``(*B, n_h, d_h)`` are shared by all rows; inputs of shape
     ``(*B, n_agents, n_h, d_h)`` give row i its own copy (``*B`` is the tensordict's batch size).
@@ -76,6 +79,7 @@ class CentralisedCritic(TensorDictModuleBase):
         activation_class: type[nn.Module] = nn.ReLU,
         out_key: NestedKey | None = None,
         device: torch.device | str | None = None,
+        static_keys: Sequence[NestedKey] = (),
     ) -> None:
         if not in_shapes:
             raise ValueError("in_shapes must name at least one input")
@@ -91,6 +95,11 @@ class CentralisedCritic(TensorDictModuleBase):
         self.n_agents = n_agents
         self.in_shapes = {k: (int(n), int(d)) for k, (n, d) in in_shapes.items()}
         self.joint_dim = sum(n * d for n, d in self.in_shapes.values())
+        static_keys = list(static_keys)
+        if static_keys != self.in_keys[: len(static_keys)]:
+            raise ValueError(f"static_keys must be a leading part of the inputs {self.in_keys}, got {static_keys}")
+        self.static_keys = static_keys
+        self.static_dim = sum(n * d for k, (n, d) in self.in_shapes.items() if k in static_keys)
         self.net = FusedMultiAgentMLP(
             n_agent_inputs=self.joint_dim,
             n_agent_outputs=1,
@@ -105,8 +114,9 @@ class CentralisedCritic(TensorDictModuleBase):
             device=device,
         )
 
-    def joint_input(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The ``(*B, n_agents, D)`` input of the per-agent networks.
+    def joint_input(self, tensordict: TensorDictBase, keys: Sequence[NestedKey] | None = None) -> torch.Tensor:
+        """The ``(*B, n_agents, D)`` input of the per-agent networks (``keys``: only these inputs'
+        columns, in layout order).
 
         When every input is shared by all rows (the critic loss) the result is a stride-0 ``expand``
         of one ``(*B, D)`` vector, which :class:`FusedMultiAgentMLP` multiplies once for all agents.
@@ -115,7 +125,9 @@ class CentralisedCritic(TensorDictModuleBase):
         batch = tuple(tensordict.batch_size)
         parts = []
         per_row = False
-        for key, (n_h, d_h) in self.in_shapes.items():
+        shapes = self.in_shapes if keys is None else {k: self.in_shapes[k] for k in keys}
+        width = sum(n * d for n, d in shapes.values())
+        for key, (n_h, d_h) in shapes.items():
             x = tensordict.get(key)
             if x.ndim == nb + 2 and tuple(x.shape[nb:]) == (n_h, d_h):
                 x = x.reshape(*batch, 1, n_h * d_h)
@@ -129,11 +141,42 @@ class CentralisedCritic(TensorDictModuleBase):
                 )
             parts.append(x)
         if not per_row:
-            return torch.cat(parts, dim=-1).expand(*batch, self.n_agents, self.joint_dim)
+            return torch.cat(parts, dim=-1).expand(*batch, self.n_agents, width)
         return torch.cat([x.expand(*batch, self.n_agents, x.shape[-1]) for x in parts], dim=-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], self.net(self.joint_input(tensordict)))
+        return tensordict
+
+    # ------------------------------------------------------------ the static part, computed once
+    @property
+    def supports_static(self) -> bool:
+        """Whether :meth:`static_features` / :meth:`forward_with_static` can be used."""
+        return bool(self.static_keys) and self.static_dim < self.joint_dim and self.net.supports_split
+
+    def static_features(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The first layer's pre-activation contribution of the ``static_keys`` inputs (with the bias),
+        ``(*B, n_agents, hidden)``.
+
+        During the actor (and state-adversary) steps of one update round the critic is fixed and the
+        state part of its input is the minibatch's, so this product is the same in every step; the
+        losses compute it once (see ``MultiGroupLoss._static_critic_features``) and pass it to
+        :meth:`forward_with_static`, which then multiplies only the action (and perturbation)
+        columns, forward and backward.
+        """
+        return self.net.first_layer_block(self.joint_input(tensordict, self.static_keys), 0, self.static_dim, bias=True)
+
+    def forward_with_static(self, tensordict: TensorDictBase, static: torch.Tensor) -> TensorDictBase:
+        """:meth:`forward` given :meth:`static_features` of the same static inputs (same values)."""
+        dynamic = self.in_keys[len(self.static_keys):]
+        dyn = self.net.first_layer_block(self.joint_input(tensordict, dynamic), self.static_dim,
+                                         self.joint_dim, bias=False)
+        if static.stride(-2) == 0 and dyn.stride(-2) == 0:
+            # identical rows stay one row (shared parameters run it once, see FusedMultiAgentMLP)
+            pre = (static.select(-2, 0) + dyn.select(-2, 0)).unsqueeze(-2).expand(dyn.shape)
+        else:
+            pre = static + dyn
+        tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
         return tensordict
 
 
@@ -196,6 +239,7 @@ def make_critics(
             num_cells=num_cells,
             activation_class=activation_class,
             device=device,
+            static_keys=[(h, state_key) for h in specs],
         )
         for g, s in specs.items()
     }

@@ -302,9 +302,14 @@ class MultiGroupLoss(LossModule):
                 # The leaf list is taken once per parameter set (walking the tensordict every call
                 # costs ~0.1 ms); it is the set of trainable tensors, fixed at construction.
                 leaves = self.__dict__.setdefault("_frozen_leaves", {})
-                if not leaves.get(name):  # (not cached while frozen already: it would be empty)
-                    leaves[name] = _grad_leaves(live)
-                return _frozen(live, leaves[name])
+                cached = leaves.get(name)
+                # (not cached while frozen already: it would be empty; retaken if the live leaves
+                # were replaced, e.g. by a device move)
+                if not cached or live.get(cached[0]) is not cached[1][0]:
+                    grad_leaves = _grad_leaves(live)
+                    first = next((k for k, v in live.items(True, True) if v is grad_leaves[0]), None) if grad_leaves else None
+                    leaves[name] = cached = (first, grad_leaves)
+                return _frozen(live, cached[1])
         return None
 
     def _target_modules(self, params: TensorDictParams) -> nn.ModuleDict | None:
@@ -423,8 +428,49 @@ class MultiGroupLoss(LossModule):
             key = unravel_key(key)
             td.set(key, overrides[key] if key in overrides else src.get(key))
         with ctx:
-            critic(td)
+            static = None
+            if params is self.__dict__.get("_cache", {}).get("_cached_detached_value_params"):
+                static = self._static_critic_features(g, td, overrides)
+            if static is None:
+                critic(td)
+            else:
+                critic.forward_with_static(td, static)
         return td.get(self._gk(g, self.tensor_keys.state_action_value))
+
+    def _static_critic_features(
+        self, g: str, td: TensorDictBase, overrides: Mapping[NestedKey, torch.Tensor]
+    ) -> torch.Tensor | None:
+        """Critic g's first-layer product with its static (state) inputs, computed once per
+        (minibatch, critic parameters) and reused, or None where that does not apply.
+
+        In an update round the critic is stepped first and then frozen for the ``iterations`` actor
+        (and state-adversary) steps on the SAME minibatch, so the state columns of its first layer
+        give the same product in every one of them; only the action (and perturbation) columns
+        change. The reuse is keyed on the state tensors themselves and on the version counters of
+        the state tensors and of every critic parameter (an optimiser step, ``load_state_dict`` or
+        any in-place write bumps them), so a changed critic or a new minibatch recomputes it.
+        """
+        critic = self.value_network[g]
+        if not getattr(critic, "supports_static", False):
+            return None
+        keys = [unravel_key(k) for k in critic.static_keys]
+        if any(k in overrides for k in keys):
+            return None
+        states = tuple(td.get(k) for k in keys)
+        if any(t.requires_grad for t in states):
+            return None
+        frozen = self.__dict__.get("_frozen_leaves", {}).get("value_network")
+        if not frozen:
+            return None
+        stamp = (tuple(t._version for t in states), tuple(p._version for p in frozen[1]))
+        cache = self.__dict__.setdefault("_static_features", {})
+        hit = cache.get(g)
+        if hit is not None and hit[0] == stamp and all(a is b for a, b in zip(hit[1], states)) and hit[2] is frozen[1]:
+            return hit[3]
+        with torch.no_grad():
+            features = critic.static_features(td)
+        cache[g] = (stamp, states, frozen[1], features)
+        return features
 
     def _done_flags(self, tensordict: TensorDictBase, g: str, like: torch.Tensor) -> TensorDict:
         """``("next", g, reward/done/terminated)`` for the TD(0) estimator; root flags expanded if the group has none."""

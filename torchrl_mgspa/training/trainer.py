@@ -39,6 +39,7 @@ from torchrl_mgspa.training.checkpoint import (
     restore_rng,
 )
 from torchrl_mgspa.training.config import TrainConfig
+from torchrl_mgspa.training.malloc import tune_malloc
 
 __all__ = ["NonFiniteError", "Trainer", "TrainingStopped", "train"]
 
@@ -251,7 +252,13 @@ class Trainer:
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict[str, Any]:
-        """Trains until ``config.episodes`` episodes; returns (and writes) the summary."""
+        """Trains until ``config.episodes`` episodes; returns (and writes) the summary.
+
+        Raises glibc's malloc thresholds for the process first (:func:`~torchrl_mgspa.training.malloc.tune_malloc`;
+        set ``TORCHRL_MGSPA_NO_MALLOC_TUNING=1`` to leave malloc alone): it changes no result, only
+        how fast freed activation memory is reused.
+        """
+        tune_malloc()
         cfg, p = self.config, self.parts
         frames_per_batch = cfg.max_steps * cfg.num_envs
         collector = Collector(p.env, p.policy, frames_per_batch=frames_per_batch, total_frames=-1,
