@@ -252,3 +252,61 @@ def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
     # and the live modules never hold target tensors
     live_q = loss._q(loss.value_network_params, "agent", batch, {})
     assert not torch.equal(live_q, by_copy()["q"])
+
+
+@pytest.mark.parametrize("share", [False, True], ids=["per-agent", "shared"])
+def test_static_critic_features_are_reused_only_while_batch_and_critic_are_unchanged(share):
+    """The actor losses reuse the critic's state-part product within an update round; it must give
+    the uncached values and gradients, and be recomputed after a critic step or for a new batch."""
+    from torchrl.data import Bounded
+
+    from torchrl_mgspa.modules.actors import GroupSpec, make_actors
+    from torchrl_mgspa.modules.critics import make_critics
+    from torchrl_mgspa.objectives import MADDPGLoss
+    from torchrl_mgspa.objectives.synthetic import random_batch
+
+    specs = {"adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))), "agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5)))}
+    torch.manual_seed(0)
+    actors = make_actors(specs, num_cells=(16,), share_params=share)
+    cached = MADDPGLoss(actors, make_critics(specs, num_cells=(16,), share_params=share, state_key="observation"))
+    plain_critics = {g: c for g, c in cached.value_network.items()}
+    for c in plain_critics.values():
+        assert c.supports_static
+    calls = []
+    for g, c in plain_critics.items():
+        inner = c.static_features
+        c.static_features = (lambda f: lambda td: (calls.append(1), f(td))[1])(inner)
+
+    def reference(batch):  # the same loss with the static path switched off
+        saved = {g: c.static_keys for g, c in plain_critics.items()}
+        for c in plain_critics.values():
+            c.static_keys = []
+        try:
+            return cached.loss_actor(batch)[0]
+        finally:
+            for g, c in plain_critics.items():
+                c.static_keys = saved[g]
+
+    batch = random_batch(specs, 16)
+    first = cached.loss_actor(batch)[0]
+    assert len(calls) == 2  # once per group
+    second = cached.loss_actor(batch)[0]
+    assert len(calls) == 2  # reused
+    torch.testing.assert_close(first, reference(batch))
+    torch.testing.assert_close(second, first)
+    g1 = torch.autograd.grad(cached.loss_actor(batch)[0], cached.actor_parameters())
+    g2 = torch.autograd.grad(reference(batch), cached.actor_parameters())
+    for a, b in zip(g1, g2):
+        torch.testing.assert_close(a, b)
+    # a critic optimiser step changes the critic: recomputed, and equal to the uncached loss again
+    opt = torch.optim.Adam(cached.critic_parameters(), lr=0.1)
+    value, _ = cached.loss_value(batch)
+    opt.zero_grad(); value.backward(); opt.step()
+    n = len(calls)
+    after = cached.loss_actor(batch)[0]
+    assert len(calls) == n + 2 and not torch.allclose(after, first)
+    torch.testing.assert_close(after, reference(batch))
+    # a new minibatch: recomputed
+    other = random_batch(specs, 16)
+    torch.testing.assert_close(cached.loss_actor(other)[0], reference(other))
+    assert len(calls) == n + 4
