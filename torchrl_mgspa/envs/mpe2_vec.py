@@ -428,10 +428,10 @@ class MPE2VecEnv(EnvBase):
         order = par.aec_env
         order._has_updated = True
         if any(ends) or any(cuts):
-            while order.agents and (order.terminations[order.agent_selection]
-                                    or order.truncations[order.agent_selection]):
+            while raw.agents and (raw.terminations[raw.agent_selection] or raw.truncations[raw.agent_selection]):
                 order.step(None)
-        par.agents = order.agents
+        # the chain sets par.agents = aec_env.agents, which its attribute forwarding resolves to raw.agents
+        par.agents = raw.agents
 
     @property
     def _carried_keys(self) -> list:

@@ -419,8 +419,8 @@ class _DirectCollectorPolicy(TensorDictModuleBase):
     Computes what ``TensorDictSequential(actor_g, exploration_g, ...)`` computes, group by group in
     the same order, with the same module objects (shared parameters, the exploration module's live
     ``sigma``): the actor's network, then :class:`~torchrl.modules.TanhModule`'s map into the box
-    (its own buffers, its formula), then the exploration module's own ``_add_noise`` (so the same
-    ``torch.normal`` draws and projection). What it skips is the per-call tensordict-module
+    (its own buffers, its formula), then the exploration module's noise as its ``_add_noise`` draws
+    it (:func:`_additive_gaussian_noise`: the same ``torch.normal`` call, the projection as a clamp). What it skips is the per-call tensordict-module
     machinery (``dispatch``, skip-existing, ``TensorDict.from_any`` on every output, which looks
     for pandas on the import path each time): on CN's 2x64 actors that is about 3/4 of a policy call,
     and the collector makes one per env step. Built by :func:`make_collector_policy` only for the
@@ -455,9 +455,32 @@ class _DirectCollectorPolicy(TensorDictModuleBase):
                 low, high = getattr(tanh, low_name), getattr(tanh, high_name)
                 feature = low + (high - low) * (feature + 1) / 2
             if explore is not None and noisy:
-                feature = explore._add_noise(feature)
+                feature = _additive_gaussian_noise(explore, feature)
             tensordict.set(action_key, feature)
         return tensordict
+
+
+def _additive_gaussian_noise(module: AdditiveGaussianModule, action: torch.Tensor) -> torch.Tensor:
+    """``AdditiveGaussianModule._add_noise`` with its projection written as the clamp it amounts to.
+
+    The same ``torch.normal`` call on the module's live ``mean`` / ``std`` / ``sigma`` buffers, so the
+    same draws. ``spec.project`` is ``val if spec.is_in(val) else clamp(val, low, high)``, and the
+    clamp leaves an in-box value unchanged, so the clamp alone gives the same tensor values; the
+    ``is_in`` test it saves (shape broadcasting, two reductions, a sync) costs more than the clamp.
+    """
+    spec = module.spec[module.action_key]
+    mean = module.mean.expand(action.shape)
+    std = module.std.expand(action.shape)
+    if not mean.dtype.is_floating_point:
+        mean = mean.to(torch.get_default_dtype())
+    if not std.dtype.is_floating_point:
+        std = std.to(torch.get_default_dtype())
+    noise = torch.normal(mean=mean, std=std)
+    if noise.device != action.device:
+        noise = noise.to(action.device)
+    action = action + noise * module.sigma
+    low, high = spec._get_space_bounds(action.device)
+    return torch.clamp(action, low.expand_as(action), high.expand_as(action))
 
 
 def _no_hooks(module: nn.Module) -> bool:
@@ -482,7 +505,8 @@ def _direct_layout(actor: Any, explore: Any) -> bool:
     if explore is None:
         return True
     return (type(explore) is AdditiveGaussianModule and _no_hooks(explore) and not explore.safe
-            and explore.action_key == tanh.out_keys[0])
+            and explore.action_key == tanh.out_keys[0] and explore.spec is not None
+            and isinstance(explore.spec[explore.action_key], Bounded))
 
 
 def make_collector_policy(
