@@ -254,10 +254,12 @@ def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
     assert not torch.equal(live_q, by_copy()["q"])
 
 
+@pytest.mark.parametrize("other_actions, spied", [("buffer", "own_slot_static"), ("policy", "static_features")])
 @pytest.mark.parametrize("share", [False, True], ids=["per-agent", "shared"])
-def test_static_critic_features_are_reused_only_while_batch_and_critic_are_unchanged(share):
-    """The actor losses reuse the critic's state-part product within an update round; it must give
-    the uncached values and gradients, and be recomputed after a critic step or for a new batch."""
+def test_cached_critic_first_layer_is_reused_only_while_batch_and_critic_are_unchanged(share, other_actions, spied):
+    """The actor losses reuse fixed first-layer products of the critic within an update round (the
+    buffer joint vector less the own slots, or the state part); the results must equal the uncached
+    loss's values and gradients, and be recomputed after a critic step or for a new batch."""
     from torchrl.data import Bounded
 
     from torchrl_mgspa.modules.actors import GroupSpec, make_actors
@@ -268,30 +270,33 @@ def test_static_critic_features_are_reused_only_while_batch_and_critic_are_uncha
     specs = {"adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))), "agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5)))}
     torch.manual_seed(0)
     actors = make_actors(specs, num_cells=(16,), share_params=share)
-    cached = MADDPGLoss(actors, make_critics(specs, num_cells=(16,), share_params=share, state_key="observation"))
-    plain_critics = {g: c for g, c in cached.value_network.items()}
-    for c in plain_critics.values():
-        assert c.supports_static
+    cached = MADDPGLoss(actors, make_critics(specs, num_cells=(16,), share_params=share, state_key="observation"),
+                        other_actions=other_actions)
+    critics = dict(cached.value_network.items())
     calls = []
-    for g, c in plain_critics.items():
-        inner = c.static_features
-        c.static_features = (lambda f: lambda td: (calls.append(1), f(td))[1])(inner)
+    for c in critics.values():
+        assert c.supports_static
+        inner = getattr(c, spied)
+        setattr(c, spied, (lambda f: lambda *a: (calls.append(1), f(*a))[1])(inner))
 
-    def reference(batch):  # the same loss with the static path switched off
-        saved = {g: c.static_keys for g, c in plain_critics.items()}
-        for c in plain_critics.values():
+    def reference(batch):  # the same loss with both cached paths switched off
+        saved = {g: c.static_keys for g, c in critics.items()}
+        for c in critics.values():
             c.static_keys = []
+            c.supports_own_slots = lambda keys: False
         try:
             return cached.loss_actor(batch)[0]
         finally:
-            for g, c in plain_critics.items():
+            for g, c in critics.items():
                 c.static_keys = saved[g]
+                del c.supports_own_slots
 
     batch = random_batch(specs, 16)
     first = cached.loss_actor(batch)[0]
-    assert len(calls) == 2  # once per group
+    n0 = len(calls)
+    assert n0 >= 1
     second = cached.loss_actor(batch)[0]
-    assert len(calls) == 2  # reused
+    assert len(calls) == n0  # reused
     torch.testing.assert_close(first, reference(batch))
     torch.testing.assert_close(second, first)
     g1 = torch.autograd.grad(cached.loss_actor(batch)[0], cached.actor_parameters())
@@ -302,11 +307,10 @@ def test_static_critic_features_are_reused_only_while_batch_and_critic_are_uncha
     opt = torch.optim.Adam(cached.critic_parameters(), lr=0.1)
     value, _ = cached.loss_value(batch)
     opt.zero_grad(); value.backward(); opt.step()
-    n = len(calls)
     after = cached.loss_actor(batch)[0]
-    assert len(calls) == n + 2 and not torch.allclose(after, first)
+    assert len(calls) == 2 * n0 and not torch.allclose(after, first)
     torch.testing.assert_close(after, reference(batch))
     # a new minibatch: recomputed
     other = random_batch(specs, 16)
     torch.testing.assert_close(cached.loss_actor(other)[0], reference(other))
-    assert len(calls) == n + 4
+    assert len(calls) == 3 * n0

@@ -118,6 +118,25 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         h = torch.bmm(rows, weight.transpose(-1, -2)) if b is None else torch.baddbmm(b.unsqueeze(-2), rows, weight.transpose(-1, -2))
         return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
 
+    def first_layer_own_slots(self, x: torch.Tensor, start: int) -> torch.Tensor:
+        """Row i times the first-layer columns of ITS OWN slot of a per-agent block: the block starts
+        at input column ``start`` and holds ``n_agents`` slots of ``d = x.shape[-1]`` columns; row i
+        (agent i) is multiplied by slot i's columns only (no bias). ``x``: ``(*B, n, d)``, result
+        ``(*B, n, hidden)``: the part of the pre-activation that agent i's own entry contributes.
+        """
+        plan = self._plan if self._plan is not None else self._shared_plan
+        weight = self.params.get((plan[0][1], "weight"))
+        n, d = self.n_agents, x.shape[-1]
+        block = weight[..., start:start + n * d].unflatten(-1, (n, d))
+        if self._shared_plan is not None:
+            per_row = block.permute(1, 0, 2)  # (n, H, d): the same weight, slot i for row i
+        else:
+            per_row = torch.diagonal(block, dim1=0, dim2=2).permute(2, 0, 1)  # (n, H, d): W_i's slot i
+        batch = x.shape[:-2]
+        rows = x.reshape(-1, n, d).transpose(0, 1)  # (n, B, d)
+        h = torch.bmm(rows, per_row.transpose(-1, -2))
+        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+
     def forward_from_first_layer(self, pre: torch.Tensor) -> torch.Tensor:
         """The rest of the network from the first layer's pre-activation ``pre`` ``(*B, n, hidden)``
         (the sum of :meth:`first_layer_block` over all column blocks, one of them with the bias)."""

@@ -148,6 +148,48 @@ class CentralisedCritic(TensorDictModuleBase):
         tensordict.set(self.out_keys[0], self.net(self.joint_input(tensordict)))
         return tensordict
 
+    # ------------------------------------------------------------ own-slot inputs
+    def column_offset(self, key: NestedKey) -> int:
+        """First column of ``key``'s block in the joint vector."""
+        offset = 0
+        for k, (n, d) in self.in_shapes.items():
+            if k == key:
+                return offset
+            offset += n * d
+        raise KeyError(f"{key} is not an input of the critic of group {self.group!r}")
+
+    def supports_own_slots(self, keys) -> bool:
+        """Whether :meth:`own_slot_static` / :meth:`forward_with_own_slots` apply to these inputs:
+        per-agent blocks of this critic's own group (``n_agents`` slots each)."""
+        return self.net.supports_split and all(k in self.in_shapes and self.in_shapes[k][0] == self.n_agents
+                                               for k in keys)
+
+    def own_slot_static(self, tensordict: TensorDictBase, keys) -> torch.Tensor:
+        """Pre-activation of every row for the inputs in ``tensordict`` (shared by all rows) with row
+        i's OWN slot of each ``keys`` block taken out, ``(*B, n_agents, hidden)``.
+
+        The MADDPG and RMAAC actor losses give every row the buffer's joint vector except agent i's own
+        action (and perturbation) in row i. That is the buffer vector's product, minus the own slot's
+        buffer entry, plus the own slot's new entry: the first two are fixed for the actor steps of
+        an update round (computed once), the third is a ``d``-column product per agent
+        (:meth:`forward_with_own_slots`), so neither the forward nor the input gradient multiplies
+        the whole joint vector per row.
+        """
+        pre = self.net.first_layer_block(self.joint_input(tensordict), 0, self.joint_dim, bias=True)
+        for key in keys:
+            pre = pre - self.net.first_layer_own_slots(tensordict.get(key), self.column_offset(key))
+        return pre
+
+    def forward_with_own_slots(self, tensordict: TensorDictBase, static: torch.Tensor,
+                               owns: Mapping[NestedKey, torch.Tensor]) -> TensorDictBase:
+        """:meth:`forward` where row i's own slot of each ``owns`` block holds ``owns[key][..., i, :]``
+        and everything else is what :meth:`own_slot_static` (``static``) was computed from."""
+        pre = static
+        for key, own in owns.items():
+            pre = pre + self.net.first_layer_own_slots(own, self.column_offset(key))
+        tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
+        return tensordict
+
     # ------------------------------------------------------------ the static part, computed once
     @property
     def supports_static(self) -> bool:

@@ -25,7 +25,7 @@ from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, _cache_values, distance_loss
 from torchrl.objectives.value import TD0Estimator
 
-__all__ = ["MultiGroupLoss"]
+__all__ = ["MultiGroupLoss", "OwnSlot"]
 
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 #: γ of the paper's Table tab_para; torchrl's generic TD(0) default (0.99) is not the paper's.
@@ -45,6 +45,24 @@ def replace_own(rows: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
     n = own.shape[-2]
     eye = torch.eye(n, dtype=torch.bool, device=own.device).unsqueeze(-1)
     return torch.where(eye, own.unsqueeze(-3), rows)
+
+
+@dataclass(frozen=True)
+class OwnSlot:
+    """A per-row critic input given lazily: row i is ``base`` with agent i's entry replaced by
+    ``own[..., i, :]`` (``replace_own(as_rows(base, n), own)``, which :meth:`rows` builds).
+
+    The MADDPG and RMAAC actor losses pass their own group's action (and perturbation) this way, so
+    that a critic supporting it (:meth:`CentralisedCritic.forward_with_own_slots
+    <torchrl_mgspa.modules.critics.CentralisedCritic.forward_with_own_slots>`) multiplies only the
+    own entries per row; any other critic gets the materialised rows.
+    """
+
+    base: torch.Tensor
+    own: torch.Tensor
+
+    def rows(self) -> torch.Tensor:
+        return replace_own(as_rows(self.base, self.own.shape[-2]), self.own)
 
 
 class _ScaleGrad(torch.autograd.Function):
@@ -423,54 +441,64 @@ class MultiGroupLoss(LossModule):
         """q_g with ``params``: critic inputs from ``overrides`` (shared or per-row), else from ``src``."""
         modules, ctx = self._resolve(self.value_network, params)
         critic = modules[g]
+        # The actor steps evaluate the frozen live critic: parts of its first layer that stay fixed
+        # over an update round's steps are computed once (see _cached_first_layer).
+        frozen = params is self.__dict__.get("_cache", {}).get("_cached_detached_value_params")
+        slots = {unravel_key(k): v for k, v in overrides.items() if isinstance(v, OwnSlot)}
+        use_slots = bool(slots) and frozen and hasattr(critic, "supports_own_slots") and critic.supports_own_slots(list(slots))
         td = TensorDict({}, batch_size=src.batch_size, device=src.device)
         for key in critic.in_keys:
             key = unravel_key(key)
-            td.set(key, overrides[key] if key in overrides else src.get(key))
+            value = overrides[key] if key in overrides else src.get(key)
+            if isinstance(value, OwnSlot):
+                value = value.base if use_slots else value.rows()
+            td.set(key, value)
         with ctx:
+            if use_slots:
+                keys = [unravel_key(k) for k in critic.in_keys]
+                static = self._cached_first_layer(g, "own_slots", td, keys, lambda: critic.own_slot_static(td, list(slots)))
+                if static is not None:
+                    critic.forward_with_own_slots(td, static, {k: v.own for k, v in slots.items()})
+                    return td.get(self._gk(g, self.tensor_keys.state_action_value))
+                for key, v in slots.items():  # (a base that carries a gradient: no reuse)
+                    td.set(key, v.rows())
             static = None
-            if params is self.__dict__.get("_cache", {}).get("_cached_detached_value_params"):
-                static = self._static_critic_features(g, td, overrides)
+            if frozen and getattr(critic, "supports_static", False):
+                keys = [unravel_key(k) for k in critic.static_keys]
+                if not any(k in overrides for k in keys):
+                    static = self._cached_first_layer(g, "static", td, keys, lambda: critic.static_features(td))
             if static is None:
                 critic(td)
             else:
                 critic.forward_with_static(td, static)
         return td.get(self._gk(g, self.tensor_keys.state_action_value))
 
-    def _static_critic_features(
-        self, g: str, td: TensorDictBase, overrides: Mapping[NestedKey, torch.Tensor]
-    ) -> torch.Tensor | None:
-        """Critic g's first-layer product with its static (state) inputs, computed once per
-        (minibatch, critic parameters) and reused, or None where that does not apply.
+    def _cached_first_layer(self, g: str, kind: str, td: TensorDictBase, keys, compute) -> torch.Tensor | None:
+        """``compute()`` (a first-layer product of critic g over the inputs ``keys`` of ``td``), reused
+        while those inputs and the critic are unchanged; None if an input carries a gradient.
 
         In an update round the critic is stepped first and then frozen for the ``iterations`` actor
-        (and state-adversary) steps on the SAME minibatch, so the state columns of its first layer
-        give the same product in every one of them; only the action (and perturbation) columns
-        change. The reuse is keyed on the state tensors themselves and on the version counters of
-        the state tensors and of every critic parameter (an optimiser step, ``load_state_dict`` or
-        any in-place write bumps them), so a changed critic or a new minibatch recomputes it.
+        (and state-adversary) steps on the SAME minibatch, so the products of its first layer with
+        the minibatch's entries are the same in every one of them. The reuse is keyed on the input
+        tensors themselves and on the version counters of those tensors and of every critic
+        parameter (an optimiser step, ``load_state_dict`` or any in-place write bumps them), so a
+        changed critic or a new minibatch recomputes it.
         """
-        critic = self.value_network[g]
-        if not getattr(critic, "supports_static", False):
-            return None
-        keys = [unravel_key(k) for k in critic.static_keys]
-        if any(k in overrides for k in keys):
-            return None
-        states = tuple(td.get(k) for k in keys)
-        if any(t.requires_grad for t in states):
+        inputs = tuple(td.get(k) for k in keys)
+        if any(t.requires_grad for t in inputs):
             return None
         frozen = self.__dict__.get("_frozen_leaves", {}).get("value_network")
         if not frozen:
             return None
-        stamp = (tuple(t._version for t in states), tuple(p._version for p in frozen[1]))
-        cache = self.__dict__.setdefault("_static_features", {})
-        hit = cache.get(g)
-        if hit is not None and hit[0] == stamp and all(a is b for a, b in zip(hit[1], states)) and hit[2] is frozen[1]:
+        stamp = (tuple(t._version for t in inputs), tuple(p._version for p in frozen[1]))
+        cache = self.__dict__.setdefault("_first_layer_cache", {})
+        hit = cache.get((g, kind))
+        if hit is not None and hit[0] == stamp and hit[2] is frozen[1] and all(a is b for a, b in zip(hit[1], inputs)):
             return hit[3]
         with torch.no_grad():
-            features = critic.static_features(td)
-        cache[g] = (stamp, states, frozen[1], features)
-        return features
+            value = compute()
+        cache[(g, kind)] = (stamp, inputs, frozen[1], value)
+        return value
 
     def _done_flags(self, tensordict: TensorDictBase, g: str, like: torch.Tensor) -> TensorDict:
         """``("next", g, reward/done/terminated)`` for the TD(0) estimator; root flags expanded if the group has none."""

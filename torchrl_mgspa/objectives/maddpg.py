@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_mgspa.objectives.common import MultiGroupLoss, as_rows, replace_own, scale_grad
+from torchrl_mgspa.objectives.common import MultiGroupLoss, OwnSlot, as_rows, replace_own, scale_grad
 
 __all__ = ["MADDPGLoss", "OTHER_ACTIONS"]
 
@@ -127,7 +127,7 @@ class MADDPGLoss(MultiGroupLoss):
         buffer (``other_actions="buffer"``) or from ``current``, every group's policy actions."""
         key = self._gk(g, self.tensor_keys.action)
         if self.other_actions == "buffer":
-            return {key: replace_own(as_rows(tensordict.get(key), own.shape[-2]), own)}
+            return {key: OwnSlot(tensordict.get(key), own)}
         inputs = {self._gk(h, self.tensor_keys.action): a.detach() for h, a in current.items() if h != g}
         n = own.shape[-2]
         if getattr(getattr(self.value_network[g], "net", None), "share_params", False):

@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
-from torchrl_mgspa.objectives.common import MultiGroupLoss, as_rows, replace_own
+from torchrl_mgspa.objectives.common import MultiGroupLoss, OwnSlot, as_rows, replace_own
 from torchrl_mgspa.perturbations import PERTURBATION_FORMATS, gaussian, linear, validate_sigma
 
 __all__ = ["RMAACLoss"]
@@ -254,7 +254,7 @@ class RMAACLoss(MultiGroupLoss):
         out = {}
         for leaf, own in ((k.action, a_own), (k.perturbation, b_own)):
             key = self._gk(g, leaf)
-            out[key] = replace_own(as_rows(tensordict.get(key), own.shape[-2]), own)
+            out[key] = OwnSlot(tensordict.get(key), own)
         return out
 
     # ------------------------------------------------------------------ losses
