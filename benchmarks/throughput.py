@@ -278,7 +278,7 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
         per_batch = cfg.num_envs * cfg.max_steps
         n_batches = run["counts"].get("on_batch", 0)
         k_batches = max(1, min(n_batches, math.ceil(n_batches * fraction)))
-        collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1,
+        collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1, device=cfg.device,
                               reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
                               auto_register_policy_transforms=False)
         batches = []
@@ -424,7 +424,7 @@ def round_costs(workload: str, *, blocks: int = 5, rounds_per_block: int = 10, b
                                   buffer_size=max(4 * per_batch, batch_size), seed=seed, adversary_update=mode)
             trainer = Trainer(cfg, Path(tmp) / name)
             p = trainer.parts
-            collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1,
+            collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1, device=cfg.device,
                                   reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
                                   auto_register_policy_transforms=False)
             it = iter(collector)
@@ -483,7 +483,7 @@ def profile_steps(workload: str, algo: str, part: str, *, steps: int = 20, batch
     with tempfile.TemporaryDirectory(prefix="profile_") as tmp:
         trainer = Trainer(cfg, Path(tmp) / "run")
         p = trainer.parts
-        collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1,
+        collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1, device=cfg.device,
                               reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
                               auto_register_policy_transforms=False)
         batch = next(iter(collector)).reshape(-1)

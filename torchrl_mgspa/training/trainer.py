@@ -261,7 +261,10 @@ class Trainer:
         tune_malloc()
         cfg, p = self.config, self.parts
         frames_per_batch = cfg.max_steps * cfg.num_envs
+        # device given explicitly: without it the collector's policy device is None against the env's
+        # "cpu" and the whole carrier is cast to cpu at every step (~1-3 ms per mpe2 batch).
         collector = Collector(p.env, p.policy, frames_per_batch=frames_per_batch, total_frames=-1,
+                              device=cfg.device,
                               reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
                               auto_register_policy_transforms=False)
         self._restore_collection_rng()
