@@ -293,24 +293,29 @@ def test_cached_critic_first_layer_is_reused_only_while_batch_and_critic_are_unc
 
     batch = random_batch(specs, 16)
     first = cached.loss_actor(batch)[0]
-    n0 = len(calls)
-    assert n0 >= 1
+    assert calls == []  # first sight of the batch: the plain evaluation (a one-step round pays nothing)
     second = cached.loss_actor(batch)[0]
-    assert len(calls) == n0  # reused
+    n0 = len(calls)
+    assert n0 >= 1  # the second step on the same batch computes the fixed product ...
+    third = cached.loss_actor(batch)[0]
+    assert len(calls) == n0  # ... and later steps reuse it
     torch.testing.assert_close(first, reference(batch))
     torch.testing.assert_close(second, first)
+    torch.testing.assert_close(third, first)
     g1 = torch.autograd.grad(cached.loss_actor(batch)[0], cached.actor_parameters())
     g2 = torch.autograd.grad(reference(batch), cached.actor_parameters())
     for a, b in zip(g1, g2):
         torch.testing.assert_close(a, b)
-    # a critic optimiser step changes the critic: recomputed, and equal to the uncached loss again
+    # a critic optimiser step changes the critic: recomputed (at its second use), equal to the uncached loss
     opt = torch.optim.Adam(cached.critic_parameters(), lr=0.1)
     value, _ = cached.loss_value(batch)
     opt.zero_grad(); value.backward(); opt.step()
-    after = cached.loss_actor(batch)[0]
-    assert len(calls) == 2 * n0 and not torch.allclose(after, first)
-    torch.testing.assert_close(after, reference(batch))
+    after = [cached.loss_actor(batch)[0] for _ in range(2)]
+    assert len(calls) == 2 * n0 and not torch.allclose(after[1], first)
+    for a in after:
+        torch.testing.assert_close(a, reference(batch))
     # a new minibatch: recomputed
     other = random_batch(specs, 16)
-    torch.testing.assert_close(cached.loss_actor(other)[0], reference(other))
+    for _ in range(2):
+        torch.testing.assert_close(cached.loss_actor(other)[0], reference(other))
     assert len(calls) == 3 * n0

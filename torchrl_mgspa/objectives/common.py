@@ -460,7 +460,7 @@ class MultiGroupLoss(LossModule):
                 if static is not None:
                     critic.forward_with_own_slots(td, static, {k: v.own for k, v in slots.items()})
                     return td.get(self._gk(g, self.tensor_keys.state_action_value))
-                for key, v in slots.items():  # (a base that carries a gradient: no reuse)
+                for key, v in slots.items():  # (first sight of this batch, or a base with a gradient)
                     td.set(key, v.rows())
             static = None
             if frozen and getattr(critic, "supports_static", False):
@@ -475,7 +475,8 @@ class MultiGroupLoss(LossModule):
 
     def _cached_first_layer(self, g: str, kind: str, td: TensorDictBase, keys, compute) -> torch.Tensor | None:
         """``compute()`` (a first-layer product of critic g over the inputs ``keys`` of ``td``), reused
-        while those inputs and the critic are unchanged; None if an input carries a gradient.
+        while those inputs and the critic are unchanged; None (evaluate the plain way) the first time
+        inputs are seen, or if one carries a gradient.
 
         In an update round the critic is stepped first and then frozen for the ``iterations`` actor
         (and state-adversary) steps on the SAME minibatch, so the products of its first layer with
@@ -493,8 +494,15 @@ class MultiGroupLoss(LossModule):
         stamp = (tuple(t._version for t in inputs), tuple(p._version for p in frozen[1]))
         cache = self.__dict__.setdefault("_first_layer_cache", {})
         hit = cache.get((g, kind))
-        if hit is not None and hit[0] == stamp and hit[2] is frozen[1] and all(a is b for a, b in zip(hit[1], inputs)):
+        same = hit is not None and hit[0] == stamp and hit[2] is frozen[1] and all(a is b for a, b in zip(hit[1], inputs))
+        if same and hit[3] is not None:
             return hit[3]
+        if not same:
+            # First sight of these inputs: plain evaluation. Only a SECOND call on the same inputs
+            # (the second actor step of a round) pays for the product, so rounds of a single actor
+            # step (W1/W2-style schedules) do no extra work.
+            cache[(g, kind)] = (stamp, inputs, frozen[1], None)
+            return None
         with torch.no_grad():
             value = compute()
         cache[(g, kind)] = (stamp, inputs, frozen[1], value)
