@@ -1,0 +1,24 @@
+"""benchmarks/step_costs.py at toy size (keeps the profiling aid from rotting)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "step_costs.py"
+
+
+def test_step_costs_times_every_part_of_a_round():
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W3", "--algo", "maddpg", "--batch-size", "32",
+                           "--repeats", "4", "--json"], capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    parts = ("collect_batch", "sample", "critic_step", "actor_step", "actor_step_fresh", "soft_update", "round")
+    assert all(r[k] > 0 for k in parts), r
+    # a W3 round is one critic step and 20 actor steps: it must cost more than 20 of the cheaper step
+    assert r["round"] > 20 * min(r["actor_step"], r["actor_step_fresh"])
+    bad = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W3", "--repeats", "0"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--repeats and --batch-size must be >= 1" in bad.stderr
