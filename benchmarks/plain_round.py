@@ -1,0 +1,86 @@
+"""One MADDPG update round of W1/W2's equal-work configuration written as plain PyTorch: a reference.
+
+What the arithmetic of one round costs on this machine without tensordict, torchrl, checks or
+logging: shared 2×64 actor and centralised critic over 3 agents (CN: 18-d observations, 5-d
+actions), batch 1024, one critic step (TD(0) target from target networks), one actor step with every
+agent's current action in the critic (BenchMARL's update), fused Adam, soft target update. It is not
+a second implementation of the package (no replay buffer, no exploration, random data); it only
+gives the number our `Trainer._gradient_round` is compared with in docs/performance.md.
+
+Examples:
+    python benchmarks/plain_round.py
+    python benchmarks/plain_round.py --batch-size 8 --repeats 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import sys
+import time
+
+__all__ = ["plain_round_ms", "main"]
+
+
+def plain_round_ms(*, batch_size: int = 1024, repeats: int = 100, n: int = 3, obs: int = 18, act: int = 5) -> float:
+    """Median wall time of one round in ms (one torch thread)."""
+    import torch
+    from torch import nn
+
+    torch.set_num_threads(1)
+
+    def mlp(i: int, o: int) -> nn.Module:
+        return nn.Sequential(nn.Linear(i, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, o))
+
+    b = batch_size
+    actor, critic = mlp(obs, act), mlp(n * (obs + act), 1)
+    t_actor, t_critic = copy.deepcopy(actor), copy.deepcopy(critic)
+    opt_a = torch.optim.Adam(actor.parameters(), lr=0.01, fused=True)
+    opt_c = torch.optim.Adam(critic.parameters(), lr=0.01, fused=True)
+    o, a, o2, r = torch.randn(b, n, obs), torch.rand(b, n, act), torch.randn(b, n, obs), torch.randn(b, 1)
+    sources = list(actor.parameters()) + list(critic.parameters())
+    targets = list(t_actor.parameters()) + list(t_critic.parameters())
+
+    def round_() -> None:
+        with torch.no_grad():
+            y = r + 0.95 * t_critic(torch.cat([o2.reshape(b, -1), torch.tanh(t_actor(o2)).reshape(b, -1)], -1))
+        value = (critic(torch.cat([o.reshape(b, -1), a.reshape(b, -1)], -1)) - y).pow(2).mean()
+        opt_c.zero_grad()
+        value.backward()
+        opt_c.step()
+        for p in critic.parameters():
+            p.requires_grad_(False)
+        loss = -critic(torch.cat([o.reshape(b, -1), torch.tanh(actor(o)).reshape(b, -1)], -1)).mean()
+        opt_a.zero_grad()
+        loss.backward()
+        opt_a.step()
+        for p in critic.parameters():
+            p.requires_grad_(True)
+        with torch.no_grad():
+            torch._foreach_lerp_(targets, sources, 0.01)
+
+    for _ in range(10):
+        round_()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        round_()
+        times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--repeats", type=int, default=100)
+    args = parser.parse_args(argv)
+    if args.batch_size < 1 or args.repeats < 1:
+        print("plain_round: error: --batch-size and --repeats must be >= 1", file=sys.stderr)
+        return 2
+    print(f"plain PyTorch MADDPG round (batch {args.batch_size}): {plain_round_ms(batch_size=args.batch_size, repeats=args.repeats):.2f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
