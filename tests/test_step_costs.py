@@ -22,3 +22,13 @@ def test_step_costs_times_every_part_of_a_round():
     bad = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W3", "--repeats", "0"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--repeats and --batch-size must be >= 1" in bad.stderr
+
+
+def test_plain_round_reference_runs_and_refuses_bad_sizes():
+    sys.path.insert(0, str(SCRIPT.parent))
+    import plain_round
+
+    assert plain_round.plain_round_ms(batch_size=8, repeats=3) > 0
+    bad = subprocess.run([sys.executable, str(SCRIPT.parent / "plain_round.py"), "--batch-size", "0"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--batch-size and --repeats must be >= 1" in bad.stderr
