@@ -21,6 +21,7 @@ Unlike ``throughput.py`` it runs no training loop; use it to compare two checkou
 Examples:
     python benchmarks/step_costs.py --workload W3 --algo maddpg
     python benchmarks/step_costs.py --workload W2 --algo maddpg --share-params --other-actions policy --json
+    python benchmarks/step_costs.py --workload W3 --algo rmaac --set actor_reg=0
 """
 
 from __future__ import annotations
@@ -51,8 +52,10 @@ def _median_ms(fn, *, repeats: int, warmup: int) -> float:
 
 
 def step_costs(workload: str, algo: str, *, share_params: bool = False, other_actions: str = "buffer",
-               batch_size: int = 1024, repeats: int = 50, seed: int = 0) -> dict[str, Any]:
-    """The medians described in the module docstring, in ms, with the config used."""
+               batch_size: int = 1024, repeats: int = 50, seed: int = 0,
+               overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The medians described in the module docstring, in ms, with the config used (``overrides``:
+    further TrainConfig fields, e.g. ``{"actor_reg": 0.0}``)."""
     import torch
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
@@ -74,8 +77,11 @@ def step_costs(workload: str, algo: str, *, share_params: bool = False, other_ac
         kw["other_actions"] = other_actions
     cfg = throughput.workload_config(workload, algo, frames=4 * per_batch, batch_size=batch_size,
                                      buffer_size=max(8 * per_batch, batch_size), seed=seed, **kw)
+    if overrides:
+        cfg = cfg.replace(**overrides)
     out: dict[str, Any] = {"workload": workload, "algo": algo, "share_params": share_params,
-                           "other_actions": other_actions, "batch_size": batch_size, "repeats": repeats}
+                           "other_actions": other_actions, "batch_size": batch_size, "repeats": repeats,
+                           "overrides": dict(overrides or {})}
     with tempfile.TemporaryDirectory(prefix="step_costs_") as tmp:
         trainer = Trainer(cfg, Path(tmp) / "run")
         p = trainer.parts
@@ -122,13 +128,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--other-actions", choices=("buffer", "policy"), default="buffer")
     parser.add_argument("--batch-size", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a TrainConfig field (numbers and true/false), e.g. --set actor_reg=0")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    overrides: dict[str, Any] = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            print(f"step_costs: error: --set wants FIELD=VALUE, got {item!r}", file=sys.stderr)
+            return 2
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
     if args.repeats < 1 or args.batch_size < 1:
         print("step_costs: error: --repeats and --batch-size must be >= 1", file=sys.stderr)
         return 2
-    result = step_costs(args.workload, args.algo, share_params=args.share_params, other_actions=args.other_actions,
-                        batch_size=args.batch_size, repeats=args.repeats)
+    try:
+        result = step_costs(args.workload, args.algo, share_params=args.share_params, other_actions=args.other_actions,
+                            batch_size=args.batch_size, repeats=args.repeats, overrides=overrides)
+    except (ValueError, TypeError) as err:
+        print(f"step_costs: error: {err}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(result))
     else:

@@ -32,3 +32,9 @@ def test_plain_round_reference_runs_and_refuses_bad_sizes():
     bad = subprocess.run([sys.executable, str(SCRIPT.parent / "plain_round.py"), "--batch-size", "0"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--batch-size and --repeats must be >= 1" in bad.stderr
+
+
+def test_step_costs_overrides_are_validated_by_trainconfig():
+    bad = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W3", "--batch-size", "8", "--repeats", "1",
+                          "--set", "actor_reg=-1"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "actor_reg must be a finite number >= 0" in bad.stderr
