@@ -460,10 +460,11 @@ def round_costs(workload: str, *, blocks: int = 5, rounds_per_block: int = 10, b
 
 
 def profile_steps(workload: str, algo: str, part: str, *, steps: int = 20, batch_size: int = 1024,
-                  top: int = 25, threads: int | None = 1) -> str:
+                  top: int = 25, threads: int | None = 1, share_params: bool = False) -> str:
     """cProfile of ``steps`` optimiser steps of one loss (``part``: ``value``, ``actor`` or
-    ``adversary``) on one 1024 minibatch of a collected batch, after 3 warm-up steps; returns the
-    pstats table (internal time). Runs on older checkouts too (``PYTHONPATH=<checkout>``)."""
+    ``adversary``) on one 1024 minibatch of a collected batch, after 3 warm-up steps, or
+    (``part="collect"``) of 3 collector batches after one; returns the pstats table (internal time,
+    cumulative for ``collect``). Runs on older checkouts too (``PYTHONPATH=<checkout>``)."""
     import cProfile
     import io
     import pstats
@@ -479,14 +480,27 @@ def profile_steps(workload: str, algo: str, part: str, *, steps: int = 20, batch
     w = WORKLOADS[workload]
     per_batch = w["num_envs"] * MAX_STEPS
     cfg = workload_config(workload, algo, frames=2 * per_batch, batch_size=batch_size,
-                          buffer_size=max(4 * per_batch, batch_size))
+                          buffer_size=max(4 * per_batch, batch_size),
+                          **({"share_params": True} if share_params else {}))
     with tempfile.TemporaryDirectory(prefix="profile_") as tmp:
         trainer = Trainer(cfg, Path(tmp) / "run")
         p = trainer.parts
         collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1, device=cfg.device,
                               reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
                               auto_register_policy_transforms=False)
-        batch = next(iter(collector)).reshape(-1)
+        batches = iter(collector)
+        batch = next(batches).reshape(-1)
+        if part == "collect":
+            prof = cProfile.Profile()
+            prof.enable()
+            for _ in range(3):
+                next(batches)
+            prof.disable()
+            collector.shutdown()
+            trainer.logger.finish()
+            out = io.StringIO()
+            pstats.Stats(prof, stream=out).sort_stats("cumtime").print_stats(top)
+            return out.getvalue()
         collector.shutdown()
         stored = getattr(trainer, "_stored", None)
         trainer.buffer.extend(stored(batch) if stored else batch.exclude("collector"))
@@ -588,8 +602,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--round-costs", action="store_true",
                         help="instead of a run: every algorithm's round and batch cost, interleaved (see round_costs)")
     parser.add_argument("--blocks", type=int, default=5, help="--round-costs: alternating blocks per algorithm")
-    parser.add_argument("--profile", choices=("value", "actor", "adversary"), default=None,
-                        help="instead of a run: cProfile of 20 steps of this loss (see profile_steps)")
+    parser.add_argument("--profile", choices=("value", "actor", "adversary", "collect"), default=None,
+                        help="instead of a run: cProfile of 20 steps of this loss, or of 3 collector batches (see profile_steps)")
     parser.add_argument("--json", action="store_true", help="print one JSON line (the result) on stdout")
     parser.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
     args = parser.parse_args(argv)
@@ -615,7 +629,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             with contextlib.redirect_stdout(sys.stderr):
                 table = profile_steps(args.workload, args.algo, args.profile, batch_size=args.batch_size,
-                                      threads=args.threads or None)
+                                      threads=args.threads or None, share_params=args.share_params)
         except ValueError as err:
             print(f"throughput: error: {err}", file=sys.stderr)
             return 2

@@ -165,6 +165,10 @@ def test_profile_mode_prints_the_hot_path():
                            "--batch-size", "32"], capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "function calls" in proc.stdout and "run_backward" in proc.stdout
+    collect = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W1", "--algo", "maddpg", "--profile", "collect",
+                              "--batch-size", "32"], capture_output=True, text=True, timeout=240)
+    assert collect.returncode == 0, collect.stderr[-3000:]
+    assert "function calls" in collect.stdout and "vmas" in collect.stdout  # the env stepping is in the table
     bad = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W1", "--algo", "maddpg", "--profile", "adversary",
                           "--batch-size", "32"], capture_output=True, text=True, timeout=240)
     assert bad.returncode == 2 and "needs an algorithm with that loss" in bad.stderr
