@@ -68,18 +68,18 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         self._plan = plan if fusable and not self.share_params else None
         self._shared_plan = plan if fusable and self.share_params else None
 
-    def _shared_forward(self, x: torch.Tensor) -> torch.Tensor:
+    def _shared_layers(self, h: torch.Tensor, plan) -> torch.Tensor:
         # The parent runs the shared net under ``params.to_module(...)`` on every call; its
         # tensordict bookkeeping costs about as much as a 2x64 layer, so read the (possibly
         # swapped-in target) parameters directly.
         params = self.params
-        h = x
-        for kind, item in self._shared_plan:
-            if kind == "act":
-                h = item(h)
-            else:
-                h = torch.nn.functional.linear(h, params.get((item, "weight")), params.get((item, "bias")))
+        for kind, item in plan:
+            h = item(h) if kind == "act" else torch.nn.functional.linear(
+                h, params.get((item, "weight")), params.get((item, "bias")))
         return h
+
+    def _shared_forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._shared_layers(x, self._shared_plan)
 
     # ------------------------------------------------------------ first layer in column blocks
     @property
@@ -140,18 +140,16 @@ class FusedMultiAgentMLP(MultiAgentMLP):
     def forward_from_first_layer(self, pre: torch.Tensor) -> torch.Tensor:
         """The rest of the network from the first layer's pre-activation ``pre`` ``(*B, n, hidden)``
         (the sum of :meth:`first_layer_block` over all column blocks, one of them with the bias)."""
-        plan = self._plan if self._plan is not None else self._shared_plan
-        params = self.params
         n = self.n_agents
         batch = pre.shape[:-2]
         if self._shared_plan is not None:
-            h = pre.select(-2, 0) if pre.stride(-2) == 0 else pre  # identical rows: run one
-            for kind, item in plan[1:]:
-                h = item(h) if kind == "act" else torch.nn.functional.linear(
-                    h, params.get((item, "weight")), params.get((item, "bias")))
-            return h.unsqueeze(-2).expand(*batch, n, h.shape[-1]) if pre.stride(-2) == 0 else h
+            if pre.stride(-2) == 0:  # identical rows: run one
+                h = self._shared_layers(pre.select(-2, 0), self._shared_plan[1:])
+                return h.unsqueeze(-2).expand(*batch, n, h.shape[-1])
+            return self._shared_layers(pre, self._shared_plan[1:])
+        params = self.params
         h = pre.reshape(-1, n, pre.shape[-1]).transpose(0, 1)  # (n, B, H)
-        for kind, item in plan[1:]:
+        for kind, item in self._plan[1:]:
             if kind == "act":
                 h = item(h)
             else:
@@ -170,37 +168,14 @@ class FusedMultiAgentMLP(MultiAgentMLP):
                     out = self._shared_forward(x.select(-2, 0))
                     return out.unsqueeze(-2).expand(*x.shape[:-2], self.n_agents, out.shape[-1])
                 return self._shared_forward(x)
-        if self._plan is None or len(inputs) != 1:
+        if self._plan is None or len(inputs) != 1 or not self.supports_split:
             return super().forward(*inputs)
         x = inputs[0]
-        n = self.n_agents
-        if x.ndim < 2 or x.shape[-2] != n:
+        if x.ndim < 2 or x.shape[-2] != self.n_agents:
             return super().forward(*inputs)
-        batch = x.shape[:-2]
-        params = self.params
-        h = None
-        first = True
-        for kind, item in self._plan:
-            if kind == "act":
-                h = item(h)
-                continue
-            weight = params.get((item, "weight"))  # (n, out, in)
-            bias = params.get((item, "bias"))  # (n, out)
-            if first:
-                first = False
-                flat = x.reshape(-1, n, x.shape[-1]) if x.stride(-2) != 0 else None
-                if flat is None:
-                    # Identical rows: one matmul against every agent's first layer at once.
-                    shared = x.select(-2, 0).reshape(-1, x.shape[-1])
-                    out = torch.nn.functional.linear(shared, weight.reshape(-1, weight.shape[-1]), bias.reshape(-1))
-                    h = out.view(-1, n, weight.shape[-2]).transpose(0, 1)
-                else:
-                    h = torch.baddbmm(bias.unsqueeze(-2), flat.transpose(0, 1), weight.transpose(-1, -2))
-            else:
-                h = torch.baddbmm(bias.unsqueeze(-2), h, weight.transpose(-1, -2))
-        # h: (n, B, out) -> (*B, n, out)
-        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
-
+        # The whole input as one column block (identical rows: one matmul against every agent's
+        # first layer at once), then the remaining layers as one baddbmm each.
+        return self.forward_from_first_layer(self.first_layer_block(x, 0, x.shape[-1], bias=True))
 
 
 @dataclass(frozen=True)
