@@ -86,14 +86,20 @@ def as_rows(x: torch.Tensor, n_rows: int) -> torch.Tensor:
     return x.unsqueeze(-3).expand(*x.shape[:-2], n_rows, *x.shape[-2:])
 
 
-def _grad_leaves(params: TensorDictParams) -> list[torch.Tensor]:
-    return [p for p in params.values(True, True) if isinstance(p, torch.Tensor) and p.requires_grad]
+def _grad_leaves(params: TensorDictParams) -> tuple[list[NestedKey], list[torch.Tensor]]:
+    """Keys and tensors of the leaves of ``params`` that require grad, in one walk."""
+    keys, leaves = [], []
+    for key, p in params.items(True, True):
+        if isinstance(p, torch.Tensor) and p.requires_grad:
+            keys.append(key)
+            leaves.append(p)
+    return keys, leaves
 
 
 @contextlib.contextmanager
 def _frozen(params: TensorDictParams, leaves: list[torch.Tensor] | None = None) -> Iterator[None]:
     """The live parameters with ``requires_grad`` off: the same values as ``params.detach()``."""
-    leaves = _grad_leaves(params) if leaves is None else leaves
+    leaves = _grad_leaves(params)[1] if leaves is None else leaves
     for p in leaves:
         p.requires_grad_(False)
     try:
@@ -321,12 +327,14 @@ class MultiGroupLoss(LossModule):
                 # costs ~0.1 ms); it is the set of trainable tensors, fixed at construction.
                 leaves = self.__dict__.setdefault("_frozen_leaves", {})
                 cached = leaves.get(name)
-                # (not cached while frozen already: it would be empty; retaken if the live leaves
-                # were replaced, e.g. by a device move)
+                # Retaken when empty (taken while already frozen) or when the live leaves were
+                # replaced (e.g. a device move): the first key's tensor is checked.
                 if not cached or live.get(cached[0]) is not cached[1][0]:
-                    grad_leaves = _grad_leaves(live)
-                    first = next((k for k, v in live.items(True, True) if v is grad_leaves[0]), None) if grad_leaves else None
-                    leaves[name] = cached = (first, grad_leaves)
+                    keys, grad_leaves = _grad_leaves(live)
+                    cached = (keys[0], grad_leaves) if keys else None
+                    if cached is None:
+                        return _frozen(live, [])
+                    leaves[name] = cached
                 return _frozen(live, cached[1])
         return None
 
