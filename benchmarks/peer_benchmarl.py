@@ -43,6 +43,8 @@ from typing import Any
 __all__ = ["main", "ensure_venv", "summarize"]
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from throughput import _cpu_model  # noqa: E402  (our side's script; stdlib-only at import)
 RUNNER = HERE / "_benchmarl_runner.py"
 OURS = HERE / "throughput.py"
 WORKLOADS = ("W1", "W2")
@@ -220,16 +222,6 @@ def summarize(runs: list[dict]) -> dict[str, Any]:
                 "the ratio compares unequal work"
             )
     return out
-
-
-def _cpu_model() -> str | None:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or None
 
 
 def _our_versions() -> dict[str, str | None]:
