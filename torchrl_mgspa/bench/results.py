@@ -155,14 +155,18 @@ def claims(agg, rows) -> dict[str, Any]:
     base = ["maddpg", "m3ddpg"]
     out: dict[str, Any] = {}
 
-    def wins(cond: str, rm: str) -> tuple[int, int, list[str]]:
-        won = total = 0
-        detail = []
+    def cells(cond: str, rm: str):
+        """(scenario, team, RMAAC aggregate, baseline aggregates) where all of them exist."""
         for s, t in scen_team:
             rmv = agg.get((s, rm, cond, t))
             bs = [agg.get((s, b, cond, t)) for b in base]
-            if rmv is None or any(b is None for b in bs):
-                continue
+            if rmv is not None and all(b is not None for b in bs):
+                yield s, t, rmv, bs
+
+    def wins(cond: str, rm: str) -> tuple[int, int, list[str]]:
+        won = total = 0
+        detail = []
+        for s, t, rmv, bs in cells(cond, rm):
             total += 1
             ok = all(rmv["mean"] > b["mean"] for b in bs)
             won += ok
@@ -172,11 +176,7 @@ def claims(agg, rows) -> dict[str, Any]:
 
     def low_var(cond: str, rm: str) -> tuple[int, int]:
         won = total = 0
-        for s, t in scen_team:
-            rmv = agg.get((s, rm, cond, t))
-            bs = [agg.get((s, b, cond, t)) for b in base]
-            if rmv is None or any(b is None for b in bs):
-                continue
+        for _, _, rmv, bs in cells(cond, rm):
             total += 1
             won += all(rmv["var"] < b["var"] for b in bs)
         return won, total
