@@ -616,6 +616,16 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+def _emit(record: dict[str, Any], args: argparse.Namespace) -> bool:
+    """Writes ``record`` to ``--out`` and, with ``--json``, prints it; True when a human summary is due."""
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(record, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(record), flush=True)
+    return not args.json
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
     try:  # what Trainer.run() does first; here for --round-costs / --profile too (absent in old checkouts)
@@ -642,12 +652,7 @@ def main(argv: list[str] | None = None) -> int:
         with contextlib.redirect_stdout(sys.stderr):
             costs = round_costs(args.workload, blocks=args.blocks, batch_size=args.batch_size, seed=args.seed,
                                 threads=args.threads or None)
-        if args.out is not None:
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            args.out.write_text(json.dumps(costs, indent=2) + "\n")
-        if args.json:
-            print(json.dumps(costs), flush=True)
-        else:
+        if _emit(costs, args):
             for name, a in costs["algos"].items():
                 print(f"{costs['workload']} {name:20s} round {1e3 * a['round_s_median']:7.1f} ms  batch "
                       f"{1e3 * a['batch_s_median']:7.1f} ms  workload {a['workload_s']:7.1f} s  "
@@ -664,12 +669,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"throughput: error: {err}", file=sys.stderr)
         return 2
     result["argv"] = sys.argv[1:] if argv is None else argv
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2) + "\n")
-    if args.json:
-        print(json.dumps(result), flush=True)
-    else:
+    if _emit(result, args):
         _print_human(result)
     return 0
 
