@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from torchrl.data import Bounded
@@ -165,3 +167,61 @@ def test_bad_options_are_rejected():
         M3DDPGLoss(actors, critics, epsilon_opponent=-1.0)
     with pytest.raises(ValueError, match="teams"):
         M3DDPGLoss(actors, critics, teams={"agent": 0})
+    with pytest.raises(ValueError, match="closed_form must be True or False"):
+        M3DDPGLoss(actors, critics, closed_form="yes")
+
+
+def _losses_and_grads(loss, td, which):
+    loss.zero_grad(set_to_none=True)
+    value, _ = loss.loss_value(td) if which == "value" else loss.loss_actor(td)
+    value.backward()
+    return value.detach(), {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize("share", [False, True])
+@pytest.mark.parametrize("eps", [(2e-2, 5e-3), (1.0, 0.5)])
+def test_closed_form_equals_the_generic_form(share, eps):
+    """The closed-form attack (one input gradient, exact where the critic is affine, re-evaluated
+    elsewhere) gives the generic form's losses and gradients: critic loss (target value) and the
+    actor loss over several steps on one batch (the reused first-layer product)."""
+    torch.manual_seed(3)
+    actors = make_actors(MIXED, num_cells=(16, 16))
+    critics = make_critics(MIXED, num_cells=(16, 16), share_params=share)
+    kw = {"epsilon_opponent": eps[0], "epsilon_team": eps[1], "actor_reg": 1e-3}
+    fast = M3DDPGLoss(actors, critics, closed_form=True, **kw)
+    slow = M3DDPGLoss(copy.deepcopy(actors), copy.deepcopy(critics), closed_form=False, **kw)
+    slow.load_state_dict(fast.state_dict())
+    td = random_batch(MIXED, 64)
+    opt_fast = torch.optim.SGD(fast.actor_parameters(), lr=0.5)
+    opt_slow = torch.optim.SGD(slow.actor_parameters(), lr=0.5)
+    for which in ("value", "actor", "actor", "actor"):
+        lf, gf = _losses_and_grads(fast, td, which)
+        ls, gs = _losses_and_grads(slow, td, which)
+        torch.testing.assert_close(lf, ls, rtol=1e-5, atol=1e-6)
+        assert set(gf) == set(gs) and gf
+        for k in gf:
+            torch.testing.assert_close(gf[k], gs[k], rtol=1e-4, atol=1e-7)
+        if which == "actor":  # the actors move: the next step sees new own actions on the same batch
+            opt_fast.step()
+            opt_slow.step()
+    counts = fast.closed_form_counts
+    assert counts["samples"] == 64 * 2 * 4  # 2 groups, 4 calls: every evaluation took the closed form
+    if eps[0] == 1.0:
+        assert counts["recomputed"] == counts["samples"]  # large steps cross activation boundaries
+    else:
+        assert 0 < counts["recomputed"] < counts["samples"]  # both branches ran
+    assert slow.closed_form_counts["samples"] == 0
+
+
+def test_closed_form_falls_back_for_a_critic_that_is_not_piecewise_linear():
+    torch.manual_seed(4)
+    actors = make_actors(MIXED, num_cells=(16, 16))
+    critics = make_critics(MIXED, num_cells=(16, 16), activation_class=torch.nn.Tanh)
+    fast = M3DDPGLoss(actors, critics, epsilon_opponent=EPS_OPP, epsilon_team=EPS_TEAM, closed_form=True)
+    slow = M3DDPGLoss(copy.deepcopy(actors), copy.deepcopy(critics), epsilon_opponent=EPS_OPP,
+                      epsilon_team=EPS_TEAM, closed_form=False)
+    slow.load_state_dict(fast.state_dict())
+    td = random_batch(MIXED, 16)
+    torch.testing.assert_close(fast.loss_actor(td)[0], slow.loss_actor(td)[0])
+    torch.testing.assert_close(fast.loss_value(td)[0], slow.loss_value(td)[0])
+    assert fast.closed_form_counts["samples"] == 0

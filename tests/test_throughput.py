@@ -323,3 +323,44 @@ def test_cached_critic_first_layer_is_reused_only_while_batch_and_critic_are_unc
     for _ in range(2):
         torch.testing.assert_close(cached.loss_actor(other)[0], reference(other))
     assert len(calls) == 3 * n0
+
+
+@pytest.mark.parametrize("share", [False, True])
+def test_relu_pass_gives_autograds_value_and_input_gradient_and_a_sound_affine_certificate(share):
+    torch.manual_seed(5)
+    net = FusedMultiAgentMLP(n_agent_inputs=12, n_agent_outputs=1, n_agents=3, centralized=False,
+                             share_params=share, depth=3, num_cells=[16, 16, 8], activation_class=torch.nn.ReLU)
+    assert net.is_piecewise_linear
+    x = torch.randn(40, 3, 12, requires_grad=True)
+    out = net(x)
+    grad, = torch.autograd.grad(out.sum(), x)
+    pre = net.first_layer_block(x.detach(), 0, 12, bias=True, agent_major=True)  # (n, B, H)
+    relu = net.relu_pass(pre)
+    torch.testing.assert_close(relu.value.transpose(0, 1), out.detach())
+    cols = net.input_gradient(relu.grad_pre, 4, 12).transpose(0, 1)
+    torch.testing.assert_close(cols, grad[..., 4:12])
+    # Moves of norm <= r in columns 4:12: where certified, the net is exactly affine along them.
+    for r, expect_some in ((1e-3, True), (3.0, False)):
+        direction = torch.zeros(40, 3, 12)
+        direction[..., 4:12] = torch.randn(40, 3, 8)
+        delta = r * direction / direction.norm(dim=-1, keepdim=True)
+        ok = net.certify_affine(relu, torch.tensor(r), 4, 12).transpose(0, 1)  # (B, n)
+        moved_x = (x.detach() + delta).requires_grad_(True)
+        moved = net(moved_x)
+        moved_grad, = torch.autograd.grad(moved.sum(), moved_x)
+        linear = out.detach() + (cols * delta[..., 4:12]).sum(-1, keepdim=True)
+        torch.testing.assert_close(moved[ok], linear[ok], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(moved_grad[ok], grad[ok], atol=1e-6, rtol=1e-5)
+        if expect_some:
+            assert ok.float().mean() > 0.5
+        else:  # large moves cross boundaries: nothing is certified, and the linear guess is wrong somewhere
+            assert not ok.any()
+            assert (moved - linear).abs().max() > 1e-2
+
+
+def test_relu_pass_refuses_a_net_that_is_not_piecewise_linear():
+    net = FusedMultiAgentMLP(n_agent_inputs=4, n_agent_outputs=1, n_agents=2, centralized=False,
+                             share_params=False, depth=2, num_cells=[8, 8], activation_class=torch.nn.Tanh)
+    assert not net.is_piecewise_linear
+    with pytest.raises(ValueError, match="Linear/ReLU"):
+        net.relu_pass(torch.zeros(2, 3, 8))

@@ -89,14 +89,16 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         plan = self._plan if self._plan is not None else self._shared_plan
         return plan is not None and plan[0][0] == "linear"
 
-    def first_layer_block(self, x: torch.Tensor, start: int, stop: int, *, bias: bool) -> torch.Tensor:
+    def first_layer_block(self, x: torch.Tensor, start: int, stop: int, *, bias: bool,
+                          agent_major: bool = False) -> torch.Tensor:
         """The first layer's product with input columns ``start:stop`` only: ``x @ W[:, start:stop]ᵀ``
         (``+ b`` if ``bias``), shape ``(*B, n_agents, hidden)``.
 
         The first layer is linear, so the pre-activation of a joint vector ``[x_A, x_B]`` is the sum
         of its column blocks' products; a block that stays fixed over many calls (a centralised
         critic's state part during the actor steps) is multiplied once. ``x`` is ``(*B, n, stop -
-        start)``; identical rows (stride 0) are multiplied once.
+        start)``; identical rows (stride 0) are multiplied once. ``agent_major=True`` returns the
+        product as ``(n, prod(B), hidden)`` (the layout of :meth:`relu_pass`).
         """
         plan = self._plan if self._plan is not None else self._shared_plan
         name = plan[0][1]
@@ -104,6 +106,14 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         b = self.params.get((name, "bias")) if bias else None
         n = self.n_agents
         batch = x.shape[:-2]
+        if agent_major and self._shared_plan is None and x.stride(-2) == 0:
+            # one input for every agent: (B, k) against each agent's weight, straight into (n, B, H)
+            flat = x.reshape(-1, *x.shape[-2:]).select(-2, 0)
+            h = torch.matmul(flat, weight.transpose(-1, -2))
+            return h if b is None else h + b.unsqueeze(-2)
+        if agent_major and self._shared_plan is not None:
+            flat = x.reshape(-1, *x.shape[-2:])
+            return self.first_layer_block(flat, start, stop, bias=bias).transpose(0, 1).contiguous()
         if self._shared_plan is not None:
             if x.stride(-2) == 0:
                 out = torch.nn.functional.linear(x.select(-2, 0), weight, b)
@@ -116,13 +126,14 @@ class FusedMultiAgentMLP(MultiAgentMLP):
             return out.view(*batch, n, weight.shape[-2])
         rows = x.reshape(-1, n, x.shape[-1]).transpose(0, 1)  # (n, B, k)
         h = torch.bmm(rows, weight.transpose(-1, -2)) if b is None else torch.baddbmm(b.unsqueeze(-2), rows, weight.transpose(-1, -2))
-        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+        return h if agent_major else h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
 
-    def first_layer_own_slots(self, x: torch.Tensor, start: int) -> torch.Tensor:
+    def first_layer_own_slots(self, x: torch.Tensor, start: int, *, agent_major: bool = False) -> torch.Tensor:
         """Row i times the first-layer columns of ITS OWN slot of a per-agent block: the block starts
         at input column ``start`` and holds ``n_agents`` slots of ``d = x.shape[-1]`` columns; row i
         (agent i) is multiplied by slot i's columns only (no bias). ``x``: ``(*B, n, d)``, result
-        ``(*B, n, hidden)``: the part of the pre-activation that agent i's own entry contributes.
+        ``(*B, n, hidden)``: the part of the pre-activation that agent i's own entry contributes
+        (``agent_major=True``: ``(n, prod(B), hidden)``).
         """
         plan = self._plan if self._plan is not None else self._shared_plan
         weight = self.params.get((plan[0][1], "weight"))
@@ -135,7 +146,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         batch = x.shape[:-2]
         rows = x.reshape(-1, n, d).transpose(0, 1)  # (n, B, d)
         h = torch.bmm(rows, per_row.transpose(-1, -2))
-        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+        return h if agent_major else h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
 
     def forward_from_first_layer(self, pre: torch.Tensor) -> torch.Tensor:
         """The rest of the network from the first layer's pre-activation ``pre`` ``(*B, n, hidden)``
@@ -157,6 +168,107 @@ class FusedMultiAgentMLP(MultiAgentMLP):
                 h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
         return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
 
+    # ------------------------------------------------------------ piecewise-linear pass, no autograd
+    def _relu_linears(self) -> list[str] | None:
+        """Names of the Linear layers if the net is ``Linear (ReLU Linear)*`` with one output, else None."""
+        plan = self._plan if self._plan is not None else self._shared_plan
+        if plan is None or len(plan) % 2 == 0:
+            return None
+        for idx, (kind, item) in enumerate(plan):
+            if (idx % 2 == 0 and kind != "linear") or (idx % 2 == 1 and (kind != "act" or type(item) is not nn.ReLU)):
+                return None
+        names = [item for kind, item in plan if kind == "linear"]
+        return names if self.params.get((names[-1], "weight")).shape[-2] == 1 else None
+
+    @property
+    def is_piecewise_linear(self) -> bool:
+        """Whether :meth:`relu_pass` applies: a fused ``Linear (ReLU Linear)*`` stack with one output."""
+        return self._relu_linears() is not None
+
+    def relu_pass(self, pre: torch.Tensor) -> ReluPass:
+        """Output and input gradient of the network from its first layer's pre-activation, by hand.
+
+        Everything here is AGENT-MAJOR: ``pre`` is ``(n_agents, B, H)`` (as
+        :meth:`first_layer_block` gives with ``agent_major=True``), the output ``(n, B, 1)``,
+        ``∂output/∂pre`` ``(n, B, H)``. Written out instead of ``torch.autograd.grad`` because
+        M3DDPG needs this gradient at every actor step without a graph: a ReLU net is affine
+        between its activation boundaries, so the loss evaluates the attacked point from it in
+        closed form (:class:`~torchrl_mgspa.objectives.M3DDPGLoss`). Runs under ``no_grad``; only
+        kernels that are fast on CPU here (``threshold_backward`` is ReLU's own backward; a bool
+        mask or ``torch.where`` with a scalar is 5-15× slower at these sizes).
+        """
+        names = self._relu_linears()
+        if names is None:
+            raise ValueError("relu_pass needs a fused Linear/ReLU stack with one output (see is_piecewise_linear)")
+        params = self.params
+        with torch.no_grad():
+            z, hidden = pre, [pre]
+            for name in names[1:]:
+                w, b = params.get((name, "weight")), params.get((name, "bias"))
+                h = torch.relu(z)
+                z = (torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2)) if w.ndim == 3
+                     else torch.nn.functional.linear(h, w, b))
+                hidden.append(z)
+            value = hidden.pop()
+            # ∂out/∂pre_l backwards through the layers; ReLU's derivative is 0 at 0, as autograd's.
+            delta = None
+            for idx in range(len(hidden) - 1, -1, -1):
+                w = params.get((names[idx + 1], "weight"))
+                up = w.squeeze(-2).unsqueeze(-2).expand_as(hidden[idx]) if delta is None else torch.matmul(delta, w)
+                delta = torch.ops.aten.threshold_backward(up, hidden[idx], 0)
+        return ReluPass(value=value, grad_pre=delta, hidden=hidden)
+
+    def input_gradient(self, grad_pre: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+        """``∂output/∂x[..., start:stop]``, agent-major ``(n, B, stop - start)``, from :meth:`relu_pass`'s ``grad_pre``."""
+        w = self.params.get((self._relu_linears()[0], "weight"))[..., start:stop]  # (n, H, k) or (H, k)
+        with torch.no_grad():
+            return torch.matmul(grad_pre, w)
+
+    def certify_affine(self, relu: ReluPass, step_norm: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+        """Whether the net is affine on the whole segment from the input of ``relu`` to that input
+        plus any change of Euclidean norm ≤ ``step_norm`` in columns ``start:stop``, per agent and sample.
+
+        True where no ReLU unit can change sign along it: a hidden unit k of layer l moves by at most
+        ``‖W_l[k]‖₂ · ‖Δh_{l-1}‖₂`` (Cauchy–Schwarz, with ``‖Δh_0‖ ≤ step_norm`` and the first
+        layer's columns ``start:stop``), and ``‖Δh_l‖₂ ≤ ‖W_l‖_F ‖Δh_{l-1}‖₂``; so ``min_k |z_{l,k}|``
+        above that bound in every hidden layer certifies it. Then ``out(x + Δ) = out(x) + ∇out · Δ``
+        and the gradient is unchanged, exactly. ``step_norm`` broadcasts to ``(n, B)`` (e.g. ``(n,
+        1)``). Returns a bool ``(n, B)``; False is conservative, never wrong.
+        """
+        with torch.no_grad():
+            ok = None
+            for z, reach in zip(relu.hidden, self._affine_reach(start, stop)):
+                good = z.abs().amin(-1) > step_norm * reach  # (n, B)
+                ok = good if ok is None else ok & good
+        return ok
+
+    def _affine_reach(self, start: int, stop: int) -> list[torch.Tensor]:
+        """Per hidden layer, how far its units can move per unit norm of input change in columns
+        ``start:stop`` (the constants of :meth:`certify_affine`); ``(n, 1)`` or ``()`` each. Kept
+        while the weights are unchanged (their version counters), as during an update round."""
+        names = self._relu_linears()[:-1]
+        weights = [self.params.get((name, "weight")) for name in names]
+        stamp = (start, stop, tuple(id(w) for w in weights), tuple(w._version for w in weights))
+        cached = self.__dict__.get("_affine_reach_cache")
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        out, scale = [], None
+        with torch.no_grad():
+            for idx, w in enumerate(weights):
+                w = w[..., start:stop] if idx == 0 else w
+                row_max = w.norm(dim=-1).amax(-1)  # (n,) or ()
+                if w.ndim == 3:
+                    row_max = row_max.unsqueeze(-1)
+                out.append(row_max if scale is None else scale * row_max)
+                if idx + 1 < len(weights):  # (the last hidden layer's gain would bound nothing)
+                    # ‖Δh_l‖ ≤ ‖W_l‖_F ‖Δh_{l-1}‖ (ReLU only shrinks it). The spectral norm would be
+                    # tighter but costs an SVD per critic update; a looser bound only sends a few more
+                    # samples through the exact re-evaluation, whose cost is mostly fixed.
+                    gain = w.flatten(1).norm(dim=-1).unsqueeze(-1) if w.ndim == 3 else w.norm()
+                    scale = gain if scale is None else scale * gain
+        self.__dict__["_affine_reach_cache"] = (stamp, out)
+        return out
+
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         if self._shared_plan is not None and len(inputs) == 1:
             x = inputs[0]
@@ -176,6 +288,16 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         # The whole input as one column block (identical rows: one matmul against every agent's
         # first layer at once), then the remaining layers as one baddbmm each.
         return self.forward_from_first_layer(self.first_layer_block(x, 0, x.shape[-1], bias=True))
+
+
+@dataclass(frozen=True)
+class ReluPass:
+    """What :meth:`FusedMultiAgentMLP.relu_pass` returns, agent-major: ``value`` ``(n, B, 1)``,
+    ``grad_pre`` (``∂value/∂pre``, ``(n, B, H)``) and ``hidden`` (the hidden pre-activations, ``(n, B, H_l)`` each)."""
+
+    value: torch.Tensor
+    grad_pre: torch.Tensor
+    hidden: list[torch.Tensor]
 
 
 @dataclass(frozen=True)

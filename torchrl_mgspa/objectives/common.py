@@ -556,6 +556,10 @@ class MultiGroupLoss(LossModule):
         """Critic-g inputs of the target value; M3DDPG moves the other agents' actions here."""
         return joint
 
+    def _next_value(self, g: str, nxt: TensorDictBase, joint: dict[NestedKey, torch.Tensor]) -> torch.Tensor:
+        """q'_g at s' (no grad) given the target policies' joint inputs; M3DDPG evaluates its attack here."""
+        return self._q(self.target_value_network_params, g, nxt, self._target_inputs(g, nxt, joint))
+
     def value_targets(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
         """TD(0) targets y_g = r_g + γ (1 − terminated_g) q'_g(s', ...) per group, shape ``(*B, n_g, 1)``, no grad.
 
@@ -571,8 +575,7 @@ class MultiGroupLoss(LossModule):
         with torch.no_grad():
             joint = self._next_joint_inputs(nxt)
             for g in self.groups:
-                next_q = self._q(self.target_value_network_params, g, nxt, self._target_inputs(g, nxt, joint))
-                out[g] = self._td_target(tensordict, g, next_q)
+                out[g] = self._td_target(tensordict, g, self._next_value(g, nxt, joint))
         return out
 
     def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:

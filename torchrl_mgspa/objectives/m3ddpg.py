@@ -6,10 +6,11 @@ import math
 from collections.abc import Hashable, Mapping
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 
+from torchrl_mgspa.modules.critics import CentralisedCritic
 from torchrl_mgspa.objectives.common import as_rows, replace_own
 from torchrl_mgspa.objectives.maddpg import MADDPGLoss
 
@@ -60,6 +61,16 @@ class M3DDPGLoss(MADDPGLoss):
         loss_function: critic distance, ``"l2"`` (default), ``"l1"`` or ``"smooth_l1"``.
         actor_reg: weight of openai/maddpg's actor regulariser Σ_i mean(pre-squash output²)
             (default 1e-3, as there; 0 disables it). Keeps the tanh out of saturation.
+        closed_form: evaluate the attacked point without a second critic pass where that is exact
+            (default True; False always runs the generic autograd form). A ReLU critic is affine
+            between its activation boundaries: with ∇ the input gradient at a and Δ the attack,
+            q(a + Δ) = q(a) + ∇·Δ and ∇q(a + Δ) = ∇ whenever no unit changes sign on the segment
+            from a to a + Δ. That is certified per sample and row
+            (:meth:`~torchrl_mgspa.modules.actors.FusedMultiAgentMLP.certify_affine`); the samples
+            it does not certify are evaluated at a + Δ directly. So the minimax step costs one
+            hand-written input gradient instead of a critic forward and backward, with the same
+            values and gradients up to float rounding (tests/test_losses_m3ddpg.py). Critics that
+            are not fused Linear/ReLU stacks take the generic form.
 
     Per-step call pattern: the same as :class:`~torchrl_mgspa.objectives.MADDPGLoss`
     (``loss_value``, then ``iterations`` × ``loss_actor``, then ``SoftUpdate.step()``).
@@ -89,8 +100,14 @@ class M3DDPGLoss(MADDPGLoss):
         teams: Mapping[str, Hashable] | None = None,
         loss_function: str = "l2",
         actor_reg: float = 1e-3,
+        closed_form: bool = True,
     ) -> None:
+        if not isinstance(closed_form, bool):
+            raise ValueError(f"closed_form must be True or False, got {closed_form!r}")
         super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg)
+        self.closed_form = closed_form
+        #: samples evaluated in closed form / of them re-evaluated at the attacked point (not certified)
+        self.closed_form_counts = {"samples": 0, "recomputed": 0}
         self.epsilon_opponent = _check_eps(epsilon_opponent, "epsilon_opponent")
         self.epsilon_team = _check_eps(epsilon_team, "epsilon_team")
         if teams is None:
@@ -146,6 +163,122 @@ class M3DDPGLoss(MADDPGLoss):
             direction = -grad / grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             out[key] = a.detach() + step * direction
         return out
+
+    def _closed_form_attack(
+        self,
+        g: str,
+        src: TensorDictBase,
+        actions: Mapping[NestedKey, torch.Tensor],
+        *,
+        target: bool,
+        own: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None] | None:
+        """Critic g's value at the minimax joint actions of :meth:`minimax_actions`, in closed form.
+
+        ``actions``: every group's action key -> ``(*B, n_h, d)``, the same joint action for every
+        row; with ``own`` ``(*B, n_g, d)`` (the actor loss), row i's own slot holds ``own[..., i, :]``
+        instead. Returns ``(q, g_own)``: q ``(*B, n_g, 1)`` at the attacked actions and (with
+        ``own``) row i's gradient with respect to its own action there, ``(*B, n_g, d)``; no graph.
+        None where the closed form does not apply (the caller then takes the generic path).
+        """
+        if not self.closed_form:
+            return None
+        params = self.target_value_network_params if target else self._cached_detached_value_params
+        modules, ctx = self._resolve(self.value_network, params)
+        critic = modules[g]
+        net = getattr(critic, "net", None)
+        if not (isinstance(critic, CentralisedCritic) and critic.supports_static and net.is_piecewise_linear):
+            return None
+        groups_of = {unravel_key(k): h for k, h in self._action_key_groups().items()}
+        keys = list(groups_of)
+        if [unravel_key(k) for k in critic.in_keys[len(critic.static_keys):]] != keys:
+            return None
+        own_key = unravel_key(self._gk(g, self.tensor_keys.action))
+        if own is not None and not critic.supports_own_slots([own_key]):
+            return None
+        batch, n_g = tuple(src.batch_size), critic.n_agents
+        start, stop = critic.static_dim, critic.joint_dim
+        shapes = {k: critic.in_shapes[k] for k in keys}
+        with ctx, torch.no_grad():
+            # Agent-major (n_g, B, ·) throughout: the layout of the per-agent matmuls (FusedMultiAgentMLP.relu_pass).
+            td = TensorDict({k: src.get(k) for k in critic.static_keys}, batch_size=src.batch_size, device=src.device)
+            for k in keys:
+                td.set(k, actions[k])
+
+            # The buffer's (target: the target policies') joint vector, the same for every row.
+            in_keys = [unravel_key(k) for k in critic.in_keys]
+
+            def shared() -> torch.Tensor:
+                return net.first_layer_block(critic.joint_input(td), 0, stop, bias=True, agent_major=True)
+
+            # Actor steps: the round's frozen critic on its minibatch, so that product is made once per round.
+            pre = None if own is None else self._cached_first_layer(g, "joint_agent_major", td, in_keys, shared)
+            pre = shared() if pre is None else pre
+            if own is not None:  # row i's own slot: π_i(o_i) instead of the buffer's a_i
+                pre = pre + net.first_layer_own_slots(own - actions[own_key], critic.column_offset(own_key),
+                                                      agent_major=True)
+            relu = net.relu_pass(pre)
+            grad = net.input_gradient(relu.grad_pre, start, stop).transpose(0, 1).contiguous()  # (B, n_g, A)
+            # The attack of minimax_actions, per action block: a_j += ε_j · normalize(−∇_{a_j} q_i).
+            deltas, offset, own_at, step_sq = [], 0, None, 0.0
+            for k in keys:
+                n_h, d = shapes[k]
+                g_k = grad[..., offset:offset + n_h * d].unflatten(-1, (n_h, d))
+                neg_step = self._neg_step(g, groups_of[k], n_g, n_h, g_k)
+                deltas.append((g_k * (neg_step / g_k.norm(dim=-1, keepdim=True).clamp_min(1e-12))).flatten(-2))
+                step_sq = step_sq + neg_step.square().sum((-2, -1))  # (n_g,): ‖Δ‖² of each row's attack
+                if k == own_key:
+                    own_at = (offset, d)
+                offset += n_h * d
+            delta = deltas[0] if len(deltas) == 1 else torch.cat(deltas, -1)  # (B, n_g, A)
+            q = relu.value.transpose(0, 1) + (grad * delta).sum(-1, keepdim=True)  # (B, n_g, 1)
+
+            def own_slots(g_cols: torch.Tensor) -> torch.Tensor:  # row i's gradient in ITS slot, (B, n_g, d)
+                o, d = own_at
+                return g_cols[..., o:o + n_g * d].unflatten(-1, (n_g, d)).diagonal(dim1=-3, dim2=-2).movedim(-1, -2)
+
+            g_own = own_slots(grad) if own is not None else None
+            # ‖Δ‖ of row i is at most √Σ_j ε_j² (each block is a unit direction times ε_j, or 0).
+            certified = net.certify_affine(relu, step_sq.sqrt().unsqueeze(-1), start, stop).all(0)  # (B,)
+            self.closed_form_counts["samples"] += certified.numel()
+            if not bool(certified.all()):
+                # Near an activation boundary: evaluate those samples at the attacked point itself.
+                idx = (~certified).nonzero().squeeze(-1)
+                self.closed_form_counts["recomputed"] += idx.numel()
+                moved = net.first_layer_block(delta.index_select(0, idx), start, stop, bias=False, agent_major=True)
+                exact = net.relu_pass(pre.index_select(1, idx) + moved)
+                q = q.index_copy(0, idx, exact.value.transpose(0, 1))
+                if own is not None:
+                    g_exact = net.input_gradient(exact.grad_pre, start, stop).transpose(0, 1)
+                    g_own = g_own.index_copy(0, idx, own_slots(g_exact))
+            q = q.reshape(*batch, n_g, 1)
+            if g_own is not None:
+                g_own = g_own.reshape(*batch, n_g, g_own.shape[-1])
+        return q, g_own
+
+    def _neg_step(self, g: str, h: str, n_g: int, n_h: int, like: torch.Tensor) -> torch.Tensor:
+        """``-step_sizes(g, h, n_g, n_h)``, made once per layout (it is a constant of the loss)."""
+        key = (g, h, n_g, n_h, like.dtype, like.device, self.epsilon_team, self.epsilon_opponent)
+        cache = self.__dict__.setdefault("_neg_steps", {})
+        if key not in cache:
+            cache[key] = -self.step_sizes(g, h, n_g, n_h, like=like)
+        return cache[key]
+
+    def _next_value(self, g, nxt, joint):
+        keys = self._action_key_groups()
+        res = self._closed_form_attack(g, nxt, {k: joint[k] for k in keys}, target=True)
+        return super()._next_value(g, nxt, joint) if res is None else res[0]
+
+    def _actor_value(self, g, tensordict, own, current):
+        keys = self._action_key_groups()
+        res = self._closed_form_attack(g, tensordict, {k: tensordict.get(k) for k in keys}, target=False,
+                                       own=own.detach())
+        if res is None:
+            return super()._actor_value(g, tensordict, own, current)
+        q, g_own = res
+        # q(s, a*) in value, ∂q_i/∂a_i at a* as the gradient into a_i = π_i(o_i): the same value and
+        # actor gradient as back-propagating through the critic at a*, which is what the generic form does.
+        return q + ((own - own.detach()) * g_own).sum(-1, keepdim=True)
 
     def _target_inputs(self, g, nxt, joint):
         moved = self.minimax_actions(g, nxt, {k: joint[k] for k in self._action_key_groups()}, target=True)

@@ -140,6 +140,13 @@ class MADDPGLoss(MultiGroupLoss):
             inputs[key] = replace_own(as_rows(own.detach(), n), own)
         return inputs
 
+    def _actor_value(
+        self, g: str, tensordict: TensorDictBase, own: torch.Tensor, current: Mapping[str, torch.Tensor]
+    ) -> torch.Tensor:
+        """q_g of the actor loss, ``(*B, n_g, 1)``, differentiable in ``own`` (M3DDPG overrides it)."""
+        inputs = self._actor_action_inputs(g, tensordict, own, current)
+        return self._q(self._cached_detached_value_params, g, tensordict, inputs)
+
     # ------------------------------------------------------------------ losses
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Actor loss Σ_g Σ_i mean_batch −q_i(s, a_1, ..., π_i(o_i), ..., a_N); critics are not trained by it.
@@ -157,8 +164,7 @@ class MADDPGLoss(MultiGroupLoss):
         total = 0.0
         meta: dict = {}
         for g in self.groups:
-            inputs = self._actor_action_inputs(g, tensordict, own[g], own)
-            q = self._q(self._cached_detached_value_params, g, tensordict, inputs)
+            q = self._actor_value(g, tensordict, own[g], own)
             total = total - self._reduce_per_agent(q, nb)
             meta[g] = {"actor_value": q.detach().mean()}
         return total + penalty, meta
