@@ -40,6 +40,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
                         frames_per_update=100, warmup_frames=0),
     "mpe2-maddpg": dict(algo="maddpg", backend="mpe2", num_envs=4, episodes=400, warmup_frames=2560),
     "mpe2-rmaac": dict(algo="rmaac", backend="mpe2", num_envs=4, episodes=400, warmup_frames=2560),
+    "mpe2-m3ddpg": dict(algo="m3ddpg", backend="mpe2", num_envs=4, episodes=400, warmup_frames=2560),
 }
 
 

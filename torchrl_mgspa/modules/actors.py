@@ -12,7 +12,9 @@ Exploration is separate (torchrl's :class:`~torchrl.modules.AdditiveGaussianModu
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import contextlib
+import math
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,9 +76,28 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         # swapped-in target) parameters directly.
         params = self.params
         for kind, item in plan:
-            h = item(h) if kind == "act" else torch.nn.functional.linear(
-                h, params.get((item, "weight")), params.get((item, "bias")))
+            if kind == "act":
+                h = item(h)
+                self._record(h, "batch_major")
+            else:
+                h = torch.nn.functional.linear(h, params.get((item, "weight")), params.get((item, "bias")))
         return h
+
+    def _record(self, h: torch.Tensor, layout: str) -> None:
+        recorded = self.__dict__.get("_recorded")
+        if recorded is not None:
+            recorded.append((layout, h.detach()))
+
+    @contextlib.contextmanager
+    def recording(self) -> Iterator[list]:
+        """Within it, :meth:`forward` keeps every activation's output (detached) in the yielded list,
+        for :meth:`input_vjp` to reuse instead of recomputing the forward."""
+        recorded: list = []
+        self.__dict__["_recorded"] = recorded
+        try:
+            yield recorded
+        finally:
+            self.__dict__.pop("_recorded", None)
 
     def _shared_forward(self, x: torch.Tensor) -> torch.Tensor:
         return self._shared_layers(x, self._shared_plan)
@@ -163,6 +184,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         for kind, item in self._plan[1:]:
             if kind == "act":
                 h = item(h)
+                self._record(h, "agent_major")
             else:
                 w, b = params.get((item, "weight")), params.get((item, "bias"))
                 h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
@@ -223,6 +245,52 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         w = self.params.get((self._relu_linears()[0], "weight"))[..., start:stop]  # (n, H, k) or (H, k)
         with torch.no_grad():
             return torch.matmul(grad_pre, w)
+
+    def input_vjp(self, x: torch.Tensor, v: torch.Tensor, recorded: list | None = None) -> torch.Tensor | None:
+        """``vᵀ ∂out/∂x`` for the input ``x`` ``(*B, n, in)`` and a cotangent ``v`` ``(*B, n, out)``, by
+        hand and without a graph; None if the net is not a fused Linear/ReLU/Tanh stack.
+
+        ``recorded``: what :meth:`recording` kept from the forward on ``x``; without it (or if it
+        does not fit) the forward is recomputed. RMAAC's joint step needs this for its actor
+        regulariser's share of the input gradient only; ``torch.autograd.grad`` through the actor
+        graph costs several times these few matmuls here.
+        """
+        plan = self._plan if self._plan is not None else self._shared_plan
+        if plan is None or plan[0][0] != "linear" or plan[-1][0] != "linear":
+            return None
+        acts = [item for kind, item in plan if kind == "act"]
+        if any(type(act) not in (nn.ReLU, nn.Tanh) for act in acts):
+            return None
+        n, batch, params = self.n_agents, x.shape[:-2], self.params
+        per_agent = self._plan is not None
+        layout = "agent_major" if per_agent else "batch_major"
+        rows = math.prod(batch)
+        weights = [params.get((item, "weight")) for kind, item in plan if kind == "linear"]
+        with torch.no_grad():
+            outs = None
+            if recorded is not None and len(recorded) == len(acts):
+                outs = [h for tag, h in recorded]
+                shape = (n, rows) if per_agent else (*batch, n)
+                if any(tag != layout or tuple(h.shape[:-1]) != shape for tag, h in recorded):
+                    outs = None
+            if outs is None:  # recompute the activations' outputs
+                h = x.reshape(-1, n, x.shape[-1]).transpose(0, 1) if per_agent else x
+                outs = []
+                for kind, item in plan[:-1]:  # the last layer's output is not needed, only its weight
+                    if kind == "act":
+                        h = item(h)
+                        outs.append(h)
+                    else:
+                        w, b = params.get((item, "weight")), params.get((item, "bias"))
+                        h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2)) if per_agent else torch.nn.functional.linear(h, w, b)
+            g = v.reshape(-1, n, v.shape[-1]).transpose(0, 1) if per_agent else v
+            for idx in range(len(weights) - 1, -1, -1):
+                g = torch.matmul(g, weights[idx])
+                if idx:
+                    act, out = acts[idx - 1], outs[idx - 1]
+                    # ReLU's output is positive exactly where its input is; tanh's derivative is 1 − out².
+                    g = torch.ops.aten.threshold_backward(g, out, 0) if type(act) is nn.ReLU else torch.ops.aten.tanh_backward(g, out)
+        return g.transpose(0, 1).reshape(*batch, n, g.shape[-1]) if per_agent else g
 
     def certify_affine(self, relu: ReluPass, step_norm: torch.Tensor, start: int, stop: int) -> torch.Tensor:
         """Whether the net is affine on the whole segment from the input of ``relu`` to that input

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
+from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
 from torchrl_mgspa.objectives.common import MultiGroupLoss, OwnSlot, as_rows, replace_own
 from torchrl_mgspa.perturbations import PERTURBATION_FORMATS, gaussian, linear, validate_sigma
 
@@ -27,6 +30,20 @@ class _ReverseGrad(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
         return -grad
+
+
+class _SubtractGrad(torch.autograd.Function):
+    """Identity forward; backward subtracts ``holder["correction"]`` (set after the forward) from the gradient."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, holder: dict) -> torch.Tensor:
+        ctx.holder = holder
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        correction = ctx.holder.get("correction")
+        return (grad if correction is None else grad - correction), None
 
 
 class RMAACLoss(MultiGroupLoss):
@@ -309,6 +326,29 @@ class RMAACLoss(MultiGroupLoss):
             meta[g] = {"adversary_value": q.detach().mean(), "perturbation_size": b[g].detach().abs().amax(-1).mean()}
         return total, meta
 
+    def _plain_actor_net(self, g: str) -> FusedMultiAgentMLP | None:
+        """Group g's fused actor MLP if the actor has ``make_actors``' layout (MLP writing the
+        pre-squash output, then the squash), else None."""
+        actor = self.actor_network[g]
+        first = actor[0] if isinstance(actor, TensorDictSequential) and len(actor) else None
+        net = getattr(first, "module", None)
+        if not isinstance(net, FusedMultiAgentMLP):
+            return None
+        if [unravel_key(k) for k in first.out_keys] != [self._gk(g, self.tensor_keys.action_param)] or len(first.in_keys) != 1:
+            return None
+        return net
+
+    def _penalty_input_grad(self, g: str, key: NestedKey, x: torch.Tensor, nb: int, recorded: list | None) -> torch.Tensor | None:
+        """∂(actor regulariser)/∂x for group g's actor input ``x`` at ``key``, by hand (from the
+        forward's ``recorded`` activations), or None where the actor does not have the plain layout."""
+        net = self._plain_actor_net(g)
+        param = self._last_action_params.get(g)
+        if net is None or param is None or unravel_key(self.actor_network[g][0].in_keys[0]) != unravel_key(key):
+            return None
+        # _actor_penalty: actor_reg · Σ_agents mean_batch mean_d(u²)  ⇒  ∂/∂u = actor_reg · 2u / (d · batch size)
+        count = param.shape[-1] * math.prod(param.shape[:nb])
+        return net.input_vjp(x.detach(), param.detach() * (2.0 * self.actor_reg / count), recorded)
+
     def loss_actor_and_adversary(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, dict]:
         """The actor and the state-adversary loss from ONE evaluation of q_i(s, π_i(f(s_i, ρ_i(s_i))), ρ_i(s_i)).
 
@@ -334,19 +374,37 @@ class RMAACLoss(MultiGroupLoss):
         s_tilde = self._perceived(tensordict, b_rev if self.reg else {g: x.detach() for g, x in b.items()})
         inputs = self._actor_inputs(tensordict, s_tilde)
         penalty = 0.0
-        if not self.actor_reg:
+        if not (self.actor_reg and self.reg):
+            # (with reg=False s̃ is detached: the regulariser cannot reach ω)
             a = self._actions(self.actor_network_params, tensordict, inputs)
-        else:
-            # The regulariser trains θ only, so it is evaluated on a DETACHED copy of s̃, where b cannot
-            # carry its (reversed) gradient to ω. Both copies go through the actors in ONE call, stacked
-            # along the batch: one module call instead of two (the second cost ~20 % of this step).
-            n = tensordict.shape[0]
-            twin_src = TensorDict({}, batch_size=(2 * n, *tensordict.shape[1:]), device=tensordict.device)
-            twin = {g: {k: torch.cat([v, v.detach()], 0) for k, v in d.items()} for g, d in inputs.items()}
-            both = self._actions(self.actor_network_params, twin_src, twin)
-            a = {g: x[:n] for g, x in both.items()}
-            self._last_action_params = {g: (x[n:] if x is not None else None) for g, x in self._last_action_params.items()}
             penalty = self._actor_penalty(nb)
+        else:
+            # The regulariser trains θ only, but on the live s̃ its gradient would also flow (reversed)
+            # through s̃ into ω. That part is computed alone — an input-only backward through the
+            # actors, cheaper than a second actor pass on a detached s̃ — and subtracted where the
+            # gradient leaves the actors' inputs; θ gets both terms at the same point, as before.
+            holders = {(g, k): {} for g, d in inputs.items() for k in d}
+            inputs = {g: {k: _SubtractGrad.apply(v, holders[g, k]) for k, v in d.items()} for g, d in inputs.items()}
+            nets = {g: self._plain_actor_net(g) for g in inputs}
+            with contextlib.ExitStack() as stack:
+                recorded = {g: stack.enter_context(net.recording()) for g, net in nets.items() if net is not None}
+                a = self._actions(self.actor_network_params, tensordict, inputs)
+            penalty = self._actor_penalty(nb)
+            leaves = []
+            for g, d in inputs.items():
+                for k, v in d.items():
+                    if not v.requires_grad:
+                        continue
+                    by_hand = self._penalty_input_grad(g, k, v, nb, recorded.get(g))
+                    if by_hand is not None:
+                        holders[g, k]["correction"] = by_hand
+                    else:
+                        leaves.append(((g, k), v))
+            if leaves and isinstance(penalty, torch.Tensor) and penalty.requires_grad:
+                grads = torch.autograd.grad(penalty, [v for _, v in leaves], retain_graph=True, allow_unused=True)
+                for (slot, _), grad in zip(leaves, grads):
+                    if grad is not None:
+                        holders[slot]["correction"] = grad
         total = 0.0
         meta: dict = {}
         for g in self.groups:
