@@ -367,3 +367,26 @@ def test_relu_pass_refuses_a_net_that_is_not_piecewise_linear():
     assert not net.is_piecewise_linear
     with pytest.raises(ValueError, match="Linear/ReLU"):
         net.relu_pass(torch.zeros(2, 3, 8))
+
+
+@pytest.mark.parametrize("share", [False, True])
+@pytest.mark.parametrize("act", [torch.nn.ReLU, torch.nn.Tanh])
+def test_input_vjp_equals_autograd_with_and_without_the_recorded_forward(share, act):
+    torch.manual_seed(6)
+    net = FusedMultiAgentMLP(n_agent_inputs=7, n_agent_outputs=4, n_agents=3, centralized=False,
+                             share_params=share, depth=2, num_cells=[16, 16], activation_class=act)
+    x = torch.randn(9, 3, 7, requires_grad=True)
+    v = torch.randn(9, 3, 4)
+    with net.recording() as recorded:
+        out = net(x)
+    expected, = torch.autograd.grad(out, x, v)
+    assert len(recorded) == 2
+    torch.testing.assert_close(net.input_vjp(x.detach(), v, recorded), expected)
+    torch.testing.assert_close(net.input_vjp(x.detach(), v), expected)
+    assert not net.__dict__.get("_recorded")  # recording ends with its context
+
+
+def test_input_vjp_declines_an_activation_without_a_hand_written_derivative():
+    net = FusedMultiAgentMLP(n_agent_inputs=4, n_agent_outputs=2, n_agents=2, centralized=False,
+                             share_params=False, depth=2, num_cells=[8, 8], activation_class=torch.nn.ELU)
+    assert net.input_vjp(torch.zeros(3, 2, 4), torch.zeros(3, 2, 2)) is None
