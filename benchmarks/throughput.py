@@ -22,7 +22,8 @@ The run is ``Trainer.run()`` itself (MCAP logging included, checkpoints only at 
 checkpoint), instrumented by wrapping its parts: collector iteration (env stepping with the
 policy), replay-buffer extend and sample, gradient steps (the update rounds less their sampling
 and logging) and logging. Then each part is measured ALONE on fresh components (a bare collector,
-a bare buffer, a bare gradient-step loop on one fixed minibatch) on ``--alone-fraction`` of the
+a bare buffer filled to the run's average size while it sampled, a bare loop of gradient rounds,
+each on a freshly sampled minibatch whose sampling is not timed) on ``--alone-fraction`` of the
 run's work and scaled to the run's counts; ``loop_overhead`` is the run's wall time over that sum
 of parts minus 1 (issue 6: at most 15 %).
 
@@ -300,6 +301,15 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
         for i in range(k_batches - 1):
             buf.extend(stored[1 + i])
         extend_s = (time.perf_counter() - t0) * (n_batches - 1) / max(1, k_batches - 1) if k_batches > 1 else 0.0
+        # Sample from as many transitions as the run's buffer held on average while it sampled (it
+        # grows from the warm-up to the last batch): a buffer of only the measured fraction's
+        # batches is several times smaller, and sampling 1024 random rows from it is faster (cache
+        # and TLB), which would understate the part.
+        fill = min(buf._storage.max_size, (max(cfg.warmup_frames, per_batch) + n_batches * per_batch) // 2)
+        i = 0
+        while len(buf) < fill:  # untimed: the same collected transitions again
+            buf.extend(stored[i % len(stored)])
+            i += 1
         t0 = time.perf_counter()
         for _ in range(k_rounds):
             batch = buf.sample()
@@ -307,12 +317,14 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
 
         gradient_s = 0.0
         if k_rounds:
-            batch = buf.sample()
-            # The loop's own gradient round (Trainer._gradient_round) on one fixed minibatch.
-            t0 = time.perf_counter()
+            # The loop's own gradient round (Trainer._gradient_round), each on a freshly sampled
+            # minibatch (sampled untimed) as in the run, not all on one minibatch.
             for _ in range(k_rounds):
+                batch = buf.sample()
+                t0 = time.perf_counter()
                 trainer._gradient_round(batch)
-            gradient_s = (time.perf_counter() - t0) * rounds / k_rounds
+                gradient_s += time.perf_counter() - t0
+            gradient_s *= rounds / k_rounds
         trainer.logger.finish()
     parts = {"env_with_policy_s": collect_s, "buffer_s": extend_s + sample_s, "gradient_s": gradient_s}
     return {"fraction": fraction, "batches_measured": k_batches, "rounds_measured": k_rounds,
