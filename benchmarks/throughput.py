@@ -310,6 +310,7 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
         while len(buf) < fill:  # untimed: the same collected transitions again
             buf.extend(stored[i % len(stored)])
             i += 1
+        n_sampled_from = len(buf)
         t0 = time.perf_counter()
         for _ in range(k_rounds):
             batch = buf.sample()
@@ -328,7 +329,7 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
         trainer.logger.finish()
     parts = {"env_with_policy_s": collect_s, "buffer_s": extend_s + sample_s, "gradient_s": gradient_s}
     return {"fraction": fraction, "batches_measured": k_batches, "rounds_measured": k_rounds,
-            "parts_s": parts, "sum_s": sum(parts.values())}
+            "buffer_fill_target": fill, "buffer_fill": n_sampled_from, "parts_s": parts, "sum_s": sum(parts.values())}
 
 
 def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_size: int = 1024,

@@ -60,6 +60,8 @@ def test_w1_toy_run_counts_frames_and_splits_the_time(tmp_path):
     assert isinstance(r["final_mean_episode_reward"], float)
     _check_split(r)
     alone = r["parts_alone"]
+    # The alone sampling reads a buffer as full as the run's was on average: (1500 + 3000) / 2.
+    assert alone["buffer_fill_target"] == 2250 and alone["buffer_fill"] >= 2250
     assert alone["sum_s"] == pytest.approx(sum(alone["parts_s"].values()))
     assert all(v > 0 for v in alone["parts_s"].values())
     assert r["loop_overhead"] == pytest.approx(r["wall_s"] / alone["sum_s"] - 1)
