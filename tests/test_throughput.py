@@ -116,14 +116,16 @@ def test_fused_multiagent_mlp_equals_torchrl_vmap(shared_rows):
 
 
 @pytest.mark.parametrize("reg", [True, False])
-@pytest.mark.parametrize("actor_reg", [1e-3, 0.5])
-def test_rmaac_joint_step_gives_each_loss_its_own_gradient(reg, actor_reg):
+@pytest.mark.parametrize("actor_reg, activation", [(1e-3, torch.nn.ReLU), (0.5, torch.nn.ReLU), (0.5, torch.nn.ELU)])
+def test_rmaac_joint_step_gives_each_loss_its_own_gradient(reg, actor_reg, activation):
     # actor_reg=0.5 makes the regulariser's would-be share of ω's gradient large: the joint step
-    # must keep it out (the sequential adversary loss has no regulariser).
+    # must keep it out (the sequential adversary loss has no regulariser). ReLU actors take the
+    # hand-written correction, ELU actors (no hand-written derivative) torch.autograd.grad's.
     advs = {g: StateAdversary(PerturbationSet(0.5), group=g, n_agents=s.n_agents, obs_dim=s.obs_dim)
             for g, s in MIXED.items()}
-    loss = RMAACLoss(make_actors(MIXED, num_cells=(16, 16)), make_critics(MIXED, with_perturbation=True,
-                     num_cells=(16, 16)), advs, reg=reg, actor_reg=actor_reg)
+    loss = RMAACLoss(make_actors(MIXED, num_cells=(16, 16), activation_class=activation),
+                     make_critics(MIXED, with_perturbation=True, num_cells=(16, 16)), advs, reg=reg,
+                     actor_reg=actor_reg)
     batch = random_batch(MIXED, 32)
     actor_p, adv_p, critic_p = loss.actor_parameters(), loss.adversary_parameters(), loss.critic_parameters()
     la, _ = loss.loss_actor(batch)
