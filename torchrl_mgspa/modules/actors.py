@@ -232,12 +232,9 @@ class FusedMultiAgentMLP(MultiAgentMLP):
                      else torch.nn.functional.linear(h, w, b))
                 hidden.append(z)
             value = hidden.pop()
-            # ∂out/∂pre_l backwards through the layers; ReLU's derivative is 0 at 0, as autograd's.
-            delta = None
-            for idx in range(len(hidden) - 1, -1, -1):
-                w = params.get((names[idx + 1], "weight"))
-                up = w.squeeze(-2).unsqueeze(-2).expand_as(hidden[idx]) if delta is None else torch.matmul(delta, w)
-                delta = torch.ops.aten.threshold_backward(up, hidden[idx], 0)
+            weights = [params.get((name, "weight")) for name in names]
+            # ReLU's derivative from the sign of its input, 0 at 0 as autograd's
+            delta = _hidden_backward(torch.ones_like(value), weights, [nn.ReLU] * len(hidden), hidden)
         return ReluPass(value=value, grad_pre=delta, hidden=hidden)
 
     def input_gradient(self, grad_pre: torch.Tensor, start: int, stop: int) -> torch.Tensor:
@@ -284,12 +281,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
                         w, b = params.get((item, "weight")), params.get((item, "bias"))
                         h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2)) if per_agent else torch.nn.functional.linear(h, w, b)
             g = v.reshape(-1, n, v.shape[-1]).transpose(0, 1) if per_agent else v
-            for idx in range(len(weights) - 1, -1, -1):
-                g = torch.matmul(g, weights[idx])
-                if idx:
-                    act, out = acts[idx - 1], outs[idx - 1]
-                    # ReLU's output is positive exactly where its input is; tanh's derivative is 1 − out².
-                    g = torch.ops.aten.threshold_backward(g, out, 0) if type(act) is nn.ReLU else torch.ops.aten.tanh_backward(g, out)
+            g = torch.matmul(_hidden_backward(g, weights, [type(a) for a in acts], outs), weights[0])
         return g.transpose(0, 1).reshape(*batch, n, g.shape[-1]) if per_agent else g
 
     def certify_affine(self, relu: ReluPass, step_norm: torch.Tensor, start: int, stop: int) -> torch.Tensor:
@@ -356,6 +348,22 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         # The whole input as one column block (identical rows: one matmul against every agent's
         # first layer at once), then the remaining layers as one baddbmm each.
         return self.forward_from_first_layer(self.first_layer_block(x, 0, x.shape[-1], bias=True))
+
+
+def _hidden_backward(g: torch.Tensor, weights: list[torch.Tensor], acts: list[type], outs: list[torch.Tensor]) -> torch.Tensor:
+    """The cotangent ``g`` at a fused MLP's output carried back to its FIRST layer's pre-activation,
+    by hand: through ``weights[-1]``, the last activation, ..., ``weights[1]``, the first activation.
+
+    ``acts[l]`` is the l-th activation's class (ReLU or Tanh) and ``outs[l]`` its output — for ReLU
+    its input serves as well: either is positive exactly where the input is. Shared by
+    :meth:`FusedMultiAgentMLP.relu_pass` and :meth:`FusedMultiAgentMLP.input_vjp`.
+    """
+    for idx in range(len(weights) - 1, 0, -1):
+        g = torch.matmul(g, weights[idx])
+        out = outs[idx - 1]
+        # ReLU's derivative is 0 at 0, as autograd's; tanh's is 1 − out².
+        g = torch.ops.aten.threshold_backward(g, out, 0) if acts[idx - 1] is nn.ReLU else torch.ops.aten.tanh_backward(g, out)
+    return g
 
 
 @dataclass(frozen=True)
