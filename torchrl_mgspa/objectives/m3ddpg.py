@@ -156,13 +156,14 @@ class M3DDPGLoss(MADDPGLoss):
             q = self._q(params, g, src, rows)
             # Rows and samples are independent, so the gradient of the sum is every q_i's own gradient.
             grads = torch.autograd.grad(q.sum(), list(rows.values()))
-        out = {}
-        for (key, a), grad in zip(rows.items(), grads):
-            h = groups_of[key]
-            step = self.step_sizes(g, h, a.shape[-3], a.shape[-2], like=a)
-            direction = -grad / grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            out[key] = a.detach() + step * direction
-        return out
+        return {key: a.detach() + self._attack_step(g, groups_of[key], grad)
+                for (key, a), grad in zip(rows.items(), grads)}
+
+    def _attack_step(self, g: str, h: str, grad: torch.Tensor) -> torch.Tensor:
+        """Δ = ε_j · normalize_L2(−∇_{a_j} q_i) for every critic row i of group g and agent j of group
+        h; ``grad`` is ``∇_{a_h} q`` ``(*B, n_g, n_h, d)`` (Δ is 0 where j is i)."""
+        neg_step = self._neg_step(g, h, grad.shape[-3], grad.shape[-2], grad)
+        return grad * (neg_step / grad.norm(dim=-1, keepdim=True).clamp_min(1e-12))
 
     def _closed_form_attack(
         self,
@@ -224,9 +225,9 @@ class M3DDPGLoss(MADDPGLoss):
             for k in keys:
                 n_h, d = shapes[k]
                 g_k = grad[..., offset:offset + n_h * d].unflatten(-1, (n_h, d))
-                neg_step = self._neg_step(g, groups_of[k], n_g, n_h, g_k)
-                deltas.append((g_k * (neg_step / g_k.norm(dim=-1, keepdim=True).clamp_min(1e-12))).flatten(-2))
-                step_sq = step_sq + neg_step.square().sum((-2, -1))  # (n_g,): ‖Δ‖² of each row's attack
+                deltas.append(self._attack_step(g, groups_of[k], g_k).flatten(-2))
+                # (n_g,): ‖Δ‖² of each row's attack
+                step_sq = step_sq + self._neg_step(g, groups_of[k], n_g, n_h, g_k).square().sum((-2, -1))
                 if k == own_key:
                     own_at = (offset, d)
                 offset += n_h * d
