@@ -327,8 +327,8 @@ class RMAACLoss(MultiGroupLoss):
         return total, meta
 
     def _plain_actor_net(self, g: str) -> FusedMultiAgentMLP | None:
-        """Group g's fused actor MLP if the actor has ``make_actors``' layout (MLP writing the
-        pre-squash output, then the squash), else None."""
+        """Group g's fused actor MLP if the actor has ``make_actors``' layout (an MLP reading ONE input
+        and writing the pre-squash output, then the squash), else None."""
         actor = self.actor_network[g]
         first = actor[0] if isinstance(actor, TensorDictSequential) and len(actor) else None
         net = getattr(first, "module", None)
@@ -338,12 +338,13 @@ class RMAACLoss(MultiGroupLoss):
             return None
         return net
 
-    def _penalty_input_grad(self, g: str, key: NestedKey, x: torch.Tensor, nb: int, recorded: list | None) -> torch.Tensor | None:
-        """∂(actor regulariser)/∂x for group g's actor input ``x`` at ``key``, by hand (from the
-        forward's ``recorded`` activations), or None where the actor does not have the plain layout."""
-        net = self._plain_actor_net(g)
+    def _penalty_input_grad(self, net: FusedMultiAgentMLP, g: str, x: torch.Tensor, nb: int,
+                            recorded: list | None) -> torch.Tensor | None:
+        """∂(actor regulariser)/∂x for group g's actor input ``x`` (its one input, see
+        :meth:`_plain_actor_net`), by hand from the forward's ``recorded`` activations; None where
+        ``net`` has no hand-written derivative."""
         param = self._last_action_params.get(g)
-        if net is None or param is None or unravel_key(self.actor_network[g][0].in_keys[0]) != unravel_key(key):
+        if param is None:
             return None
         # _actor_penalty: actor_reg · Σ_agents mean_batch mean_d(u²)  ⇒  ∂/∂u = actor_reg · 2u / (d · batch size)
         count = param.shape[-1] * math.prod(param.shape[:nb])
@@ -395,7 +396,8 @@ class RMAACLoss(MultiGroupLoss):
                 for k, v in d.items():
                     if not v.requires_grad:
                         continue
-                    by_hand = self._penalty_input_grad(g, k, v, nb, recorded.get(g))
+                    net = nets[g]
+                    by_hand = None if net is None else self._penalty_input_grad(net, g, v, nb, recorded.get(g))
                     if by_hand is not None:
                         holders[g, k]["correction"] = by_hand
                     else:
