@@ -98,3 +98,12 @@ def test_other_actions_is_validated():
     with pytest.raises(ValueError, match="other_actions='policy' is a MADDPG option"):
         TrainConfig(algo="rmaac", other_actions="policy")
     assert TrainConfig(algo="maddpg", other_actions="policy").other_actions == "policy"
+
+
+def test_loss_and_config_accept_the_same_other_actions():
+    # training.config stays torch-free, so it keeps its own copy of the loss's tuple (the CLI reads
+    # config's); the two must agree.
+    from torchrl_mgspa.objectives import maddpg
+    from torchrl_mgspa.training import config
+
+    assert tuple(maddpg.OTHER_ACTIONS) == tuple(config.OTHER_ACTIONS)

@@ -8,7 +8,15 @@ import json
 import sys
 from pathlib import Path
 
-from torchrl_mgspa.training.config import ALGOS, BACKENDS, NORMS, PERTURBATIONS, TrainConfig
+from torchrl_mgspa.training.config import (
+    ADVERSARY_UPDATES,
+    ALGOS,
+    BACKENDS,
+    NORMS,
+    OTHER_ACTIONS,
+    PERTURBATIONS,
+    TrainConfig,
+)
 
 __all__ = ["config_from_args", "register"]
 
@@ -77,9 +85,9 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--eps-team", type=float, default=d.eps_team, help="M3DDPG step for teammates")
     p.add_argument("--actor-reg", type=float, default=d.actor_reg,
                    help="penalty on the actors' pre-squash outputs (openai/maddpg's 1e-3); 0 disables")
-    p.add_argument("--adversary-update", choices=("simultaneous", "sequential"), default=d.adversary_update,
+    p.add_argument("--adversary-update", choices=ADVERSARY_UPDATES, default=d.adversary_update,
                    help="RMAAC: actor and state-adversary steps at the same point (the paper's Algorithm) or one after the other")
-    p.add_argument("--other-actions", choices=("buffer", "policy"), default=d.other_actions,
+    p.add_argument("--other-actions", choices=OTHER_ACTIONS, default=d.other_actions,
                    help="MADDPG's actor loss: the other agents' actions from the replay sample (Lowe et al.) "
                         "or from their current policies (torchrl's DDPG, BenchMARL)")
     p.add_argument("--no-reg", action="store_true", help="RMAAC without the regulariser through π (the public code)")
