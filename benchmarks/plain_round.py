@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import argparse
 import copy
-import statistics
 import sys
-import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from step_costs import _median_ms  # noqa: E402  (the benchmarks' one timing helper)
 
 __all__ = ["plain_round_ms", "main"]
 
@@ -60,14 +62,7 @@ def plain_round_ms(*, batch_size: int = 1024, repeats: int = 100, n: int = 3, ob
         with torch.no_grad():
             torch._foreach_lerp_(targets, sources, 0.01)
 
-    for _ in range(10):
-        round_()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        round_()
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
+    return _median_ms(round_, repeats=repeats, warmup=10)
 
 
 def main(argv: list[str] | None = None) -> int:
