@@ -202,7 +202,7 @@ class CentralisedCritic(TensorDictModuleBase):
 
         During the actor (and state-adversary) steps of one update round the critic is fixed and the
         state part of its input is the minibatch's, so this product is the same in every step; the
-        losses compute it once (see ``MultiGroupLoss._static_critic_features``) and pass it to
+        losses compute it once (see ``MultiGroupLoss._cached_first_layer``) and pass it to
         :meth:`forward_with_static`, which then multiplies only the action (and perturbation)
         columns, forward and backward.
         """
