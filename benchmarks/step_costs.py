@@ -116,6 +116,25 @@ def step_costs(workload: str, algo: str, *, share_params: bool = False, other_ac
         out["actor_step_fresh"] = _median_ms(lambda: actor_step(fresh.pop()), repeats=repeats, warmup=5)
         out["soft_update"] = _median_ms(p.updater.step, repeats=repeats, warmup=5)
         out["round"] = _median_ms(lambda: trainer._gradient_round(sample), repeats=max(5, repeats // 2), warmup=3)
+        # What one timed round contains: optimiser steps per parameter set, counted on one more round.
+        counts: dict[str, int] = {}
+        step, joint = trainer._step, trainer._joint_step
+
+        def counted_step(name, loss, key):
+            counts[key] = counts.get(key, 0) + 1
+            return step(name, loss, key)
+
+        def counted_joint(name, loss, keys):
+            for key in keys:
+                counts[key] = counts.get(key, 0) + 1
+            return joint(name, loss, keys)
+
+        trainer._step, trainer._joint_step = counted_step, counted_joint
+        try:
+            trainer._gradient_round(sample)
+        finally:
+            trainer._step, trainer._joint_step = step, joint
+        out["optimizer_steps_per_round"] = counts
         trainer.logger.finish()
     return out
 

@@ -17,8 +17,8 @@ def test_step_costs_times_every_part_of_a_round():
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     parts = ("collect_batch", "sample", "critic_step", "actor_step", "actor_step_fresh", "soft_update", "round")
     assert all(r[k] > 0 for k in parts), r
-    # a W3 round is one critic step and 20 actor steps: it must cost more than 20 of the cheaper step
-    assert r["round"] > 20 * min(r["actor_step"], r["actor_step_fresh"])
+    # the timed round is a whole W3 round: one critic step and 20 actor steps
+    assert r["optimizer_steps_per_round"] == {"critic": 1, "actor": 20}
     bad = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W3", "--repeats", "0"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--repeats and --batch-size must be >= 1" in bad.stderr
