@@ -38,3 +38,19 @@ def test_step_costs_overrides_are_validated_by_trainconfig():
     bad = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W3", "--batch-size", "8", "--repeats", "1",
                           "--set", "actor_reg=-1"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "actor_reg must be a finite number >= 0" in bad.stderr
+
+
+MICRO = Path(__file__).resolve().parents[1] / "benchmarks" / "micro_costs.py"
+
+
+def test_micro_costs_times_every_variant_and_refuses_bad_sizes():
+    for mode, n in (("kernels", 6), ("vjp", 2), ("vmas", 4)):
+        proc = subprocess.run([sys.executable, str(MICRO), mode, "--blocks", "1", "--per", "1", "--json"],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert r["mode"] == mode and len(r["results"]) == n
+        assert all(v["median_us"] > 0 and v["min_us"] <= v["median_us"] for v in r["results"].values())
+    bad = subprocess.run([sys.executable, str(MICRO), "vjp", "--blocks", "0"], capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2 and "--blocks and --per must be >= 1" in bad.stderr
