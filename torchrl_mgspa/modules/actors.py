@@ -641,15 +641,40 @@ class _DirectCollectorPolicy(TensorDictModuleBase):
         for in_key, param_key, action_key, net, tanh, low_name, high_name, explore in self._plan:
             param = net(tensordict.get(in_key))
             tensordict.set(param_key, param)
-            # TanhModule.forward for one key (clamp=False is checked at construction)
-            feature = param.tanh()
-            if tanh.non_trivial:
-                low, high = getattr(tanh, low_name), getattr(tanh, high_name)
-                feature = low + (high - low) * (feature + 1) / 2
+            feature = _tanh_into_box(tanh, param, low_name, high_name)
             if explore is not None and noisy:
                 feature = _additive_gaussian_noise(explore, feature)
             tensordict.set(action_key, feature)
         return tensordict
+
+
+def _tanh_into_box(tanh: TanhModule, param: torch.Tensor, low_name: str, high_name: str) -> torch.Tensor:
+    """:class:`~torchrl.modules.TanhModule`'s forward for its one key (``clamp=False``, as
+    :func:`_direct_layout` checks): tanh, then the affine map into ``[low, high]`` from its own buffers."""
+    feature = param.tanh()
+    if tanh.non_trivial:
+        low, high = getattr(tanh, low_name), getattr(tanh, high_name)
+        feature = low + (high - low) * (feature + 1) / 2
+    return feature
+
+
+def direct_actor_call(actor: Any, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(action, pre-squash output)`` of a :func:`make_actors` actor on its one input ``x``, computed
+    as the module would (its network, then TanhModule's map) without the tensordict-module
+    machinery; only for actors where :func:`direct_actor_keys` is not None."""
+    net_module, tanh = actor[0], actor[1]
+    out_key = tanh.out_keys[0]
+    name = out_key if isinstance(out_key, str) else "_".join(out_key)
+    param = net_module.module(x)
+    return _tanh_into_box(tanh, param, f"{name}_low", f"{name}_high"), param
+
+
+def direct_actor_keys(actor: Any) -> tuple[Any, Any, Any] | None:
+    """``(input key, pre-squash output key, action key)`` if ``actor`` has make_actors' exact layout
+    (see :func:`_direct_layout`), so that :func:`direct_actor_call` computes what it computes; else None."""
+    if not _direct_layout(actor, None):
+        return None
+    return actor[0].in_keys[0], actor[0].out_keys[0], actor[1].out_keys[0]
 
 
 def _additive_gaussian_noise(module: AdditiveGaussianModule, action: torch.Tensor) -> torch.Tensor:

@@ -25,6 +25,8 @@ from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, _cache_values, distance_loss
 from torchrl.objectives.value import TD0Estimator
 
+from torchrl_mgspa.modules.actors import direct_actor_call, direct_actor_keys
+
 __all__ = ["MultiGroupLoss", "OwnSlot"]
 
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
@@ -419,6 +421,20 @@ class MultiGroupLoss(LossModule):
         self._last_action_params = {}
         for g in self.groups:
             ov = overrides.get(g) if overrides is not None else None
+            modules, ctx = self._resolve(self.actor_network, params)
+            keys = direct_actor_keys(modules[g])
+            if keys is not None and unravel_key(keys[1]) == self._gk(g, self.tensor_keys.action_param) \
+                    and unravel_key(keys[2]) == self._gk(g, self.tensor_keys.action):
+                # make_actors' layout: the network and the squash called directly. The tensordict
+                # module path (a new TensorDict, dispatch, TensorDict.from_any on every output) costs
+                # about as much as the 2x64 network's forward (docs/performance.md); the values are
+                # the same tensors (tests/test_losses.py checks it against the module path).
+                key = unravel_key(keys[0])
+                given = {unravel_key(k): v for k, v in ov.items()} if ov else {}
+                x = given[key] if key in given else src.get(key)
+                with ctx:
+                    out[g], self._last_action_params[g] = direct_actor_call(modules[g], x)
+                continue
             td = self._run(self.actor_network, params, g, src, ov)
             out[g] = td.get(self._gk(g, self.tensor_keys.action))
             self._last_action_params[g] = td.get(self._gk(g, self.tensor_keys.action_param), None)

@@ -1,0 +1,109 @@
+"""The losses' direct calls of make_actors' modules compute exactly what the tensordict-module path does.
+
+For actors with :func:`make_actors`' layout the losses call the network and TanhModule's map
+directly (``direct_actor_call``); any other actor goes through the modules. A no-op forward hook
+on the actor is enough to force the module path, so every loss value and gradient is compared
+bit for bit between the two, and the direct path is checked to have been taken.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.data import Bounded
+
+import torchrl_mgspa.objectives.common as common
+from torchrl_mgspa.modules.actors import GroupSpec, direct_actor_keys, make_actors
+from torchrl_mgspa.modules.adversary import StateAdversary
+from torchrl_mgspa.modules.critics import make_critics
+from torchrl_mgspa.objectives import M3DDPGLoss, MADDPGLoss, RMAACLoss
+from torchrl_mgspa.objectives.synthetic import random_batch
+from torchrl_mgspa.perturbations import PerturbationSet
+
+MIXED = {
+    "adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))),
+    "agent": GroupSpec(2, 10, Bounded(-1.0, 1.0, (2, 2))),
+}
+
+
+def _build(algo: str, share_params: bool):
+    torch.manual_seed(0)
+    actors = make_actors(MIXED, num_cells=(16, 16), share_params=share_params)
+    if algo == "rmaac":
+        critics = make_critics(MIXED, num_cells=(16, 16), with_perturbation=True)
+        advs = {g: StateAdversary(PerturbationSet(0.3), group=g, n_agents=s.n_agents, obs_dim=s.obs_dim)
+                for g, s in MIXED.items()}
+        return RMAACLoss(actors, critics, advs, actor_reg=0.5), actors
+    critics = make_critics(MIXED, num_cells=(16, 16))
+    if algo == "m3ddpg":
+        return M3DDPGLoss(actors, critics, epsilon_opponent=0.1, epsilon_team=0.01, actor_reg=0.5), actors
+    return MADDPGLoss(actors, critics, actor_reg=0.5), actors
+
+
+def _losses_and_grads(loss, td):
+    out = {}
+    names = ["loss_value", "loss_actor"]
+    value, _ = loss.loss_value(td)
+    actor, _ = loss.loss_actor(td)
+    terms = [value, actor]
+    if isinstance(loss, RMAACLoss):
+        adv, _ = loss.loss_adversary(td)
+        joint, _, _ = loss.loss_actor_and_adversary(td)
+        terms += [adv, joint]
+        names += ["loss_adversary", "joint"]
+    params = [p for p in loss.parameters() if p.requires_grad]
+    for name, term in zip(names, terms):
+        grads = torch.autograd.grad(term, params, allow_unused=True, retain_graph=True)
+        out[name] = (term.detach(), [g for g in grads if g is not None])
+    out["targets"] = loss.value_targets(td)
+    return out
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "m3ddpg", "rmaac"])
+@pytest.mark.parametrize("share_params", [False, True])
+def test_direct_actor_path_equals_the_module_path(algo, share_params, monkeypatch):
+    loss, actors = _build(algo, share_params)
+    hooked_loss, hooked_actors = _build(algo, share_params)  # the same parameters (same seed)
+    for a in hooked_actors.values():  # before the first call, so the loss's target copies have it too
+        a.register_forward_hook(lambda *args: None)
+    assert all(direct_actor_keys(a) is not None for a in actors.values())
+    assert all(direct_actor_keys(a) is None for a in hooked_actors.values())
+    td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(1))
+    calls = []
+    real = common.direct_actor_call
+    monkeypatch.setattr(common, "direct_actor_call", lambda actor, x: calls.append(1) or real(actor, x))
+    direct = _losses_and_grads(loss, td)
+    assert calls, "the direct path was not taken"
+    n_direct = len(calls)
+    modules = _losses_and_grads(hooked_loss, td)
+    assert len(calls) == n_direct, "a hooked actor must go through its modules"
+    for name in direct:
+        if name == "targets":
+            for g in MIXED:
+                assert torch.equal(direct[name][g], modules[name][g]), (name, g)
+            continue
+        (v1, g1), (v2, g2) = direct[name], modules[name]
+        assert torch.equal(v1, v2), name
+        assert len(g1) == len(g2) and all(torch.equal(a, b) for a, b in zip(g1, g2)), name
+
+
+def test_renamed_action_key_takes_the_module_path(monkeypatch):
+    """A loss whose action key is not the actor's output key must not read the actor's output
+    under another name: the direct path is only used when the keys agree."""
+    actors = make_actors(MIXED, num_cells=(8,), action_key="act")
+    critics = make_critics(MIXED, num_cells=(8,), action_key="act")
+    loss = MADDPGLoss(actors, critics, actor_reg=0.5)
+    loss.set_keys(action="act", action_param="act_param")
+    td = random_batch(MIXED, 8)
+    for g in MIXED:
+        td[g, "act"] = td[g, "action"]
+    calls = []
+    real = common.direct_actor_call
+    monkeypatch.setattr(common, "direct_actor_call", lambda actor, x: calls.append(1) or real(actor, x))
+    loss.loss_actor(td)
+    assert calls  # keys renamed consistently: direct
+    loss.set_keys(action_param="other_param")
+    calls.clear()
+    with pytest.raises(ValueError, match="pre-squash output"):
+        loss.loss_actor(td)  # module path: the regulariser's key is one the actor does not write
+    assert not calls
