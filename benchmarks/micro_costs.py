@@ -6,8 +6,9 @@
 * ``vjp``: ``FusedMultiAgentMLP.input_vjp`` on CN's actor shape (3 agents, 18 → 64 → 64 → 5, batch
   1024) from a recorded forward and with the forward recomputed.
 * ``vmas``: one 60-env VMAS CN step: the raw VMAS env, torchrl's ``VmasWrapper.step``, the
-  ``TransformedEnv`` that ``make_env`` returns, and that env with its submodules pinned as instance
-  attributes (needs the ``vmas`` extra).
+  package's ``DirectVmasWrapper.step`` over the same VMAS env, the ``TransformedEnv`` that
+  ``make_env`` returns, and that env with its submodules pinned as instance attributes (needs the
+  ``vmas`` extra).
 
 Every variant of a mode is timed in interleaved blocks (each block runs every variant once), so a
 load change hits all of them alike; the median and the minimum over blocks are printed, in µs per
@@ -80,11 +81,14 @@ def _vjp():
 
 
 def _vmas():
+    from torchrl.envs.libs.vmas import VmasWrapper
+
     from torchrl_mgspa.envs import make_env
 
     env = make_env("cn", backend="vmas", num_envs=60, seed=0)
-    base = env.base_env
+    base = env.base_env  # DirectVmasWrapper
     raw = base._env
+    torchrl_wrapper = VmasWrapper(raw, categorical_actions=False, group_map=base.group_map)
     td = env.reset()
     action = env.full_action_spec.rand()
     per_agent = list(action["agent", "action"].unbind(1))
@@ -103,7 +107,8 @@ def _vmas():
         pinned.__dict__[name] = pinned._modules[name]
     return {
         "raw VMAS env.step": lambda: raw.step(per_agent),
-        "VmasWrapper.step": through(base),
+        "VmasWrapper.step (torchrl)": through(torchrl_wrapper),
+        "DirectVmasWrapper.step": through(base),
         "TransformedEnv.step (make_env)": through(env),
         "TransformedEnv.step, submodules pinned": through(pinned),
     }

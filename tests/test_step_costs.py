@@ -44,7 +44,7 @@ MICRO = Path(__file__).resolve().parents[1] / "benchmarks" / "micro_costs.py"
 
 
 def test_micro_costs_times_every_variant_and_refuses_bad_sizes():
-    for mode, n in (("kernels", 6), ("vjp", 2), ("vmas", 4)):
+    for mode, n in (("kernels", 6), ("vjp", 2), ("vmas", 5)):
         proc = subprocess.run([sys.executable, str(MICRO), mode, "--blocks", "1", "--per", "1", "--json"],
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr[-3000:]

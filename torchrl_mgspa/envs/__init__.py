@@ -18,6 +18,7 @@ _EXPORTS = {
     "group_map_from_names": "factory",
     "make_env": "factory",
     "MPE2VecEnv": "mpe2_vec",
+    "DirectVmasWrapper": "vmas_direct",
     "GroupDone": "group_done",
     "GroupInfo": "info",
     "groups_of": "info",
@@ -49,4 +50,5 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from torchrl_mgspa.envs.group_done import GroupDone
     from torchrl_mgspa.envs.info import GroupInfo, groups_of, scenario_info
     from torchrl_mgspa.envs.mpe2_vec import MPE2VecEnv
+    from torchrl_mgspa.envs.vmas_direct import DirectVmasWrapper
     from torchrl_mgspa.envs.scenarios import SCENARIOS, ScenarioSpec, list_scenarios, resolve_scenario

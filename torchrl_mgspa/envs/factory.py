@@ -142,7 +142,8 @@ def _make_vmas(spec, *, num_envs, seed, max_steps, device, scenario_kwargs) -> E
         raise ValueError(f"scenario {spec.name!r} has no VMAS port; use backend='mpe2'")
     try:
         import vmas
-        from torchrl.envs.libs.vmas import VmasWrapper
+
+        from torchrl_mgspa.envs.vmas_direct import DirectVmasWrapper
     except ImportError as err:
         raise ImportError("the vmas backend needs the optional dependency vmas: "
                           "pip install torchrl_mgspa[vmas]") from err
@@ -163,7 +164,8 @@ def _make_vmas(spec, *, num_envs, seed, max_steps, device, scenario_kwargs) -> E
             raise ValueError(f"invalid scenario keywords {kwargs} for VMAS {spec.vmas_scenario}: {err}") from err
     group_map = {_VMAS_GROUP_RENAME.get(g, g): names
                  for g, names in group_map_from_names([a.name for a in venv.agents]).items()}
-    base = VmasWrapper(venv, categorical_actions=False, group_map=group_map)
+    # VmasWrapper with a leaner step (same entries; see envs/vmas_direct.py)
+    base = DirectVmasWrapper(venv, categorical_actions=False, group_map=group_map)
     group_sizes = {g: len(names) for g, names in group_map.items()}
     # VMAS would report its horizon as termination; count steps ourselves so that the horizon is a
     # truncation, as on mpe2 (see the module docstring).
