@@ -216,7 +216,11 @@ def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
     def timed_extend(data, *a, **k):
         first = not mem
         if first:
-            mem["bytes_per_transition"] = stored_bytes_per_transition(data)
+            # what the storage will hold: the data after the buffer's own transform (AliasedEntries
+            # stores a copy of an entry once), computed before the write
+            transform = getattr(buf, "_transform", None)
+            stored = transform.inv(data) if transform is not None and len(transform) else data
+            mem["bytes_per_transition"] = stored_bytes_per_transition(stored)
             mem["predicted_buffer_bytes"] = mem["bytes_per_transition"] * cfg.buffer_size
         with clock.part("buffer_extend"):
             out = extend(data, *a, **k)

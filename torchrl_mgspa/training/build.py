@@ -13,7 +13,8 @@ import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
-from torchrl.envs import EnvBase, TransformedEnv
+from tensordict.utils import unravel_key
+from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.objectives import SoftUpdate
 
 from torchrl_mgspa.envs import make_env
@@ -22,10 +23,11 @@ from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.modules.critics import make_critics
 from torchrl_mgspa.objectives.soft_update import FlatSoftUpdate
 from torchrl_mgspa.perturbations import PerturbationSet
+from torchrl_mgspa.training.aliases import AliasedEntries
 from torchrl_mgspa.training.config import TrainConfig
 from torchrl_mgspa.transforms import StatePerturbation, history_transform
 
-__all__ = ["Components", "build_components", "build_env", "build_psets", "m3ddpg_teams", "make_buffer"]
+__all__ = ["Components", "build_components", "build_env", "build_psets", "m3ddpg_teams", "make_buffer", "stored_aliases"]
 
 
 @dataclass
@@ -91,14 +93,40 @@ def build_env(
     return env
 
 
-def make_buffer(config: TrainConfig) -> TensorDictReplayBuffer:
+def make_buffer(config: TrainConfig, *, aliases: dict | None = None) -> TensorDictReplayBuffer:
     """Uniform replay over a preallocated storage (LazyTensorStorage allocates its full capacity at
-    the first write, so the memory is fixed from then on; prioritized replay does not load here)."""
+    the first write, so the memory is fixed from then on; prioritized replay does not load here).
+
+    ``aliases`` (alias key -> source key, see :func:`stored_aliases`): entries stored once, as their
+    source, and put back into every sample (:class:`~torchrl_mgspa.training.aliases.AliasedEntries`).
+    """
     return TensorDictReplayBuffer(
         storage=LazyTensorStorage(config.buffer_size, device=config.device),
         sampler=RandomSampler(),
         batch_size=config.batch_size,
+        transform=AliasedEntries(aliases) if aliases else None,
     )
+
+
+def stored_aliases(env: EnvBase, in_keys) -> dict:
+    """``{(g, "true_observation"): (g, "observation")}``, and the same under ``"next"``, for every
+    group whose observation the env's StatePerturbation does not perturb (``attack="none"``) and
+    whose two entries are both among ``in_keys`` (what the loss reads): there the true observation
+    is a copy of the observation, and storing it once halves the largest part of a transition.
+    Empty when the env perturbs (``AliasedEntries`` would refuse the data anyway)."""
+    transforms = getattr(env, "transform", None)
+    found = [t for t in (transforms if isinstance(transforms, Compose) else [transforms])
+             if isinstance(t, StatePerturbation)]
+    if len(found) != 1 or found[0].attack != "none":
+        return {}
+    keys = {unravel_key(k) for k in in_keys}
+    out = {}
+    for g in found[0].groups:
+        for prefix in ((), ("next",)):
+            alias, source = (*prefix, g, "true_observation"), (*prefix, g, "observation")
+            if alias in keys and source in keys:
+                out[alias] = source
+    return out
 
 
 def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Components:

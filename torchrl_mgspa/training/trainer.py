@@ -27,7 +27,7 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 
-from torchrl_mgspa.training.build import Components, build_components, make_buffer
+from torchrl_mgspa.training.build import Components, build_components, make_buffer, stored_aliases
 from torchrl_mgspa.training.checkpoint import (
     CHECKPOINT_FORMAT,
     atomic_replace_dir,
@@ -123,7 +123,8 @@ class Trainer:
         # A resumed run's config and checkpoint are checked before anything is built.
         ckpt = self._read_checkpoint() if resume else None
         self.parts: Components = build_components(config)
-        self.buffer = make_buffer(config)
+        # Without state perturbation the true observations are copies: stored once (stored_aliases).
+        self.buffer = make_buffer(config, aliases=stored_aliases(self.parts.env, self._stored_key_list()))
         if ckpt is not None:
             self._load(ckpt)
         else:
@@ -351,8 +352,11 @@ class Trainer:
         and sample, than keeping every entry the env and the policy wrote."""
         keys = getattr(self, "_stored_keys", None)
         if keys is None:
-            keys = self._stored_keys = list(self.parts.loss.in_keys) + [("next", "done"), ("next", "terminated")]
+            keys = self._stored_keys = self._stored_key_list()
         return transitions.select(*keys, strict=False)
+
+    def _stored_key_list(self) -> list:
+        return list(self.parts.loss.in_keys) + [("next", "done"), ("next", "terminated")]
 
     def _log_episode(self, ep: TensorDictBase, *, flush: bool = True) -> None:
         from torchrl_mgspa.loggers import episode_record_from_tensordict
