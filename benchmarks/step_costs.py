@@ -57,11 +57,20 @@ def step_costs(workload: str, algo: str, *, share_params: bool = False, other_ac
     """The medians described in the module docstring, in ms, with the config used (``overrides``:
     further TrainConfig fields, e.g. ``{"actor_reg": 0.0}``)."""
     import torch
-    from torchrl.collectors import Collector
-    from torchrl.envs.utils import ExplorationType
 
     import throughput
     from torchrl_mgspa.training.trainer import Trainer
+
+    try:
+        from torchrl_mgspa.training.build import make_collector
+    except ImportError:  # an older checkout: its Trainer's collector
+        def make_collector(env, policy, *, frames_per_batch, device):
+            from torchrl.collectors import Collector
+            from torchrl.envs.utils import ExplorationType
+
+            return Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1, device=device,
+                             reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                             auto_register_policy_transforms=False)
 
     try:
         from torchrl_mgspa.training.malloc import tune_malloc
@@ -85,8 +94,7 @@ def step_costs(workload: str, algo: str, *, share_params: bool = False, other_ac
     with tempfile.TemporaryDirectory(prefix="step_costs_") as tmp:
         trainer = Trainer(cfg, Path(tmp) / "run")
         p = trainer.parts
-        collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1, reset_at_each_iter=True,
-                              exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+        collector = make_collector(p.env, p.policy, frames_per_batch=per_batch, device=cfg.device)
         batches = iter(collector)
         for _ in range(3):
             trainer.buffer.extend(trainer._stored(next(batches).reshape(-1)))

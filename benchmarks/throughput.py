@@ -201,6 +201,7 @@ def _collector_class(clock: _Clock):
 def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
     import torch
 
+    import torchrl_mgspa.training.build as build_mod
     import torchrl_mgspa.training.trainer as trainer_mod
     from torchrl_mgspa.training.trainer import Trainer
 
@@ -238,14 +239,20 @@ def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
     trainer.logger.log_episode = clock.wrap("log", trainer.logger.log_episode)
     trainer.logger.log_update = clock.wrap("log_update", trainer.logger.log_update)
     trainer.save_checkpoint = clock.wrap("checkpoint", trainer.save_checkpoint)
-    original = trainer_mod.Collector
-    trainer_mod.Collector = _collector_class(clock)
+    # The Trainer builds its collector with build.make_collector, which looks Collector up in build
+    # (an older checkout's Trainer built it itself: patched there too, for A/B runs of checkouts).
+    timed = _collector_class(clock)
+    patched = [m for m in (build_mod, trainer_mod) if hasattr(m, "Collector")]
+    originals = [m.Collector for m in patched]
+    for m in patched:
+        m.Collector = timed
     try:
         t1 = time.perf_counter()
         summary = trainer.run()
         wall = time.perf_counter() - t1
     finally:
-        trainer_mod.Collector = original
+        for m, c in zip(patched, originals):
+            m.Collector = c
     mem["peak_rss_bytes"] = _peak_rss_bytes()  # before the parts-alone phase builds more
     t = clock.t
     gradient = t.get("update_round", 0.0) - t.get("buffer_sample", 0.0) - t.get("log_update", 0.0)
@@ -271,10 +278,7 @@ def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
 
 def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
     """Each part on fresh components, on ``fraction`` of the run's work, scaled to the run's counts."""
-    from torchrl.collectors import Collector
-    from torchrl.envs.utils import ExplorationType
-
-    from torchrl_mgspa.training.build import make_buffer
+    from torchrl_mgspa.training.build import make_buffer, make_collector, stored_aliases
     from torchrl_mgspa.training.trainer import Trainer
 
     with tempfile.TemporaryDirectory(prefix="throughput_alone_") as tmp:
@@ -283,9 +287,7 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
         per_batch = cfg.num_envs * cfg.max_steps
         n_batches = run["counts"].get("on_batch", 0)
         k_batches = max(1, min(n_batches, math.ceil(n_batches * fraction)))
-        collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1, device=cfg.device,
-                              reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
-                              auto_register_policy_transforms=False)
+        collector = make_collector(p.env, p.policy, frames_per_batch=per_batch, device=cfg.device)
         batches = []
         it = iter(collector)
         t0 = time.perf_counter()
@@ -296,7 +298,7 @@ def _parts_alone(cfg, run: dict[str, Any], fraction: float) -> dict[str, Any]:
         stored = [b.reshape(-1) for b in batches]
         stored = [trainer._stored(b) for b in stored]  # what the Trainer's buffer keeps
 
-        buf = make_buffer(cfg)
+        buf = make_buffer(cfg, aliases=stored_aliases(p.env, trainer._stored_key_list()))  # the Trainer's buffer
         buf.extend(stored[0])
         _prefault(buf, len(buf))
         rounds = run["update_rounds"]
@@ -422,9 +424,8 @@ def round_costs(workload: str, *, blocks: int = 5, rounds_per_block: int = 10, b
     import statistics
 
     import torch
-    from torchrl.collectors import Collector
-    from torchrl.envs.utils import ExplorationType
 
+    from torchrl_mgspa.training.build import make_collector
     from torchrl_mgspa.training.trainer import Trainer
 
     if threads is not None:
@@ -441,9 +442,7 @@ def round_costs(workload: str, *, blocks: int = 5, rounds_per_block: int = 10, b
                                   buffer_size=max(4 * per_batch, batch_size), seed=seed, adversary_update=mode)
             trainer = Trainer(cfg, Path(tmp) / name)
             p = trainer.parts
-            collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1, device=cfg.device,
-                                  reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
-                                  auto_register_policy_transforms=False)
+            collector = make_collector(p.env, p.policy, frames_per_batch=per_batch, device=cfg.device)
             it = iter(collector)
             trainer.buffer.extend(trainer._stored(next(it).reshape(-1)))
             setups[name] = (trainer, collector, it, trainer.buffer.sample())
@@ -487,9 +486,8 @@ def profile_steps(workload: str, algo: str, part: str, *, steps: int = 20, batch
     import pstats
 
     import torch
-    from torchrl.collectors import Collector
-    from torchrl.envs.utils import ExplorationType
 
+    from torchrl_mgspa.training.build import make_collector
     from torchrl_mgspa.training.trainer import Trainer
 
     if threads is not None:
@@ -502,9 +500,7 @@ def profile_steps(workload: str, algo: str, part: str, *, steps: int = 20, batch
     with tempfile.TemporaryDirectory(prefix="profile_") as tmp:
         trainer = Trainer(cfg, Path(tmp) / "run")
         p = trainer.parts
-        collector = Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1, device=cfg.device,
-                              reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
-                              auto_register_policy_transforms=False)
+        collector = make_collector(p.env, p.policy, frames_per_batch=per_batch, device=cfg.device)
         batches = iter(collector)
         batch = next(batches).reshape(-1)
         if part == "collect":

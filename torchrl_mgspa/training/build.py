@@ -11,10 +11,12 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import unravel_key
+from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
-from tensordict.utils import unravel_key
 from torchrl.envs import Compose, EnvBase, TransformedEnv
+from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import SoftUpdate
 
 from torchrl_mgspa.envs import make_env
@@ -27,7 +29,8 @@ from torchrl_mgspa.training.aliases import AliasedEntries
 from torchrl_mgspa.training.config import TrainConfig
 from torchrl_mgspa.transforms import StatePerturbation, history_transform
 
-__all__ = ["Components", "build_components", "build_env", "build_psets", "m3ddpg_teams", "make_buffer", "stored_aliases"]
+__all__ = ["Components", "build_components", "build_env", "build_psets", "m3ddpg_teams", "make_buffer", "make_collector",
+           "stored_aliases"]
 
 
 @dataclass
@@ -106,6 +109,21 @@ def make_buffer(config: TrainConfig, *, aliases: dict | None = None) -> TensorDi
         batch_size=config.batch_size,
         transform=AliasedEntries(aliases) if aliases else None,
     )
+
+
+def make_collector(env: EnvBase, policy: TensorDictModuleBase, *, frames_per_batch: int,
+                   device: str | torch.device = "cpu") -> Collector:
+    """The training collector: ``frames_per_batch`` frames per batch, every env reset at each batch
+    (a batch is whole episodes), exploration on, endless (``total_frames=-1``; the caller stops).
+
+    ``device`` is given explicitly: without it the collector's policy device is None against the
+    env's "cpu" and the whole carrier is cast to cpu at every step (~1-3 ms per mpe2 batch).
+    ``track_traj_ids=False``: nothing here reads ``("collector", "traj_ids")`` (a batch is whole
+    episodes, rows are envs), and updating them costs ~4 ms per 60-env VMAS batch (~6 %).
+    """
+    return Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1, device=device,
+                     reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                     auto_register_policy_transforms=False, track_traj_ids=False)
 
 
 def stored_aliases(env: EnvBase, in_keys) -> dict:

@@ -24,10 +24,8 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
-from torchrl.envs.utils import ExplorationType
 
-from torchrl_mgspa.training.build import Components, build_components, make_buffer, stored_aliases
+from torchrl_mgspa.training.build import Components, build_components, make_buffer, make_collector, stored_aliases
 from torchrl_mgspa.training.checkpoint import (
     CHECKPOINT_FORMAT,
     atomic_replace_dir,
@@ -262,12 +260,7 @@ class Trainer:
         tune_malloc()
         cfg, p = self.config, self.parts
         frames_per_batch = cfg.max_steps * cfg.num_envs
-        # device given explicitly: without it the collector's policy device is None against the env's
-        # "cpu" and the whole carrier is cast to cpu at every step (~1-3 ms per mpe2 batch).
-        collector = Collector(p.env, p.policy, frames_per_batch=frames_per_batch, total_frames=-1,
-                              device=cfg.device,
-                              reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
-                              auto_register_policy_transforms=False)
+        collector = make_collector(p.env, p.policy, frames_per_batch=frames_per_batch, device=cfg.device)
         self._restore_collection_rng()
         bar = None
         if self.progress:
