@@ -130,8 +130,10 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         if agent_major and self._shared_plan is None and x.stride(-2) == 0:
             # one input for every agent: (B, k) against each agent's weight, straight into (n, B, H)
             flat = x.reshape(-1, *x.shape[-2:]).select(-2, 0)
-            h = torch.matmul(flat, weight.transpose(-1, -2))
-            return h if b is None else h + b.unsqueeze(-2)
+            if b is None:
+                return torch.matmul(flat, weight.transpose(-1, -2))
+            # the bias in the product (one (n, B, H) temporary fewer than matmul + add)
+            return torch.baddbmm(b.unsqueeze(-2), flat.expand(weight.shape[0], *flat.shape), weight.transpose(-1, -2))
         if agent_major and self._shared_plan is not None:
             flat = x.reshape(-1, *x.shape[-2:])
             return self.first_layer_block(flat, start, stop, bias=bias).transpose(0, 1).contiguous()
@@ -207,7 +209,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         """Whether :meth:`relu_pass` applies: a fused ``Linear (ReLU Linear)*`` stack with one output."""
         return self._relu_linears() is not None
 
-    def relu_pass(self, pre: torch.Tensor) -> ReluPass:
+    def relu_pass(self, pre: torch.Tensor, *, with_grad: bool = True) -> ReluPass:
         """Output and input gradient of the network from its first layer's pre-activation, by hand.
 
         Everything here is AGENT-MAJOR: ``pre`` is ``(n_agents, B, H)`` (as
@@ -217,7 +219,8 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         between its activation boundaries, so the loss evaluates the attacked point from it in
         closed form (:class:`~torchrl_mgspa.objectives.M3DDPGLoss`). Runs under ``no_grad``; only
         kernels that are fast on CPU here (``threshold_backward`` is ReLU's own backward; a bool
-        mask or ``torch.where`` with a scalar is 5-15× slower at these sizes).
+        mask or ``torch.where`` with a scalar is 5-15× slower at these sizes). ``with_grad=False``
+        leaves ``grad_pre`` None (the forward only).
         """
         names = self._relu_linears()
         if names is None:
@@ -232,9 +235,15 @@ class FusedMultiAgentMLP(MultiAgentMLP):
                      else torch.nn.functional.linear(h, w, b))
                 hidden.append(z)
             value = hidden.pop()
+            if not with_grad:
+                return ReluPass(value=value, grad_pre=None, hidden=hidden)
             weights = [params.get((name, "weight")) for name in names]
-            # ReLU's derivative from the sign of its input, 0 at 0 as autograd's
-            delta = _hidden_backward(torch.ones_like(value), weights, [nn.ReLU] * len(hidden), hidden)
+            # ReLU's derivative from the sign of its input, 0 at 0 as autograd's. The output is one
+            # unit, so the cotangent 1 times the last weight is that weight in every row: an expand,
+            # not a (n, B, 1) @ (n, 1, H) product (a K=1 matmul costs ~2.5x the expand's consumer).
+            last = weights[-1]
+            first = last.expand(*value.shape[:-1], last.shape[-1]) if last.ndim == 2 else last.expand(-1, value.shape[-2], -1)
+            delta = _hidden_backward(None, weights, [nn.ReLU] * len(hidden), hidden, first_product=first)
         return ReluPass(value=value, grad_pre=delta, hidden=hidden)
 
     def input_gradient(self, grad_pre: torch.Tensor, start: int, stop: int) -> torch.Tensor:
@@ -350,16 +359,21 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         return self.forward_from_first_layer(self.first_layer_block(x, 0, x.shape[-1], bias=True))
 
 
-def _hidden_backward(g: torch.Tensor, weights: list[torch.Tensor], acts: list[type], outs: list[torch.Tensor]) -> torch.Tensor:
+def _hidden_backward(g: torch.Tensor | None, weights: list[torch.Tensor], acts: list[type], outs: list[torch.Tensor],
+                     *, first_product: torch.Tensor | None = None) -> torch.Tensor:
     """The cotangent ``g`` at a fused MLP's output carried back to its FIRST layer's pre-activation,
     by hand: through ``weights[-1]``, the last activation, ..., ``weights[1]``, the first activation.
 
     ``acts[l]`` is the l-th activation's class (ReLU or Tanh) and ``outs[l]`` its output — for ReLU
-    its input serves as well: either is positive exactly where the input is. Shared by
+    its input serves as well: either is positive exactly where the input is. ``first_product``, if
+    given, is ``g @ weights[-1]`` already (``g`` is then not used). Shared by
     :meth:`FusedMultiAgentMLP.relu_pass` and :meth:`FusedMultiAgentMLP.input_vjp`.
     """
     for idx in range(len(weights) - 1, 0, -1):
-        g = torch.matmul(g, weights[idx])
+        if first_product is not None and idx == len(weights) - 1:
+            g = first_product
+        else:
+            g = torch.matmul(g, weights[idx])
         out = outs[idx - 1]
         # ReLU's derivative is 0 at 0, as autograd's; tanh's is 1 − out².
         g = torch.ops.aten.threshold_backward(g, out, 0) if acts[idx - 1] is nn.ReLU else torch.ops.aten.tanh_backward(g, out)
@@ -369,10 +383,10 @@ def _hidden_backward(g: torch.Tensor, weights: list[torch.Tensor], acts: list[ty
 @dataclass(frozen=True)
 class ReluPass:
     """What :meth:`FusedMultiAgentMLP.relu_pass` returns, agent-major: ``value`` ``(n, B, 1)``,
-    ``grad_pre`` (``∂value/∂pre``, ``(n, B, H)``) and ``hidden`` (the hidden pre-activations, ``(n, B, H_l)`` each)."""
+    ``grad_pre`` (``∂value/∂pre``, ``(n, B, H)``; None from ``relu_pass(..., with_grad=False)``) and ``hidden`` (the hidden pre-activations, ``(n, B, H_l)`` each)."""
 
     value: torch.Tensor
-    grad_pre: torch.Tensor
+    grad_pre: torch.Tensor | None
     hidden: list[torch.Tensor]
 
 

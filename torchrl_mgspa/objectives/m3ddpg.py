@@ -226,8 +226,8 @@ class M3DDPGLoss(MADDPGLoss):
                 n_h, d = shapes[k]
                 g_k = grad[..., offset:offset + n_h * d].unflatten(-1, (n_h, d))
                 deltas.append(self._attack_step(g, groups_of[k], g_k).flatten(-2))
-                # (n_g,): ‖Δ‖² of each row's attack
-                step_sq = step_sq + self._neg_step(g, groups_of[k], n_g, n_h, g_k).square().sum((-2, -1))
+                # (n_g,): the bound Σ_j ε_j² on ‖Δ‖² of each row's attack (a constant of the loss)
+                step_sq = step_sq + self._step_sq(g, groups_of[k], n_g, n_h, g_k)
                 if k == own_key:
                     own_at = (offset, d)
                 offset += n_h * d
@@ -247,7 +247,7 @@ class M3DDPGLoss(MADDPGLoss):
                 idx = (~certified).nonzero().squeeze(-1)
                 self.closed_form_counts["recomputed"] += idx.numel()
                 moved = net.first_layer_block(delta.index_select(0, idx), start, stop, bias=False, agent_major=True)
-                exact = net.relu_pass(pre.index_select(1, idx) + moved)
+                exact = net.relu_pass(pre.index_select(1, idx) + moved, with_grad=own is not None)
                 q = q.index_copy(0, idx, exact.value.transpose(0, 1))
                 if own is not None:
                     g_exact = net.input_gradient(exact.grad_pre, start, stop).transpose(0, 1)
@@ -256,6 +256,15 @@ class M3DDPGLoss(MADDPGLoss):
             if g_own is not None:
                 g_own = g_own.reshape(*batch, n_g, g_own.shape[-1])
         return q, g_own
+
+    def _step_sq(self, g: str, h: str, n_g: int, n_h: int, like: torch.Tensor) -> torch.Tensor:
+        """``Σ_j ε_j²`` over group h's agents j for every critic row of group g, ``(n_g,)``; cached as
+        :meth:`_neg_step` is."""
+        key = ("sq", g, h, n_g, n_h, like.dtype, like.device, self.epsilon_team, self.epsilon_opponent)
+        cache = self.__dict__.setdefault("_neg_steps", {})
+        if key not in cache:
+            cache[key] = self._neg_step(g, h, n_g, n_h, like).square().sum((-2, -1))
+        return cache[key]
 
     def _neg_step(self, g: str, h: str, n_g: int, n_h: int, like: torch.Tensor) -> torch.Tensor:
         """``-step_sizes(g, h, n_g, n_h)``, made once per layout (it is a constant of the loss)."""
