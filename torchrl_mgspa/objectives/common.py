@@ -428,7 +428,7 @@ class MultiGroupLoss(LossModule):
                 # make_actors' layout: the network and the squash called directly. The tensordict
                 # module path (a new TensorDict, dispatch, TensorDict.from_any on every output) costs
                 # about as much as the 2x64 network's forward (docs/performance.md); the values are
-                # the same tensors (tests/test_losses.py checks it against the module path).
+                # the same tensors (tests/test_direct_paths.py checks it against the module path).
                 key = unravel_key(keys[0])
                 given = {unravel_key(k): v for k, v in ov.items()} if ov else {}
                 x = given[key] if key in given else src.get(key)

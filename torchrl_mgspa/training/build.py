@@ -130,7 +130,7 @@ def stored_aliases(env: EnvBase, in_keys) -> dict:
     """``{(g, "true_observation"): (g, "observation")}``, and the same under ``"next"``, for every
     group whose observation the env's StatePerturbation does not perturb (``attack="none"``) and
     whose two entries are both among ``in_keys`` (what the loss reads): there the true observation
-    is a copy of the observation, and storing it once halves the largest part of a transition.
+    is a copy of the observation, and the largest part of a transition is stored once, not twice.
     Empty when the env perturbs (``AliasedEntries`` would refuse the data anyway)."""
     transforms = getattr(env, "transform", None)
     found = [t for t in (transforms if isinstance(transforms, Compose) else [transforms])
