@@ -2,7 +2,8 @@
 
 * ``kernels``: elementwise kernels on a ``(3, 1024, 64)`` tensor (the critics' hidden layer at batch
   1024): ``torch.where`` with a scalar and a bool-mask multiply against ``threshold_backward``;
-  ``linalg.vector_norm(ord=-inf)`` against ``abs().amin()``; an SVD spectral norm of ``(3, 64, 64)``.
+  ``linalg.vector_norm(ord=-inf)`` against ``abs().amin()``; an SVD spectral norm of ``(3, 64, 64)``;
+  the first step of ``relu_pass``'s backward as a K=1 batched matmul against an ``expand``.
 * ``vjp``: ``FusedMultiAgentMLP.input_vjp`` on CN's actor shape (3 agents, 18 → 64 → 64 → 5, batch
   1024) from a recorded forward and with the forward recomputed.
 * ``vmas``: one 60-env VMAS CN step: the raw VMAS env, torchrl's ``VmasWrapper.step``, the
@@ -53,6 +54,7 @@ def _kernels():
 
     z, up = torch.randn(3, 1024, 64), torch.randn(3, 1024, 64)
     w = torch.randn(3, 64, 64)
+    ones, w_out = torch.ones(3, 1024, 1), torch.randn(3, 1, 64)
     return {
         "where(z > 0, up, 0.0)": lambda: torch.where(z > 0, up, 0.0),
         "up * (z > 0)": lambda: up * (z > 0),
@@ -60,6 +62,10 @@ def _kernels():
         "vector_norm(z, ord=-inf, dim=-1)": lambda: torch.linalg.vector_norm(z, ord=float("-inf"), dim=-1),
         "z.abs().amin(-1)": lambda: z.abs().amin(-1),
         "matrix_norm(W, ord=2) (SVD, 3x64x64)": lambda: torch.linalg.matrix_norm(w, ord=2),
+        # relu_pass's first backward step through a one-unit output layer w_out (3, 1, 64)
+        "threshold_backward(ones @ w_out, z)": lambda: torch.ops.aten.threshold_backward(ones @ w_out, z, 0),
+        "threshold_backward(w_out.expand, z)": lambda: torch.ops.aten.threshold_backward(
+            w_out.expand(-1, z.shape[1], -1), z, 0),
     }
 
 

@@ -44,7 +44,7 @@ MICRO = Path(__file__).resolve().parents[1] / "benchmarks" / "micro_costs.py"
 
 
 def test_micro_costs_times_every_variant_and_refuses_bad_sizes():
-    for mode, n in (("kernels", 6), ("vjp", 2), ("vmas", 5)):
+    for mode, n in (("kernels", 8), ("vjp", 2), ("vmas", 5)):
         proc = subprocess.run([sys.executable, str(MICRO), mode, "--blocks", "1", "--per", "1", "--json"],
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr[-3000:]
@@ -54,3 +54,44 @@ def test_micro_costs_times_every_variant_and_refuses_bad_sizes():
     bad = subprocess.run([sys.executable, str(MICRO), "vjp", "--blocks", "0"], capture_output=True, text=True,
                          timeout=60)
     assert bad.returncode == 2 and "--blocks and --per must be >= 1" in bad.stderr
+
+
+def test_switches_time_both_variants_of_every_mode(capsys):
+    """benchmarks/switches.py at toy size, in this process: both variants of each switch are timed,
+    and every switch is put back afterwards (the module-level hooks it flips)."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    import switches
+
+    import torchrl_mgspa.objectives.common as common
+    real = common.direct_actor_keys
+    for mode, extra in (("direct-actor", []), ("vmas-step", []), ("traj-ids", []), ("aliases", ["--fill", "3000"])):
+        assert switches.main([mode, "--blocks", "1", "--per", "1", "--json", *extra]) == 0
+        r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert r["mode"] == mode and len(r["results"]) == 2
+        assert all(v["median_us"] > 0 for v in r["results"].values())
+    assert common.direct_actor_keys is real
+    assert switches.main(["aliases", "--fill", "0"]) == 2
+
+
+def test_bit_identity_runs_are_deterministic_and_a_change_is_caught(tmp_path, capsys):
+    """benchmarks/bit_identity.py at toy size: the same checkout twice gives equal files (rc 0);
+    a parameter changed by one ulp is reported (rc 1); bad arguments give rc 2."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    import bit_identity
+    import torch
+
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    runs = ["--runs", "mpe2_m3ddpg", "vmas_maddpg_equal_work", "--scale", "0.3"]
+    assert bit_identity.main(["--out", str(a), *runs]) == 0
+    assert bit_identity.main(["--out", str(b), *runs]) == 0
+    assert bit_identity.main(["--compare", str(a), str(b)]) == 0
+    data = torch.load(b, weights_only=False)
+    name = next(iter(data["mpe2_m3ddpg"]["params"]))
+    p = data["mpe2_m3ddpg"]["params"][name]
+    p.view(-1)[0] = torch.nextafter(p.view(-1)[0], torch.tensor(float("inf"), dtype=p.dtype))
+    torch.save(data, b)
+    capsys.readouterr()
+    assert bit_identity.main(["--compare", str(a), str(b)]) == 1
+    lines = {ln.split()[0]: ln for ln in capsys.readouterr().out.splitlines()}
+    assert "parameters equal: False" in lines["mpe2_m3ddpg"] and "parameters equal: True" in lines["vmas_maddpg_equal_work"]
+    assert bit_identity.main([]) == 2 and bit_identity.main(["--out", str(a), "--scale", "0"]) == 2

@@ -1,0 +1,164 @@
+"""In-process A/B of single optimisations: each one switched on and off in the SAME process.
+
+The machine's speed drifts by ±10-40 % between runs (docs/performance.md), more than most single
+optimisations are worth, so a before/after pair of separate runs cannot resolve them. Here both
+variants are built once and timed in interleaved blocks (``micro_costs.interleaved``); only the
+switch differs. Modes (W1's configuration, BenchMARL-equal work unless said otherwise):
+
+* ``direct-actor``: one update round (``Trainer._gradient_round`` on fresh minibatches) with the
+  losses calling make_actors' actors directly vs through their tensordict modules (forced by
+  switching the layout check off); ``--workload W3 --algo A`` for the paper's schedule.
+* ``vmas-step``: one collector batch with ``DirectVmasWrapper``'s step vs torchrl's
+  ``VmasWrapper._step`` (the direct plan switched off).
+* ``traj-ids``: one collector batch with ``track_traj_ids=False`` (the package's) vs ``True``
+  (torchrl's default).
+* ``aliases``: one ``buffer.sample()`` from a buffer filled to ``--fill`` transitions (default
+  60 000, W1's average fill) storing the true observations once (``AliasedEntries``) vs twice.
+
+Examples:
+    python benchmarks/switches.py direct-actor
+    python benchmarks/switches.py direct-actor --workload W3 --algo rmaac --blocks 3
+    python benchmarks/switches.py vmas-step --blocks 10 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from micro_costs import interleaved  # noqa: E402  (the benchmarks' interleaved timing)
+
+__all__ = ["MODES", "main"]
+
+
+def _trainer(workload: str, algo: str, tmp: str, *, buffer_size: int | None = None, fill_batches: int = 3):
+    import throughput
+    from torchrl_mgspa.training.build import make_collector
+    from torchrl_mgspa.training.trainer import Trainer
+
+    w = throughput.WORKLOADS[workload]
+    per_batch = w["num_envs"] * throughput.MAX_STEPS
+    kw = {"share_params": True, "other_actions": "policy"} if workload in ("W1", "W2") else {}
+    cfg = throughput.workload_config(workload, algo, frames=4 * per_batch, batch_size=1024,
+                                     buffer_size=buffer_size or max(8 * per_batch, 4096), seed=0, **kw)
+    trainer = Trainer(cfg, Path(tmp) / "run")
+    collector = make_collector(trainer.parts.env, trainer.parts.policy, frames_per_batch=per_batch, device=cfg.device)
+    batches = iter(collector)
+    for _ in range(max(fill_batches, 2048 // per_batch + 1)):
+        trainer.buffer.extend(trainer._stored(next(batches).reshape(-1)))
+    return trainer, batches, per_batch
+
+
+def _direct_actor(args, tmp):
+    import torchrl_mgspa.objectives.common as common
+
+    trainer, _, _ = _trainer(args.workload, args.algo, tmp)
+    real = common.direct_actor_keys
+    samples = [trainer.buffer.sample() for _ in range(8)]
+
+    def rounds(on: bool):
+        def run():
+            common.direct_actor_keys = real if on else (lambda actor: None)
+            try:
+                for s in samples:
+                    trainer._gradient_round(s)
+            finally:
+                common.direct_actor_keys = real
+        return run
+
+    return {"direct actor calls (8 rounds)": rounds(True), "tensordict modules (8 rounds)": rounds(False)}
+
+
+def _vmas_step(args, tmp):
+    trainer, batches, _ = _trainer("W1", "maddpg", tmp)
+    base = trainer.parts.env.base_env
+    plan = base._direct_plan()
+    if plan is None:
+        raise SystemExit("switches: the env's DirectVmasWrapper has no direct plan")
+
+    def batch(on: bool):
+        def run():
+            base.__dict__["_direct_plan_cache"] = plan if on else None
+            try:
+                next(batches)
+            finally:
+                base.__dict__["_direct_plan_cache"] = plan
+        return run
+
+    return {"DirectVmasWrapper step (1 batch)": batch(True), "VmasWrapper step (1 batch)": batch(False)}
+
+
+def _traj_ids(args, tmp):
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+
+    trainer, batches, per_batch = _trainer("W1", "maddpg", tmp)
+    p = trainer.parts
+    tracked = iter(Collector(p.env, p.policy, frames_per_batch=per_batch, total_frames=-1, device="cpu",
+                             reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                             auto_register_policy_transforms=False, track_traj_ids=True))
+    return {"track_traj_ids=False (1 batch)": lambda: next(batches), "track_traj_ids=True (1 batch)": lambda: next(tracked)}
+
+
+def _aliases(args, tmp):
+    from torchrl_mgspa.training.build import make_buffer
+
+    trainer, batches, per_batch = _trainer("W1", "maddpg", tmp, buffer_size=max(args.fill, 4096), fill_batches=1)
+    twice = make_buffer(trainer.config)
+    twice.extend(trainer._stored(next(batches).reshape(-1)))
+    while len(trainer.buffer) < args.fill:
+        data = trainer._stored(next(batches).reshape(-1))
+        trainer.buffer.extend(data)
+        twice.extend(data)
+    # one stored row, the buffer's own index entry included
+    sizes = {name: sum(v.numel() * v.element_size() for v in buf.storage._storage[:1].values(True, True))
+             for name, buf in (("aliased", trainer.buffer), ("twice", twice))}
+    print(f"switches: fill {len(trainer.buffer)} / {len(twice)}, bytes per stored transition "
+          f"{sizes['aliased']} (aliased) / {sizes['twice']} (twice)", file=sys.stderr)
+    return {"true observations stored once (1 sample)": trainer.buffer.sample,
+            "stored twice (1 sample)": twice.sample}
+
+
+MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "traj-ids": _traj_ids, "aliases": _aliases}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("mode", choices=tuple(MODES))
+    parser.add_argument("--workload", choices=("W1", "W2", "W3"), default="W1", help="direct-actor only")
+    parser.add_argument("--algo", choices=("maddpg", "m3ddpg", "rmaac"), default="maddpg", help="direct-actor only")
+    parser.add_argument("--fill", type=int, default=60_000, help="aliases only: transitions in the buffers")
+    parser.add_argument("--blocks", type=int, default=10)
+    parser.add_argument("--per", type=int, default=3, help="calls per variant and block")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    if args.blocks < 1 or args.per < 1 or args.fill < 1:
+        print("switches: error: --blocks, --per and --fill must be >= 1", file=sys.stderr)
+        return 2
+    import torch
+
+    from torchrl_mgspa.training.malloc import tune_malloc
+
+    tune_malloc()  # as Trainer.run() does
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory(prefix="switches_") as tmp:
+        result = interleaved(MODES[args.mode](args, tmp), blocks=args.blocks, per=args.per, warmup=1)
+    if args.json:
+        print(json.dumps({"mode": args.mode, "workload": args.workload, "algo": args.algo, "blocks": args.blocks,
+                          "per": args.per, "results": result}))
+    else:
+        names = list(result)
+        for name in names:
+            r = result[name]
+            print(f"{name:45s} median {r['median_us'] / 1e3:9.3f} ms   min {r['min_us'] / 1e3:9.3f} ms")
+        a, b = (result[n]["median_us"] for n in names)
+        print(f"ratio of medians (first / second): {a / b:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
