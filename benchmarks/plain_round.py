@@ -25,12 +25,10 @@ from step_costs import _median_ms  # noqa: E402  (the benchmarks' one timing hel
 __all__ = ["plain_round_ms", "main"]
 
 
-def plain_round_ms(*, batch_size: int = 1024, repeats: int = 100, n: int = 3, obs: int = 18, act: int = 5) -> float:
-    """Median wall time of one round in ms (one torch thread)."""
+def make_plain_round(*, batch_size: int = 1024, n: int = 3, obs: int = 18, act: int = 5):
+    """One round as a callable (fixed random data; every call updates the networks)."""
     import torch
     from torch import nn
-
-    torch.set_num_threads(1)
 
     def mlp(i: int, o: int) -> nn.Module:
         return nn.Sequential(nn.Linear(i, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, o))
@@ -62,18 +60,32 @@ def plain_round_ms(*, batch_size: int = 1024, repeats: int = 100, n: int = 3, ob
         with torch.no_grad():
             torch._foreach_lerp_(targets, sources, 0.01)
 
-    return _median_ms(round_, repeats=repeats, warmup=10)
+    return round_
+
+
+def plain_round_ms(*, batch_size: int = 1024, repeats: int = 100, n: int = 3, obs: int = 18, act: int = 5) -> float:
+    """Median wall time of one round in ms (one torch thread)."""
+    import torch
+
+    torch.set_num_threads(1)
+    return _median_ms(make_plain_round(batch_size=batch_size, n=n, obs=obs, act=act), repeats=repeats, warmup=10)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch-size", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=100)
+    parser.add_argument("--obs", type=int, default=18, help="observation size per agent (mpe2 CN 18, VMAS CN 14)")
+    parser.add_argument("--act", type=int, default=5, help="action size per agent (mpe2 CN 5, VMAS CN 2)")
     args = parser.parse_args(argv)
     if args.batch_size < 1 or args.repeats < 1:
         print("plain_round: error: --batch-size and --repeats must be >= 1", file=sys.stderr)
         return 2
-    print(f"plain PyTorch MADDPG round (batch {args.batch_size}): {plain_round_ms(batch_size=args.batch_size, repeats=args.repeats):.2f} ms")
+    if args.obs < 1 or args.act < 1:
+        print("plain_round: error: --obs and --act must be >= 1", file=sys.stderr)
+        return 2
+    ms = plain_round_ms(batch_size=args.batch_size, repeats=args.repeats, obs=args.obs, act=args.act)
+    print(f"plain PyTorch MADDPG round (batch {args.batch_size}, obs {args.obs}, act {args.act}): {ms:.2f} ms")
     return 0
 
 

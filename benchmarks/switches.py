@@ -14,6 +14,8 @@ switch differs. Modes (W1's configuration, BenchMARL-equal work unless said othe
   (torchrl's default).
 * ``aliases``: one ``buffer.sample()`` from a buffer filled to ``--fill`` transitions (default
   60 000, W1's average fill) storing the true observations once (``AliasedEntries``) vs twice.
+* ``vs-plain``: not a switch but the reference: our W1 update round against the same round written
+  as plain PyTorch (``plain_round.py`` at VMAS CN's sizes), side by side.
 
 Examples:
     python benchmarks/switches.py direct-actor
@@ -123,7 +125,27 @@ def _aliases(args, tmp):
             "stored twice (1 sample)": twice.sample}
 
 
-MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "traj-ids": _traj_ids, "aliases": _aliases}
+def _vs_plain(args, tmp):
+    import plain_round
+
+    trainer, _, _ = _trainer("W1", "maddpg", tmp)
+    samples = [trainer.buffer.sample() for _ in range(8)]
+    spec = trainer.parts.specs["agent"]
+    plain = plain_round.make_plain_round(batch_size=1024, n=spec.n_agents, obs=spec.obs_dim, act=spec.action_dim)
+
+    def ours():
+        for s in samples:
+            trainer._gradient_round(s)
+
+    def reference():
+        for _ in samples:
+            plain()
+
+    return {"our update round (8 rounds)": ours, "plain PyTorch round (8 rounds)": reference}
+
+
+MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "traj-ids": _traj_ids, "aliases": _aliases,
+         "vs-plain": _vs_plain}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -64,7 +64,8 @@ def test_switches_time_both_variants_of_every_mode(capsys):
 
     import torchrl_mgspa.objectives.common as common
     real = common.direct_actor_keys
-    for mode, extra in (("direct-actor", []), ("vmas-step", []), ("traj-ids", []), ("aliases", ["--fill", "3000"])):
+    for mode, extra in (("direct-actor", []), ("vmas-step", []), ("traj-ids", []), ("aliases", ["--fill", "3000"]),
+                        ("vs-plain", [])):
         assert switches.main([mode, "--blocks", "1", "--per", "1", "--json", *extra]) == 0
         r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert r["mode"] == mode and len(r["results"]) == 2
