@@ -11,8 +11,8 @@ rewards stacked along the agent dimension in one ``torch.stack``, the root ``don
 construction. Specs, resets, seeding and everything else are VmasWrapper's own.
 
 Used only where it is provably the same computation (:meth:`DirectVmasWrapper._direct_plan`):
-continuous actions, homogeneous groups, tensor (not dict) observations; otherwise every step is
-VmasWrapper's. tests/test_envs.py compares it with VmasWrapper entry by entry, resets included.
+continuous actions, homogeneous groups, tensor (not dict) observation specs; otherwise every step
+is VmasWrapper's. tests/test_envs.py compares it with VmasWrapper entry by entry, resets included.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
+from torchrl.data import Composite
 from torchrl.envs.libs.vmas import VmasWrapper
 
 __all__ = ["DirectVmasWrapper"]
@@ -46,7 +47,9 @@ class DirectVmasWrapper(VmasWrapper):
             return plan
         env = self._env
         plan = None
-        if env.continuous_actions and not any(self.het_specs_map.values()):
+        # dict observations (a Composite spec) are VmasWrapper's to nest
+        tensor_obs = all(not isinstance(self.full_observation_spec[g, "observation"], Composite) for g in self.group_map)
+        if env.continuous_actions and not any(self.het_specs_map.values()) and tensor_obs:
             plan = [(g, [self.agent_names_to_indices_map[a] for a in names]) for g, names in self.group_map.items()]
         self.__dict__["_direct_plan_cache"] = plan
         order = None
