@@ -3,8 +3,9 @@
 For optimisations meant to compute exactly what the code did before: run this with the old
 checkout first on ``PYTHONPATH`` and with the new one, then ``--compare`` the two files. Equal
 parameters after training mean equal learning curves, without re-running them. The runs: MADDPG,
-M3DDPG and RMAAC on mpe2 CN (the paper's schedule, shortened), and MADDPG (BenchMARL-equal work)
-and M3DDPG on VMAS CN (one actor step per round, as W1/W2).
+M3DDPG and RMAAC (also with history-dependent policies, h = 4) on mpe2 CN (the paper's schedule,
+shortened), and MADDPG (BenchMARL-equal work) and M3DDPG on VMAS CN (one actor step per round, as
+W1/W2).
 
 Examples:
     PYTHONPATH=<old checkout> python benchmarks/bit_identity.py --out before.pt
@@ -29,6 +30,7 @@ RUNS = {
     "mpe2_maddpg": dict(algo="maddpg", **_MPE2),
     "mpe2_m3ddpg": dict(algo="m3ddpg", **_MPE2),
     "mpe2_rmaac": dict(algo="rmaac", **_MPE2),
+    "mpe2_rmaac_history": dict(algo="rmaac", history=4, **_MPE2),
     "vmas_maddpg_equal_work": dict(algo="maddpg", share_params=True, other_actions="policy", **_VMAS),
     "vmas_m3ddpg": dict(algo="m3ddpg", **_VMAS),
 }

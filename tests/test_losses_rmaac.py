@@ -277,3 +277,28 @@ def test_history_dependent_actor_gets_its_newest_frame_recomputed():
     lb, _ = loss.loss_adversary(td)
     lb.backward()
     assert all(p.grad is not None for p in loss.adversary_parameters())
+
+
+def test_in_keys_leave_out_what_rmaac_recomputes_and_losses_do_not_need_it():
+    """s̃ at s and s', and b and the actions at s', are recomputed by the loss: they are not among
+    its in_keys (a replay buffer need not store them), and the losses are the same without them."""
+    torch.manual_seed(0)
+    advs = {g: StateAdversary(PerturbationSet(EPS), group=g, n_agents=s.n_agents, obs_dim=s.obs_dim)
+            for g, s in MIXED.items()}
+    loss = RMAACLoss(make_actors(MIXED), make_critics(MIXED, with_perturbation=True), advs, actor_reg=0.5)
+    keys = set(loss.in_keys)
+    for g in MIXED:
+        for gone in ((g, "observation"), ("next", g, "observation"), ("next", g, "perturbation"), ("next", g, "action")):
+            assert gone not in keys, gone
+        for kept in ((g, "true_observation"), ("next", g, "true_observation"), (g, "perturbation"), (g, "action"),
+                     ("next", g, "reward")):
+            assert kept in keys, kept
+    td = random_batch(MIXED, 16, epsilon=EPS, generator=torch.Generator().manual_seed(2))
+    full = loss(td.clone())
+    lean = loss(td.select(*keys, strict=False))
+    for name in ("loss_value", "loss_actor", "loss_adversary"):
+        assert torch.equal(full[name], lean[name]), name
+    # a critic that reads the observation itself keeps it
+    critics = make_critics(MIXED, with_perturbation=True, state_key="observation")
+    own = RMAACLoss(make_actors(MIXED), critics, advs)
+    assert ("agent", "observation") in own.in_keys and ("next", "agent", "observation") in own.in_keys
