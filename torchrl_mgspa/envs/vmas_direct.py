@@ -12,7 +12,7 @@ construction. Specs, resets, seeding and everything else are VmasWrapper's own.
 
 Used only where it is provably the same computation (:meth:`DirectVmasWrapper._direct_plan`):
 continuous actions, homogeneous groups, tensor (not dict) observation specs; otherwise every step
-is VmasWrapper's. tests/test_envs.py compares it with VmasWrapper entry by entry, resets included.
+is VmasWrapper's. tests/test_vmas_direct.py compares it with VmasWrapper entry by entry, resets included.
 """
 
 from __future__ import annotations
@@ -69,8 +69,6 @@ class DirectVmasWrapper(VmasWrapper):
             actions.extend(tensordict.get((g, "action")).unbind(dim=1))
         order = self.__dict__["_direct_action_order"]
         obs, rews, dones, infos = self._env.step([actions[k] for k in order])
-        if any(isinstance(obs[i], dict) for _, idx in plan for i in idx):
-            raise TypeError("DirectVmasWrapper: this scenario returns dict observations; use VmasWrapper")
         batch = self.batch_size
         dones = dones.unsqueeze(-1) if dones.ndim == len(batch) else dones  # VmasWrapper.read_done
         source: dict[str, Any] = {"done": dones, "terminated": dones.clone()}

@@ -641,10 +641,8 @@ class _DirectCollectorPolicy(TensorDictModuleBase):
         plan = []
         for _, actor, explore in groups:
             net_module, tanh = actor[0], actor[1]
-            out_key = tanh.out_keys[0]
-            name = out_key if isinstance(out_key, str) else "_".join(out_key)
-            plan.append((net_module.in_keys[0], net_module.out_keys[0], out_key, net_module.module, tanh,
-                         f"{name}_low", f"{name}_high", explore))
+            plan.append((net_module.in_keys[0], net_module.out_keys[0], tanh.out_keys[0], net_module.module, tanh,
+                         *_tanh_bound_names(tanh), explore))
         self._plan = plan
         self.in_keys = [p[0] for p in plan]
         self.out_keys = [k for p in plan for k in (p[1], p[2])]
@@ -662,6 +660,13 @@ class _DirectCollectorPolicy(TensorDictModuleBase):
         return tensordict
 
 
+def _tanh_bound_names(tanh: TanhModule) -> tuple[str, str]:
+    """The names of the buffers in which TanhModule keeps its one out key's box bounds."""
+    out_key = tanh.out_keys[0]
+    name = out_key if isinstance(out_key, str) else "_".join(out_key)
+    return f"{name}_low", f"{name}_high"
+
+
 def _tanh_into_box(tanh: TanhModule, param: torch.Tensor, low_name: str, high_name: str) -> torch.Tensor:
     """:class:`~torchrl.modules.TanhModule`'s forward for its one key (``clamp=False``, as
     :func:`_direct_layout` checks): tanh, then the affine map into ``[low, high]`` from its own buffers."""
@@ -677,10 +682,8 @@ def direct_actor_call(actor: Any, x: torch.Tensor) -> tuple[torch.Tensor, torch.
     as the module would (its network, then TanhModule's map) without the tensordict-module
     machinery; only for actors where :func:`direct_actor_keys` is not None."""
     net_module, tanh = actor[0], actor[1]
-    out_key = tanh.out_keys[0]
-    name = out_key if isinstance(out_key, str) else "_".join(out_key)
     param = net_module.module(x)
-    return _tanh_into_box(tanh, param, f"{name}_low", f"{name}_high"), param
+    return _tanh_into_box(tanh, param, *_tanh_bound_names(tanh)), param
 
 
 def direct_actor_keys(actor: Any) -> tuple[Any, Any, Any] | None:

@@ -212,15 +212,15 @@ class RMAACLoss(MultiGroupLoss):
             keys.add(unravel_key((g, k.true_observation)))
             keys.add(unravel_key(("next", g, k.true_observation)))
         # Entries RMAAC recomputes and never reads from a sample (so a replay buffer need not keep
-        # them; VMAS/mpe2 CN: 648 of 1384 B per transition): the perceived observation s̃ = f(s, ρ(s))
+        # them; mpe2 CN: 648 of 1384 B per transition): the perceived observation s̃ = f(s, ρ(s))
         # at s and s' (the stored one was made by an older ρ; the actors get it recomputed,
         # _actor_inputs), and every group's b and actions at s' (the target takes ρ'(s') and
         # π'(s̃'), _next_joint_inputs). An observation a critic reads itself is kept.
         critic_reads = {unravel_key(key) for g in self.groups for key in self.value_network[g].in_keys}
         for g in self.groups:
-            for key in ((g, k.observation), ("next", g, k.observation)):
-                if unravel_key(key[1:] if key[0] == "next" else key) not in critic_reads:
-                    keys.discard(unravel_key(key))
+            if unravel_key((g, k.observation)) not in critic_reads:
+                keys.discard(unravel_key((g, k.observation)))
+                keys.discard(unravel_key(("next", g, k.observation)))
             keys.discard(unravel_key(("next", g, k.perturbation)))
             keys.discard(unravel_key(("next", g, k.action)))
         self._in_keys = sorted(keys, key=str)
