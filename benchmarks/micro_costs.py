@@ -6,7 +6,9 @@
   the first step of ``relu_pass``'s backward as a K=1 batched matmul against an ``expand``.
 * ``vjp``: ``FusedMultiAgentMLP.input_vjp`` on CN's actor shape (3 agents, 18 → 64 → 64 → 5, batch
   1024) from a recorded forward and with the forward recomputed.
-* ``vmas``: one 60-env VMAS CN step: the raw VMAS env, torchrl's ``VmasWrapper.step``, the
+* ``vmas``: one 60-env VMAS CN step: the raw VMAS env, the same step under ``DirectVmasWrapper``'s
+  torch-only random-state swap, VMAS's ``local_seed`` swap around nothing and
+  ``numpy.random.get_state`` (two of which it makes per step) alone, torchrl's ``VmasWrapper.step``, the
   package's ``DirectVmasWrapper.step`` over the same VMAS env, the ``TransformedEnv`` that
   ``make_env`` returns, and that env with its submodules pinned as instance attributes (needs the
   ``vmas`` extra).
@@ -91,6 +93,8 @@ def _vmas():
 
     from torchrl_mgspa.envs import make_env
 
+    from numpy.random import get_state as np_get_state
+
     env = make_env("cn", backend="vmas", num_envs=60, seed=0)
     base = env.base_env  # DirectVmasWrapper
     raw = base._env
@@ -111,8 +115,19 @@ def _vmas():
     pinned = make_env("cn", backend="vmas", num_envs=60, seed=0)
     for name in ("base_env", "_transform"):
         pinned.__dict__[name] = pinned._modules[name]
+    base._direct_plan()
+    lean = base.__dict__["_direct_env_step"]  # VMAS's step under the torch-only random-state swap
+    from vmas.simulator.environment.environment import Environment, local_seed
+
+    def swap_alone():  # VMAS's local_seed around nothing: its torch + numpy + Python state swap
+        with local_seed(Environment.vmas_random_state):
+            pass
+
     return {
         "raw VMAS env.step": lambda: raw.step(per_agent),
+        "VMAS env.step, torch-only RNG swap": lambda: lean(per_agent),
+        "VMAS local_seed alone": swap_alone,
+        "numpy.random.get_state alone": np_get_state,
         "VmasWrapper.step (torchrl)": through(torchrl_wrapper),
         "DirectVmasWrapper.step": through(base),
         "TransformedEnv.step (make_env)": through(env),

@@ -10,6 +10,8 @@ switch differs. Modes (W1's configuration, BenchMARL-equal work unless said othe
   switching the layout check off); ``--workload W3 --algo A`` for the paper's schedule.
 * ``vmas-step``: one collector batch with ``DirectVmasWrapper``'s step vs torchrl's
   ``VmasWrapper._step`` (the direct plan switched off).
+* ``vmas-rng``: one collector batch with VMAS's step under ``DirectVmasWrapper``'s torch-only
+  random-state swap vs under VMAS's own ``local_seed`` (torch, numpy and Python states).
 * ``traj-ids``: one collector batch with ``track_traj_ids=False`` (the package's) vs ``True``
   (torchrl's default).
 * ``aliases``: one ``buffer.sample()`` from a buffer filled to ``--fill`` transitions (default
@@ -94,6 +96,26 @@ def _vmas_step(args, tmp):
     return {"DirectVmasWrapper step (1 batch)": batch(True), "VmasWrapper step (1 batch)": batch(False)}
 
 
+def _vmas_rng(args, tmp):
+    trainer, batches, _ = _trainer("W1", "maddpg", tmp)
+    base = trainer.parts.env.base_env
+    base._direct_plan()
+    lean, full = base.__dict__["_direct_env_step"], base._env.step
+    if getattr(lean, "__self__", None) is base._env:
+        raise SystemExit("switches: the env's DirectVmasWrapper does not use the lean VMAS step")
+
+    def batch(on: bool):
+        def run():
+            base.__dict__["_direct_env_step"] = lean if on else full
+            try:
+                next(batches)
+            finally:
+                base.__dict__["_direct_env_step"] = lean
+        return run
+
+    return {"torch-only RNG swap (1 batch)": batch(True), "VMAS local_seed (1 batch)": batch(False)}
+
+
 def _traj_ids(args, tmp):
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
@@ -144,7 +166,7 @@ def _vs_plain(args, tmp):
     return {"our update round (8 rounds)": ours, "plain PyTorch round (8 rounds)": reference}
 
 
-MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "traj-ids": _traj_ids, "aliases": _aliases,
+MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "traj-ids": _traj_ids, "aliases": _aliases,
          "vs-plain": _vs_plain}
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 from torchrl.envs import TransformedEnv
@@ -91,3 +93,103 @@ def test_discrete_actions_take_vmas_wrapper_step():
     assert env._direct_plan() is None
     td = env.rollout(2)
     assert td["next", "agents", "observation"].shape[:2] == (2, 2)
+
+
+# ----------------------------------------------------------------------------- lean random-state swap
+def _rng_states():
+    import random
+
+    import numpy as np
+    from vmas.simulator.environment.environment import Environment
+
+    v = Environment.vmas_random_state
+    return torch.random.get_rng_state(), np.random.get_state(), random.getstate(), v[0].clone(), v[1], v[2]
+
+
+def _assert_same_states(a, b):
+    import numpy as np
+
+    assert torch.equal(a[0], b[0]), "global torch state"
+    assert torch.equal(a[3], b[3]), "VMAS's torch state"
+    for x, y, what in ((a[1], b[1], "global numpy"), (a[4], b[4], "VMAS's numpy")):
+        assert x[0] == y[0] and np.array_equal(x[1], y[1]) and x[2:] == y[2:], what
+    assert a[2] == b[2] and a[5] == b[5], "Python random"
+
+
+def _drive_with(env, step_fn, steps: int):
+    import random
+
+    import numpy as np
+
+    if step_fn is not None:
+        env.base_env.__dict__["_direct_env_step"] = step_fn(env.base_env)
+    torch.manual_seed(5)
+    np.random.seed(5)
+    random.seed(5)
+    return _drive(env, steps, seed=5), _rng_states()
+
+
+_VMAS_TABLE = ["cc", "nc", "cn", "pd", "ka", "ka+", "pp"]
+
+
+@pytest.mark.parametrize("name", _VMAS_TABLE)
+def test_lean_rng_step_equals_vmas_step(name):
+    """Every VMAS scenario of the table steps with the torch-only swap, and gives the outputs AND the
+    random states (global and VMAS's, torch, numpy, Python) of VMAS's own local_seed-wrapped step."""
+    env = make_env(name, backend="vmas", num_envs=3, seed=0)
+    env.base_env._direct_plan()
+    lean = env.base_env.__dict__["_direct_env_step"]
+    assert getattr(lean, "__self__", None) is not env.base_env._env, "the lean step is not used"
+    ref_out, ref_states = _drive_with(env, lambda base: base._env.step, 9)
+    new_env = make_env(name, backend="vmas", num_envs=3, seed=0)  # reseeds VMAS's process-wide state
+    new_out, new_states = _drive_with(new_env, None, 9)
+    assert len(ref_out) == len(new_out)
+    for k, (a, b) in enumerate(zip(ref_out, new_out)):
+        _assert_same(a, b, f"{name} output {k}")
+    _assert_same_states(ref_states, new_states)
+
+
+def _noisy_spread():
+    from vmas.scenarios.mpe.simple_spread import Scenario
+
+    class NoisySpread(Scenario):  # draws torch random numbers in every step (action noise)
+        def make_world(self, batch_dim, device, **kwargs):
+            world = super().make_world(batch_dim, device, **kwargs)
+            for agent in world.agents:
+                agent.action._u_noise = 0.3
+                agent.action._u_noise_tensor = None
+            return world
+
+    return NoisySpread()
+
+
+def test_lean_rng_step_draws_from_vmas_torch_state(monkeypatch):
+    """A step that draws torch random numbers draws them from VMAS's state, as under local_seed."""
+    import torchrl_mgspa.envs.vmas_direct as vd
+
+    sources = vd._torch_only_rng_sources()
+    monkeypatch.setattr(vd, "_torch_only_rng_sources", lambda: (*sources, os.path.abspath(__file__)))
+    outs, states = [], []
+    for lean in (False, True):
+        venv = vmas.make_env(_noisy_spread(), num_envs=3, continuous_actions=True, seed=2, max_steps=None)
+        env = TransformedEnv(DirectVmasWrapper(venv, categorical_actions=False), StepCounter(max_steps=50))
+        env.base_env._direct_plan()
+        assert (getattr(env.base_env.__dict__["_direct_env_step"], "__self__", None) is not venv) is True
+        out, st = _drive_with(env, None if lean else (lambda base: base._env.step), 6)
+        outs.append(out)
+        states.append(st)
+        td = env.reset()
+        td.update(env.full_action_spec.rand())
+        before = _rng_states()[3]
+        env.step(td)
+        assert not torch.equal(before, _rng_states()[3]), "the noisy scenario's step drew nothing"
+    for k, (a, b) in enumerate(zip(*outs)):
+        _assert_same(a, b, f"noisy output {k}")
+    _assert_same_states(*states)
+
+
+def test_other_scenarios_keep_vmas_step():
+    venv = vmas.make_env("navigation", num_envs=2, continuous_actions=True, seed=0, n_agents=2)
+    env = DirectVmasWrapper(venv, categorical_actions=False)
+    assert env._direct_plan() is not None
+    assert getattr(env.__dict__["_direct_env_step"], "__self__", None) is venv

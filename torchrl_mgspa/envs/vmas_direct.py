@@ -13,11 +13,24 @@ construction. Specs, resets, seeding and everything else are VmasWrapper's own.
 Used only where it is provably the same computation (:meth:`DirectVmasWrapper._direct_plan`):
 continuous actions, homogeneous groups, tensor (not dict) observation specs; otherwise every step
 is VmasWrapper's. tests/test_vmas_direct.py compares it with VmasWrapper entry by entry, resets included.
+
+The VMAS step itself runs under a torch-only copy of VMAS's random-state isolation where that is the
+same thing (:func:`_lean_step_fn`). ``Environment.step`` is wrapped in VMAS's ``local_seed``,
+which on every call saves the global torch, numpy AND Python random states, swaps VMAS's own in,
+and swaps back afterwards: about 0.17 ms of a 1.0 ms CN step here (``python
+benchmarks/micro_costs.py vmas``: "VMAS local_seed alone"; ``np.random.get_state`` alone ≈ 30 µs),
+a tenth of a W1 collector batch. Neither VMAS's
+simulator nor its MPE scenarios (nor this package's sized push) draw from numpy or Python's
+``random`` while stepping, so for them the numpy and Python halves of that swap restore exactly
+what they saved; the torch half is kept as VMAS does it. Any other scenario steps through VMAS's own
+wrapper.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+import os
+from typing import Any, Callable
 
 import torch
 from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
@@ -25,6 +38,87 @@ from torchrl.data import Composite
 from torchrl.envs.libs.vmas import VmasWrapper
 
 __all__ = ["DirectVmasWrapper"]
+
+def _torch_only_rng_sources() -> tuple[str, ...]:
+    """Source files (or folders, ending in the path separator) of the scenario classes whose step
+    draws random numbers from torch only, none from numpy or Python's ``random``: VMAS's MPE ports
+    and this package's sized push, the scenarios of ``torchrl_mgspa.envs.SCENARIOS``
+    (tests/test_vmas_direct.py checks the random states around their steps). VMAS loads its
+    scenarios from their files, without a module name, so the class's file is what identifies it."""
+    import vmas
+
+    from torchrl_mgspa.envs import _sized_push
+
+    mpe = os.path.join(os.path.dirname(os.path.abspath(vmas.__file__)), "scenarios", "mpe") + os.sep
+    return mpe, os.path.abspath(_sized_push.__file__)
+
+
+def _scenario_draws_torch_only(scenario: Any) -> bool:
+    """Whether every class of ``scenario``'s type below VMAS's ``BaseScenario`` has its code in
+    :func:`_torch_only_rng_sources` (the files of the functions each class defines)."""
+    try:
+        from vmas.simulator.scenario import BaseScenario
+    except ImportError:  # pragma: no cover - vmas is an optional dependency
+        return False
+    if not isinstance(scenario, BaseScenario):
+        return False
+    sources = _torch_only_rng_sources()
+    for cls in type(scenario).__mro__:
+        if cls is BaseScenario:
+            return True
+        for member in vars(cls).values():
+            func = getattr(member, "__func__", member)  # staticmethod / classmethod
+            code = getattr(func, "__code__", None)
+            if code is None:
+                continue
+            path = os.path.abspath(code.co_filename)
+            if not any(path.startswith(src) if src.endswith(os.sep) else path == src for src in sources):
+                return False
+    return False
+
+
+def _vmas_step_parts() -> tuple[Callable, list] | None:
+    """``(Environment.step without its local_seed wrapper, the random-state list local_seed swaps)``,
+    read from VMAS's decorator; None if VMAS's step is not laid out as expected (then no lean step)."""
+    try:
+        from vmas.simulator.environment.environment import Environment
+    except ImportError:  # pragma: no cover - vmas is an optional dependency
+        return None
+    step = Environment.__dict__.get("step")
+    inner = getattr(step, "__wrapped__", None)
+    cms = [c.cell_contents for c in (getattr(step, "__closure__", None) or ())
+           if isinstance(c.cell_contents, contextlib._GeneratorContextManager)]
+    if inner is None or len(cms) != 1 or not cms[0].args or cms[0].args[0] is not Environment.vmas_random_state:
+        return None
+    return inner, Environment.vmas_random_state
+
+
+def _lean_step_fn(env: Any) -> Callable | None:
+    """A function ``step(actions)`` equal to ``env.step(actions)`` with only the torch part of VMAS's
+    random-state swap, or None where that is not provably the same (another scenario, a subclass
+    overriding ``step``, an unexpected VMAS)."""
+    parts = _vmas_step_parts()
+    if parts is None:
+        return None
+    inner, state = parts
+    from vmas.simulator.environment.environment import Environment
+
+    if type(env).step is not Environment.step:
+        return None
+    if not _scenario_draws_torch_only(getattr(env, "scenario", None)):
+        return None
+
+    def step(actions):
+        outer = torch.random.get_rng_state()
+        torch.random.set_rng_state(state[0])
+        try:
+            return inner(env, actions)
+        finally:
+            # what local_seed does on leaving, for the torch state (numpy's and Python's were not touched)
+            state[0] = torch.random.get_rng_state()
+            torch.random.set_rng_state(outer)
+
+    return step
 
 
 class DirectVmasWrapper(VmasWrapper):
@@ -58,6 +152,7 @@ class DirectVmasWrapper(VmasWrapper):
             flat = [i for _, idx in plan for i in idx]
             order = [flat.index(i) for i in range(len(flat))]
         self.__dict__["_direct_action_order"] = order
+        self.__dict__["_direct_env_step"] = (_lean_step_fn(env) or env.step) if plan is not None else None
         return plan
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -68,7 +163,7 @@ class DirectVmasWrapper(VmasWrapper):
         for g, _ in plan:
             actions.extend(tensordict.get((g, "action")).unbind(dim=1))
         order = self.__dict__["_direct_action_order"]
-        obs, rews, dones, infos = self._env.step([actions[k] for k in order])
+        obs, rews, dones, infos = self.__dict__["_direct_env_step"]([actions[k] for k in order])
         batch = self.batch_size
         dones = dones.unsqueeze(-1) if dones.ndim == len(batch) else dones  # VmasWrapper.read_done
         source: dict[str, Any] = {"done": dones, "terminated": dones.clone()}
