@@ -12,6 +12,9 @@ switch differs. Modes (W1's configuration, BenchMARL-equal work unless said othe
   ``VmasWrapper._step`` (the direct plan switched off).
 * ``vmas-rng``: one collector batch with VMAS's step under ``DirectVmasWrapper``'s torch-only
   random-state swap vs under VMAS's own ``local_seed`` (torch, numpy and Python states).
+* ``shared-row``: 8 update rounds (fresh minibatches) with a shared-parameter critic evaluating
+  ONE joint vector when every agent reads it (``CentralisedCritic.forward``'s row path) vs the
+  network on the expanded input (its backward materialises a select of the expand).
 * ``traj-ids``: one collector batch with ``track_traj_ids=False`` (the package's) vs ``True``
   (torchrl's default).
 * ``aliases``: one ``buffer.sample()`` from a buffer filled to ``--fill`` transitions (default
@@ -116,6 +119,31 @@ def _vmas_rng(args, tmp):
     return {"torch-only RNG swap (1 batch)": batch(True), "VMAS local_seed (1 batch)": batch(False)}
 
 
+def _shared_row(args, tmp):
+    from torchrl_mgspa.modules.critics import CentralisedCritic
+
+    trainer, _, _ = _trainer("W1", "maddpg", tmp)
+    real = CentralisedCritic.forward
+
+    def expanded(self, tensordict):
+        tensordict.set(self.out_keys[0], self.net(self.joint_input(tensordict)))
+        return tensordict
+
+    samples = [trainer.buffer.sample() for _ in range(8)]
+
+    def rounds(on: bool):
+        def run():
+            CentralisedCritic.forward = real if on else expanded
+            try:
+                for s in samples:
+                    trainer._gradient_round(s)
+            finally:
+                CentralisedCritic.forward = real
+        return run
+
+    return {"one joint vector (8 rounds)": rounds(True), "expanded input (8 rounds)": rounds(False)}
+
+
 def _traj_ids(args, tmp):
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
@@ -166,7 +194,7 @@ def _vs_plain(args, tmp):
     return {"our update round (8 rounds)": ours, "plain PyTorch round (8 rounds)": reference}
 
 
-MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "traj-ids": _traj_ids, "aliases": _aliases,
+MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row, "traj-ids": _traj_ids, "aliases": _aliases,
          "vs-plain": _vs_plain}
 
 

@@ -107,3 +107,33 @@ def test_renamed_action_key_takes_the_module_path(monkeypatch):
     with pytest.raises(ValueError, match="pre-squash output"):
         loss.loss_actor(td)  # module path: the regulariser's key is one the actor does not write
     assert not calls
+
+
+@pytest.mark.parametrize("shared_inputs", [True, False])
+def test_shared_critic_on_one_joint_vector_equals_the_expanded_input(shared_inputs):
+    """A shared-parameter critic whose rows all read one joint vector evaluates it once
+    (``CentralisedCritic.forward``'s row path): value and input gradients bit for bit those of the
+    network on the expanded joint input; per-row inputs keep the network's own path."""
+    from tensordict import TensorDict
+
+    torch.manual_seed(1)
+    critic = make_critics(MIXED, num_cells=(16, 16), share_params=True)["agent"]
+    n = 2
+    td = TensorDict({}, [7])
+    leaves = {}
+    for key, (n_h, d) in critic.in_shapes.items():
+        shape = (7, n_h, d) if shared_inputs or key != ("agent", "action") else (7, n, n_h, d)
+        leaves[key] = torch.randn(shape, requires_grad=True)
+        td.set(key, leaves[key])
+    calls = []
+    row_forward = critic.net.forward_shared_row
+    critic.net.forward_shared_row = lambda row: calls.append(row.shape) or row_forward(row)
+    out = critic(td.clone(False)).get(critic.out_keys[0])
+    assert calls == ([torch.Size([7, critic.joint_dim])] if shared_inputs else [])
+    ref = critic.net(critic.joint_input(td))
+    assert out.shape == ref.shape == (7, n, 1) and torch.equal(out, ref)
+    weights = torch.randn(7, n, 1)
+    got = torch.autograd.grad((out * weights).sum(), list(leaves.values()))
+    want = torch.autograd.grad((ref * weights).sum(), list(leaves.values()))
+    for g, w in zip(got, want):
+        assert torch.equal(g, w)

@@ -102,6 +102,13 @@ class FusedMultiAgentMLP(MultiAgentMLP):
     def _shared_forward(self, x: torch.Tensor) -> torch.Tensor:
         return self._shared_layers(x, self._shared_plan)
 
+    def forward_shared_row(self, row: torch.Tensor) -> torch.Tensor:
+        """The shared network on ONE ``(*B, in)`` input that every agent reads, ``(*B, out)``: what
+        :meth:`forward` computes for each agent of an input whose rows are that input."""
+        if self._shared_plan is None:
+            raise ValueError("forward_shared_row needs a fused network with shared parameters")
+        return self._shared_forward(row)
+
     # ------------------------------------------------------------ first layer in column blocks
     @property
     def supports_split(self) -> bool:

@@ -121,6 +121,15 @@ class CentralisedCritic(TensorDictModuleBase):
         When every input is shared by all rows (the critic loss) the result is a stride-0 ``expand``
         of one ``(*B, D)`` vector, which :class:`FusedMultiAgentMLP` multiplies once for all agents.
         """
+        row, parts, width = self._joint_row(tensordict, keys)
+        batch = tuple(tensordict.batch_size)
+        if row is not None:
+            return row.expand(*batch, self.n_agents, width)
+        return torch.cat([x.expand(*batch, self.n_agents, x.shape[-1]) for x in parts], dim=-1)
+
+    def _joint_row(self, tensordict: TensorDictBase, keys: Sequence[NestedKey] | None = None):
+        """``(row, parts, width)``: ``row`` the ``(*B, 1, D)`` joint vector when every input is shared
+        by all rows (else None, and ``parts`` the inputs, some with one row per agent)."""
         nb = tensordict.batch_dims
         batch = tuple(tensordict.batch_size)
         parts = []
@@ -140,11 +149,21 @@ class CentralisedCritic(TensorDictModuleBase):
                     f"{batch + (n_h, d_h)} or, one row per critic agent, {batch + (self.n_agents, n_h, d_h)}"
                 )
             parts.append(x)
-        if not per_row:
-            return torch.cat(parts, dim=-1).expand(*batch, self.n_agents, width)
-        return torch.cat([x.expand(*batch, self.n_agents, x.shape[-1]) for x in parts], dim=-1)
+        if per_row:
+            return None, parts, width
+        return torch.cat(parts, dim=-1), parts, width
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.net.share_params and self.net.supports_split:
+            row, _, _ = self._joint_row(tensordict)
+            if row is not None:
+                # One joint vector for every agent and one network: evaluate it once. (Handing the
+                # network an expand of it computes the same, but its backward goes through a select
+                # of the expand, which materialises (*B, n_agents, D) zeros and sums them again.)
+                out = self.net.forward_shared_row(row.squeeze(-2))
+                batch = tuple(tensordict.batch_size)
+                tensordict.set(self.out_keys[0], out.unsqueeze(-2).expand(*batch, self.n_agents, out.shape[-1]))
+                return tensordict
         tensordict.set(self.out_keys[0], self.net(self.joint_input(tensordict)))
         return tensordict
 
