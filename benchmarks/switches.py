@@ -15,6 +15,9 @@ switch differs. Modes (W1's configuration, BenchMARL-equal work unless said othe
 * ``shared-row``: 8 update rounds (fresh minibatches) with a shared-parameter critic evaluating
   ONE joint vector when every agent reads it (``CentralisedCritic.forward``'s row path) vs the
   network on the expanded input (its backward materialises a select of the expand).
+* ``own-slots``: 2 update rounds of W3 (``--algo``, default rmaac) with the critic's own-slot
+  pre-activation kept agent-major (the package's) vs batch-major (transposed for every add and
+  back for the per-agent matmuls; the code before it, kept here as the reference).
 * ``traj-ids``: one collector batch with ``track_traj_ids=False`` (the package's) vs ``True``
   (torchrl's default).
 * ``aliases``: one ``buffer.sample()`` from a buffer filled to ``--fill`` transitions (default
@@ -144,6 +147,42 @@ def _shared_row(args, tmp):
     return {"one joint vector (8 rounds)": rounds(True), "expanded input (8 rounds)": rounds(False)}
 
 
+def _own_slots(args, tmp):
+    from torchrl_mgspa.modules.critics import CentralisedCritic
+
+    trainer, _, _ = _trainer("W3", args.algo, tmp)
+    real = (CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots)
+
+    def static_batch_major(self, tensordict, keys):
+        pre = self.net.first_layer_block(self.joint_input(tensordict), 0, self.joint_dim, bias=True)
+        for key in keys:
+            pre = pre - self.net.first_layer_own_slots(tensordict.get(key), self.column_offset(key))
+        return pre
+
+    def forward_batch_major(self, tensordict, static, owns):
+        pre = static
+        for key, own in owns.items():
+            pre = pre + self.net.first_layer_own_slots(own, self.column_offset(key))
+        tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
+        return tensordict
+
+    samples = [trainer.buffer.sample() for _ in range(2)]
+
+    def rounds(on: bool):
+        def run():
+            if not on:
+                CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots = (
+                    static_batch_major, forward_batch_major)
+            try:
+                for s in samples:
+                    trainer._gradient_round(s)
+            finally:
+                CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots = real
+        return run
+
+    return {"agent-major own slots (2 rounds)": rounds(True), "batch-major own slots (2 rounds)": rounds(False)}
+
+
 def _traj_ids(args, tmp):
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
@@ -194,7 +233,7 @@ def _vs_plain(args, tmp):
     return {"our update round (8 rounds)": ours, "plain PyTorch round (8 rounds)": reference}
 
 
-MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row, "traj-ids": _traj_ids, "aliases": _aliases,
+MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row, "own-slots": _own_slots, "traj-ids": _traj_ids, "aliases": _aliases,
          "vs-plain": _vs_plain}
 
 
@@ -202,12 +241,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("mode", choices=tuple(MODES))
     parser.add_argument("--workload", choices=("W1", "W2", "W3"), default="W1", help="direct-actor only")
-    parser.add_argument("--algo", choices=("maddpg", "m3ddpg", "rmaac"), default="maddpg", help="direct-actor only")
+    parser.add_argument("--algo", choices=("maddpg", "m3ddpg", "rmaac"), default=None,
+                        help="direct-actor (default maddpg) and own-slots (default rmaac)")
     parser.add_argument("--fill", type=int, default=60_000, help="aliases only: transitions in the buffers")
     parser.add_argument("--blocks", type=int, default=10)
     parser.add_argument("--per", type=int, default=3, help="calls per variant and block")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    if args.algo is None:
+        args.algo = "rmaac" if args.mode == "own-slots" else "maddpg"
     if args.blocks < 1 or args.per < 1 or args.fill < 1:
         print("switches: error: --blocks, --per and --fill must be >= 1", file=sys.stderr)
         return 2

@@ -178,18 +178,28 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         h = torch.bmm(rows, per_row.transpose(-1, -2))
         return h if agent_major else h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
 
-    def forward_from_first_layer(self, pre: torch.Tensor) -> torch.Tensor:
+    def forward_from_first_layer(self, pre: torch.Tensor, *, agent_major: bool = False) -> torch.Tensor:
         """The rest of the network from the first layer's pre-activation ``pre`` ``(*B, n, hidden)``
-        (the sum of :meth:`first_layer_block` over all column blocks, one of them with the bias)."""
+        (the sum of :meth:`first_layer_block` over all column blocks, one of them with the bias).
+        ``agent_major=True`` (per-agent parameters only): ``pre`` is ``(n, prod(B), hidden)`` and
+        the result ``(prod(B), n, out)``."""
         n = self.n_agents
+        if agent_major:
+            if self._plan is None:
+                raise ValueError("forward_from_first_layer(agent_major=True) needs per-agent parameters")
+            return self._agent_major_layers(pre).transpose(0, 1)
         batch = pre.shape[:-2]
         if self._shared_plan is not None:
             if pre.stride(-2) == 0:  # identical rows: run one
                 h = self._shared_layers(pre.select(-2, 0), self._shared_plan[1:])
                 return h.unsqueeze(-2).expand(*batch, n, h.shape[-1])
             return self._shared_layers(pre, self._shared_plan[1:])
+        h = self._agent_major_layers(pre.reshape(-1, n, pre.shape[-1]).transpose(0, 1))  # (n, B, H) in
+        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+
+    def _agent_major_layers(self, h: torch.Tensor) -> torch.Tensor:
+        """The per-agent layers after the first one, on ``(n, B, hidden)``."""
         params = self.params
-        h = pre.reshape(-1, n, pre.shape[-1]).transpose(0, 1)  # (n, B, H)
         for kind, item in self._plan[1:]:
             if kind == "act":
                 h = item(h)
@@ -197,7 +207,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
             else:
                 w, b = params.get((item, "weight")), params.get((item, "bias"))
                 h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
-        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+        return h
 
     # ------------------------------------------------------------ piecewise-linear pass, no autograd
     def _relu_linears(self) -> list[str] | None:

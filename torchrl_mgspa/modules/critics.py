@@ -185,7 +185,9 @@ class CentralisedCritic(TensorDictModuleBase):
 
     def own_slot_static(self, tensordict: TensorDictBase, keys) -> torch.Tensor:
         """Pre-activation of every row for the inputs in ``tensordict`` (shared by all rows) with row
-        i's OWN slot of each ``keys`` block taken out, ``(*B, n_agents, hidden)``.
+        i's OWN slot of each ``keys`` block taken out: ``(*B, n_agents, hidden)``, or agent-major
+        ``(n_agents, prod(B), hidden)`` for per-agent parameters (the layout their batched matmuls
+        use, so that :meth:`forward_with_own_slots` adds the own slots without a transpose).
 
         The MADDPG and RMAAC actor losses give every row the buffer's joint vector except agent i's own
         action (and perturbation) in row i. That is the buffer vector's product, minus the own slot's
@@ -197,16 +199,23 @@ class CentralisedCritic(TensorDictModuleBase):
         pre = self.net.first_layer_block(self.joint_input(tensordict), 0, self.joint_dim, bias=True)
         for key in keys:
             pre = pre - self.net.first_layer_own_slots(tensordict.get(key), self.column_offset(key))
-        return pre
+        if self.net.share_params:
+            return pre
+        return pre.reshape(-1, self.n_agents, pre.shape[-1]).transpose(0, 1).contiguous()
 
     def forward_with_own_slots(self, tensordict: TensorDictBase, static: torch.Tensor,
                                owns: Mapping[NestedKey, torch.Tensor]) -> TensorDictBase:
         """:meth:`forward` where row i's own slot of each ``owns`` block holds ``owns[key][..., i, :]``
-        and everything else is what :meth:`own_slot_static` (``static``) was computed from."""
+        and everything else is what :meth:`own_slot_static` (``static``, in its layout) was computed from."""
+        agent_major = not self.net.share_params
         pre = static
         for key, own in owns.items():
-            pre = pre + self.net.first_layer_own_slots(own, self.column_offset(key))
-        tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
+            pre = pre + self.net.first_layer_own_slots(own, self.column_offset(key), agent_major=agent_major)
+        if agent_major:
+            out = self.net.forward_from_first_layer(pre, agent_major=True)
+            tensordict.set(self.out_keys[0], out.reshape(*tensordict.batch_size, self.n_agents, out.shape[-1]))
+        else:
+            tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
         return tensordict
 
     # ------------------------------------------------------------ the static part, computed once
