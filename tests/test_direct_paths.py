@@ -137,3 +137,36 @@ def test_shared_critic_on_one_joint_vector_equals_the_expanded_input(shared_inpu
     want = torch.autograd.grad((ref * weights).sum(), list(leaves.values()))
     for g, w in zip(got, want):
         assert torch.equal(g, w)
+
+
+def test_direct_state_adversary_equals_the_module_path(monkeypatch):
+    """RMAAC calls a plain StateAdversary's deterministic b directly; a hooked one runs through its
+    module (``_run``, under DETERMINISTIC exploration): every loss, gradient and target equal."""
+    from torchrl_mgspa.modules.adversary import StateAdversary
+
+    loss, _ = _build("rmaac", False)
+    hooked_loss, _ = _build("rmaac", False)
+    for adv in hooked_loss.adversary_network.values():
+        adv.register_forward_hook(lambda *args: None)
+    for adv in loss.adversary_network.values():  # noise that only the module path could add
+        adv.exploration_sigma.fill_(0.5)
+    for adv in hooked_loss.adversary_network.values():
+        adv.exploration_sigma.fill_(0.5)
+    td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(2))
+    calls = []
+    real = StateAdversary.deterministic_perturbation
+    monkeypatch.setattr(StateAdversary, "deterministic_perturbation",
+                        lambda self, s: calls.append(1) or real(self, s))
+    direct = _losses_and_grads(loss, td)
+    n_direct = len(calls)
+    assert n_direct, "the direct path was not taken"
+    modules = _losses_and_grads(hooked_loss, td)
+    assert len(calls) == n_direct, "a hooked state adversary must go through its module"
+    for name in direct:
+        if name == "targets":
+            for g in MIXED:
+                assert torch.equal(direct[name][g], modules[name][g]), (name, g)
+            continue
+        (v1, g1), (v2, g2) = direct[name], modules[name]
+        assert torch.equal(v1, v2), name
+        assert len(g1) == len(g2) and all(torch.equal(a, b) for a, b in zip(g1, g2)), name

@@ -181,6 +181,16 @@ class StateAdversary(TensorDictModuleBase):
             b = self.pset.project(b + self.exploration_sigma.to(b) * self._noise(b, generator))
         return b, loc, scale
 
+    def deterministic_perturbation(self, s: torch.Tensor) -> torch.Tensor:
+        """b for true observations ``s`` without exploration noise: what :meth:`forward` writes under
+        ``ExplorationType.DETERMINISTIC`` (the stochastic variant: ``pset.squash(loc)``), whatever the
+        current exploration type. The losses call it directly (see ``RMAACLoss._perturbations``)."""
+        self._check(s)
+        raw = self.net(s)
+        if self.stochastic:
+            raw, _ = self.param_extractor(raw)
+        return self.pset.squash(raw)
+
     def perturbation(self, s: torch.Tensor, *, generator: torch.Generator | None = None) -> torch.Tensor:
         """b for true observations ``s`` of shape ``(*batch, n_agents, obs_dim)``, honouring the exploration type."""
         return self._compute(s, generator)[0]

@@ -14,10 +14,18 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
 from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.objectives.common import MultiGroupLoss, OwnSlot, as_rows, replace_own
 from torchrl_mgspa.perturbations import PERTURBATION_FORMATS, gaussian, linear, validate_sigma
 
 __all__ = ["RMAACLoss"]
+
+
+def _direct_adversary(adv: nn.Module) -> bool:
+    """Whether ``adv`` is exactly a :class:`StateAdversary` without hooks (its deterministic b can be
+    called directly; anything else runs through its module)."""
+    return (type(adv) is StateAdversary and not (adv._forward_hooks or adv._forward_pre_hooks)
+            and not (adv.net._forward_hooks or adv.net._forward_pre_hooks))
 
 
 class _ReverseGrad(torch.autograd.Function):
@@ -234,6 +242,16 @@ class RMAACLoss(MultiGroupLoss):
         """b_g = ρ_g(s_g) for every group, deterministic (``_run`` turns exploration noise off)."""
         out = {}
         for g in self.groups:
+            modules, ctx = self._resolve(self.adversary_network, params)
+            adv = modules[g]
+            x = src.get(adv.in_keys[0], None) if _direct_adversary(adv) else None
+            if x is not None:
+                # A plain StateAdversary: its deterministic b called directly, without a new
+                # TensorDict, the exploration context and the module dispatch around it (≈ 0.13 ms of
+                # a 0.8 ms call on W3's minibatch); tests/test_direct_paths.py checks it against _run.
+                with ctx:
+                    out[g] = adv.deterministic_perturbation(x)
+                continue
             td = self._run(self.adversary_network, params, g, src)
             out[g] = td.get(self._gk(g, self.tensor_keys.perturbation))
         return out
