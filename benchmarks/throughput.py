@@ -615,6 +615,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--round-costs", action="store_true",
                         help="instead of a run: every algorithm's round and batch cost, interleaved (see round_costs)")
     parser.add_argument("--blocks", type=int, default=5, help="--round-costs: alternating blocks per algorithm")
+    parser.add_argument("--rounds-per-block", type=int, default=10,
+                        help="--round-costs: update rounds timed per algorithm and block (fewer: finer interleaving)")
     parser.add_argument("--profile", choices=("value", "actor", "adversary", "collect"), default=None,
                         help="instead of a run: cProfile of 20 steps of this loss, or of 3 collector batches (see profile_steps)")
     parser.add_argument("--json", action="store_true", help="print one JSON line (the result) on stdout")
@@ -659,11 +661,13 @@ def main(argv: list[str] | None = None) -> int:
         print(table)
         return 0
     if args.round_costs:
-        if args.blocks < 1:
-            print(f"throughput: error: --blocks must be >= 1, got {args.blocks}", file=sys.stderr)
+        if args.blocks < 1 or args.rounds_per_block < 1:
+            print(f"throughput: error: --blocks and --rounds-per-block must be >= 1, got {args.blocks}, "
+                  f"{args.rounds_per_block}", file=sys.stderr)
             return 2
         with contextlib.redirect_stdout(sys.stderr):
-            costs = round_costs(args.workload, blocks=args.blocks, batch_size=args.batch_size, seed=args.seed,
+            costs = round_costs(args.workload, blocks=args.blocks, rounds_per_block=args.rounds_per_block,
+                                batch_size=args.batch_size, seed=args.seed,
                                 threads=args.threads or None)
         if _emit(costs, args):
             for name, a in costs["algos"].items():
