@@ -18,6 +18,9 @@ switch differs. Modes (W1's configuration, BenchMARL-equal work unless said othe
 * ``own-slots``: 2 update rounds of W3 (``--algo``, default rmaac) with the critic's own-slot
   pre-activation kept agent-major (the package's) vs batch-major (transposed for every add and
   back for the per-agent matmuls; the code before it, kept here as the reference).
+* ``records``: the 60 episode records of one W1 collector batch built in one pass
+  (``episode_records_from_tensordict``, the Trainer's) vs episode by episode (``unbind`` and
+  ``episode_record_from_tensordict`` per episode, the Trainer before it).
 * ``traj-ids``: one collector batch with ``track_traj_ids=False`` (the package's) vs ``True``
   (torchrl's default).
 * ``aliases``: one ``buffer.sample()`` from a buffer filled to ``--fill`` transitions (default
@@ -183,6 +186,19 @@ def _own_slots(args, tmp):
     return {"agent-major own slots (2 rounds)": rounds(True), "batch-major own slots (2 rounds)": rounds(False)}
 
 
+def _records(args, tmp):
+    from torchrl_mgspa.loggers import episode_record_from_tensordict, episode_records_from_tensordict
+
+    trainer, batches, _ = _trainer("W1", "maddpg", tmp)
+    batch = next(batches)
+    kw = dict(frames=0, groups=list(trainer.parts.specs), perturbation_norm=trainer.config.norm)
+    return {
+        "one pass (60 records)": lambda: episode_records_from_tensordict(batch, first_episode=0, **kw),
+        "per episode (60 records)": lambda: [episode_record_from_tensordict(ep, episode=k, **kw)
+                                             for k, ep in enumerate(batch.unbind(0))],
+    }
+
+
 def _traj_ids(args, tmp):
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
@@ -233,7 +249,7 @@ def _vs_plain(args, tmp):
     return {"our update round (8 rounds)": ours, "plain PyTorch round (8 rounds)": reference}
 
 
-MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row, "own-slots": _own_slots, "traj-ids": _traj_ids, "aliases": _aliases,
+MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row, "own-slots": _own_slots, "records": _records, "traj-ids": _traj_ids, "aliases": _aliases,
          "vs-plain": _vs_plain}
 
 

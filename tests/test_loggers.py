@@ -23,6 +23,7 @@ from torchrl_mgspa.loggers import (
     decode_positions,
     episode_record,
     episode_record_from_tensordict,
+    episode_records_from_tensordict,
     get_logger,
     read_mcap,
     scene_update,
@@ -532,3 +533,37 @@ def test_trajectory_record_from_tensordict_matches_dict_version():
                              true_obs={a: true[i].numpy() for i, a in enumerate(names)},
                              perceived_obs={a: pert[i].numpy() for i, a in enumerate(names)})
     assert got == want and got["perceived"]["agent_0"] != got["true"]
+
+
+@pytest.mark.parametrize("norm", ["l2", "linf"])
+def test_episode_records_of_a_batch_equal_the_per_episode_records(norm):
+    """A vectorised batch's records, built in one pass, are exactly the per-episode ones: returns,
+    team rewards and perturbation summaries to the last bit, episode numbers in order."""
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(3)
+    E, T = 5, 7
+    td = TensorDict({
+        ("next", "agent", "reward"): torch.randn(E, T, 3, 1, generator=g),
+        ("next", "adversary", "reward"): torch.randn(E, T, 1, 1, generator=g),
+        ("agent", "observation"): torch.randn(E, T, 3, 4, generator=g),
+        ("agent", "true_observation"): torch.randn(E, T, 3, 4, generator=g),
+    }, [E, T])
+    groups = ["adversary", "agent"]
+    batch = episode_records_from_tensordict(td, first_episode=10, frames=99, groups=groups, perturbation_norm=norm)
+    assert [r["episode"] for r in batch] == list(range(10, 10 + E))
+    for k, rec in enumerate(batch):
+        ep = td[k]
+        ref = {"reward": {}, "perturbation": {}}
+        for grp in groups:
+            r = ep.get(("next", grp, "reward")).reshape(T, -1).double().sum(0).tolist()
+            ref["reward"].update({f"{grp}_{i}": v for i, v in enumerate(r)})
+        d = (ep.get(("agent", "observation")) - ep.get(("agent", "true_observation"))).double()
+        size = d.norm(dim=-1) if norm == "l2" else d.abs().amax(dim=-1)
+        for i, (m, mx) in enumerate(zip(size.mean(0).tolist(), size.amax(0).tolist())):
+            ref["perturbation"][f"agent_{i}"] = {"mean": m, "max": mx}
+        assert rec["reward"] == ref["reward"]
+        assert rec["perturbation"] == ref["perturbation"]
+        assert rec == episode_record_from_tensordict(ep, episode=10 + k, frames=99, groups=groups, perturbation_norm=norm)
+    with pytest.raises(ValueError, match="batch shape"):
+        episode_records_from_tensordict(td[0], first_episode=0, frames=0, groups=groups)

@@ -23,6 +23,7 @@ _EXPORTS = {
     "find_segments": "reader",
     "episode_record": "records",
     "episode_record_from_tensordict": "records",
+    "episode_records_from_tensordict": "records",
     "update_record": "records",
     "SCHEMA_REGISTRY": "schemas",
     "TOPIC_SCHEMAS": "schemas",
@@ -57,7 +58,8 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from torchrl_mgspa.loggers.factory import LOGGER_TYPES, get_logger
     from torchrl_mgspa.loggers.mcap_logger import EPISODE_TOPICS, MCAPLogger, collect_versions
     from torchrl_mgspa.loggers.reader import NotMCAPError, RunLog, SegmentInfo, find_segments, read_mcap
-    from torchrl_mgspa.loggers.records import episode_record, episode_record_from_tensordict, update_record
+    from torchrl_mgspa.loggers.records import (episode_record, episode_record_from_tensordict,
+                                               episode_records_from_tensordict, update_record)
     from torchrl_mgspa.loggers.schemas import (
         SCHEMA_REGISTRY,
         TOPIC_SCHEMAS,

@@ -13,7 +13,8 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["episode_record", "episode_record_from_tensordict", "update_record", "PERTURBATION_NORMS"]
+__all__ = ["episode_record", "episode_record_from_tensordict", "episode_records_from_tensordict", "update_record",
+           "PERTURBATION_NORMS"]
 
 PERTURBATION_NORMS = ("l2", "linf")
 
@@ -125,41 +126,69 @@ def episode_record_from_tensordict(
     """
     if rollout.batch_dims != 1:
         raise ValueError(f"rollout must be one episode with batch shape (T,); got batch_size {tuple(rollout.batch_size)}")
+    return episode_records_from_tensordict(rollout.unsqueeze(0), first_episode=episode, frames=frames, groups=groups,
+                                           perturbation_norm=perturbation_norm, wall_time=wall_time, extra=extra)[0]
+
+
+def episode_records_from_tensordict(
+    rollouts: TensorDictBase,
+    *,
+    first_episode: int,
+    frames: int,
+    groups: Sequence[str] | Mapping[str, Sequence[str]],
+    perturbation_norm: str = "l2",
+    wall_time: float | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> list[dict[str, Any]]:
+    """:func:`episode_record_from_tensordict` for E episodes of equal length at once (a vectorised
+    env's batch, batch shape ``(E, T)``): records of episodes ``first_episode, ..., first_episode + E - 1``.
+
+    Each group's returns and perturbation sizes are reduced for all E episodes in one pass and
+    converted with one ``tolist()``: per-episode tensor ops cost ~10x more, and a 60-env batch
+    ends 60 episodes at once.
+    """
+    if rollouts.batch_dims != 2:
+        raise ValueError(f"rollouts must have batch shape (episodes, T); got batch_size {tuple(rollouts.batch_size)}")
     if perturbation_norm not in PERTURBATION_NORMS:
         raise ValueError(f"perturbation_norm must be one of {PERTURBATION_NORMS}; got {perturbation_norm!r}")
-    # Vectorised per group and converted with one tolist() each: per-agent tensor ops cost ~10x more.
-    rewards: dict[str, float] = {}
+    n_ep, steps = rollouts.shape
+    rewards: list[dict[str, float]] = [{} for _ in range(n_ep)]
     names: dict[str, list[str]] = {}
-    summary: dict[str, dict[str, float]] = {}
+    summary: list[dict[str, dict[str, float]]] = [{} for _ in range(n_ep)]
     has_pert = False
     for g in groups:
-        r = rollout.get(("next", g, "reward"), None)
+        r = rollouts.get(("next", g, "reward"), None)
         if r is None:
             raise ValueError(f"rollout has no ('next', {g!r}, 'reward'); groups must name the env's groups")
-        r = r.reshape(r.shape[0], r.shape[1])  # (T, n)
-        agents = list(groups[g]) if isinstance(groups, Mapping) else [f"{g}_{i}" for i in range(r.shape[1])]
-        if len(agents) != r.shape[1]:
-            raise ValueError(f"groups[{g!r}] names {len(agents)} agents but the reward has {r.shape[1]}")
+        r = r.reshape(n_ep, steps, r.shape[2])  # (E, T, n)
+        agents = list(groups[g]) if isinstance(groups, Mapping) else [f"{g}_{i}" for i in range(r.shape[2])]
+        if len(agents) != r.shape[2]:
+            raise ValueError(f"groups[{g!r}] names {len(agents)} agents but the reward has {r.shape[2]}")
         names[g] = agents
-        rewards.update(zip(agents, r.double().sum(0).tolist()))
-        obs, true = rollout.get((g, "observation"), None), rollout.get((g, "true_observation"), None)
+        for rec, returns in zip(rewards, r.double().sum(1).tolist()):
+            rec.update(zip(agents, returns))
+        obs, true = rollouts.get((g, "observation"), None), rollouts.get((g, "true_observation"), None)
         if obs is not None and true is not None:
             has_pert = True
             d = (obs - true).double()
-            n = d.norm(dim=-1) if perturbation_norm == "l2" else d.abs().amax(dim=-1)  # (T, n)
-            for a, m, mx in zip(agents, n.mean(0).tolist(), n.amax(0).tolist()):
-                summary[a] = {"mean": m, "max": mx}
-    return episode_record(
-        episode=episode,
-        frames=frames,
-        rewards=rewards,
-        groups=names,
-        perturbation_norm=perturbation_norm,
-        steps=rollout.shape[0],
-        _perturbation_summary=summary if has_pert else None,
-        wall_time=wall_time,
-        extra=extra,
-    )
+            n = d.norm(dim=-1) if perturbation_norm == "l2" else d.abs().amax(dim=-1)  # (E, T, n)
+            for rec, means, maxes in zip(summary, n.mean(1).tolist(), n.amax(1).tolist()):
+                for a, m, mx in zip(agents, means, maxes):
+                    rec[a] = {"mean": m, "max": mx}
+    return [
+        episode_record(
+            episode=first_episode + k,
+            frames=frames,
+            rewards=rewards[k],
+            groups=names,
+            perturbation_norm=perturbation_norm,
+            steps=steps,
+            _perturbation_summary=summary[k] if has_pert else None,
+            wall_time=wall_time,
+            extra=extra,
+        )
+        for k in range(n_ep)
+    ]
 
 
 def update_record(

@@ -325,15 +325,20 @@ class Trainer:
 
     def _on_batch(self, batch: TensorDictBase) -> None:
         cfg = self.config
-        # (num_envs, T) on batched envs, (T,) on a single env: one episode per env either way.
-        episodes = batch.unbind(0) if batch.batch_dims == 2 else [batch]
         self.frames += batch.numel()
         self.buffer.extend(self._stored(batch.reshape(-1)))
+        from torchrl_mgspa.loggers import episode_records_from_tensordict
+
+        # (num_envs, T) on batched envs, (T,) on a single env: one episode per env either way, all
+        # of a batch's records built in one pass.
+        records = episode_records_from_tensordict(
+            batch if batch.batch_dims == 2 else batch.unsqueeze(0), first_episode=self.episodes,
+            frames=self.frames, groups=list(self.parts.specs), perturbation_norm=cfg.norm)
         # A vectorised batch's episodes all end together: one flush after the last keeps every one
         # of them crash-safe at a fraction of the cost (60 envs: 60 flushes -> 1).
-        for ep in episodes[:-1]:
-            self._log_episode(ep, flush=False)
-        self._log_episode(episodes[-1])
+        for rec in records[:-1]:
+            self._log_episode(rec, flush=False)
+        self._log_episode(records[-1])
         self.frames_since_update += batch.numel()
         while self.frames >= cfg.warmup_frames and self.frames_since_update >= cfg.frames_per_update:
             self.frames_since_update -= cfg.frames_per_update
@@ -351,11 +356,8 @@ class Trainer:
     def _stored_key_list(self) -> list:
         return list(self.parts.loss.in_keys) + [("next", "done"), ("next", "terminated")]
 
-    def _log_episode(self, ep: TensorDictBase, *, flush: bool = True) -> None:
-        from torchrl_mgspa.loggers import episode_record_from_tensordict
-
-        rec = episode_record_from_tensordict(ep, episode=self.episodes, frames=self.frames,
-                                             groups=list(self.parts.specs), perturbation_norm=self.config.norm)
+    def _log_episode(self, rec: dict[str, Any], *, flush: bool = True) -> None:
+        """Logs one episode record (of episode ``self.episodes``) and counts it."""
         self.logger.log_episode(rec, flush=flush)
         self.episodes += 1
         mean_team = sum(rec["team_reward"].values()) / len(rec["team_reward"])
