@@ -39,6 +39,7 @@ from torchrl.envs.libs.vmas import VmasWrapper
 
 __all__ = ["DirectVmasWrapper"]
 
+
 def _torch_only_rng_sources() -> tuple[str, ...]:
     """Source files (or folders, ending in the path separator) of the scenario classes whose step
     draws random numbers from torch only, none from numpy or Python's ``random``: VMAS's MPE ports

@@ -242,15 +242,16 @@ class RMAACLoss(MultiGroupLoss):
         """b_g = ρ_g(s_g) for every group, deterministic (``_run`` turns exploration noise off)."""
         out = {}
         for g in self.groups:
-            modules, ctx = self._resolve(self.adversary_network, params)
-            adv = modules[g]
+            adv = self.adversary_network[g]  # (the target copies are copies of it, hooks included)
             x = src.get(adv.in_keys[0], None) if _direct_adversary(adv) else None
             if x is not None:
                 # A plain StateAdversary: its deterministic b called directly, without a new
-                # TensorDict, the exploration context and the module dispatch around it (≈ 0.13 ms of
-                # a 0.8 ms call on W3's minibatch); tests/test_direct_paths.py checks it against _run.
+                # TensorDict, the exploration context and the module dispatch around it
+                # (benchmarks/switches.py direct-adversary); tests/test_direct_paths.py checks it
+                # against _run.
+                modules, ctx = self._resolve(self.adversary_network, params)
                 with ctx:
-                    out[g] = adv.deterministic_perturbation(x)
+                    out[g] = modules[g].deterministic_perturbation(x)
                 continue
             td = self._run(self.adversary_network, params, g, src)
             out[g] = td.get(self._gk(g, self.tensor_keys.perturbation))
