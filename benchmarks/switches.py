@@ -18,6 +18,9 @@ switch differs. Modes (W1's configuration, BenchMARL-equal work unless said othe
 * ``own-slots``: 2 update rounds of W3 (``--algo``, default rmaac) with the critic's own-slot
   pre-activation kept agent-major (the package's) vs batch-major (transposed for every add and
   back for the per-agent matmuls; the code before it, kept here as the reference).
+* ``direct-adversary``: RMAAC's state adversaries on a W3 minibatch (``RMAACLoss._perturbations``,
+  every group) with plain StateAdversaries called directly (the package's) vs through ``_run``
+  (a new TensorDict, the exploration context and the module; the direct-call check switched off).
 * ``records``: the 60 episode records of one W1 collector batch built in one pass
   (``episode_records_from_tensordict``, the Trainer's) vs episode by episode (``unbind`` and
   ``episode_record_from_tensordict`` per episode, the Trainer before it).
@@ -186,6 +189,28 @@ def _own_slots(args, tmp):
     return {"agent-major own slots (2 rounds)": rounds(True), "batch-major own slots (2 rounds)": rounds(False)}
 
 
+def _direct_adversary(args, tmp):
+    import torch
+
+    import torchrl_mgspa.objectives.rmaac as rmaac
+
+    trainer, _, _ = _trainer("W3", "rmaac", tmp)
+    loss, sample = trainer.parts.loss, trainer.buffer.sample()
+    real = rmaac._direct_adversary
+
+    def perturbations(on: bool):
+        def run():
+            rmaac._direct_adversary = real if on else (lambda adv: False)
+            try:
+                with torch.no_grad():
+                    loss._perturbations(loss.adversary_network_params, sample)
+            finally:
+                rmaac._direct_adversary = real
+        return run
+
+    return {"direct StateAdversary call": perturbations(True), "through _run": perturbations(False)}
+
+
 def _records(args, tmp):
     from torchrl_mgspa.loggers import episode_record_from_tensordict, episode_records_from_tensordict
 
@@ -249,8 +274,9 @@ def _vs_plain(args, tmp):
     return {"our update round (8 rounds)": ours, "plain PyTorch round (8 rounds)": reference}
 
 
-MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row, "own-slots": _own_slots, "records": _records, "traj-ids": _traj_ids, "aliases": _aliases,
-         "vs-plain": _vs_plain}
+MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row,
+         "own-slots": _own_slots, "direct-adversary": _direct_adversary, "records": _records, "traj-ids": _traj_ids,
+         "aliases": _aliases, "vs-plain": _vs_plain}
 
 
 def main(argv: list[str] | None = None) -> int:

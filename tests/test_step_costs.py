@@ -44,7 +44,7 @@ MICRO = Path(__file__).resolve().parents[1] / "benchmarks" / "micro_costs.py"
 
 
 def test_micro_costs_times_every_variant_and_refuses_bad_sizes():
-    for mode, n in (("kernels", 8), ("vjp", 2), ("vmas", 5)):
+    for mode, n in (("kernels", 8), ("vjp", 2), ("vmas", 8)):
         proc = subprocess.run([sys.executable, str(MICRO), mode, "--blocks", "1", "--per", "1", "--json"],
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr[-3000:]
@@ -63,14 +63,22 @@ def test_switches_time_both_variants_of_every_mode(capsys):
     import switches
 
     import torchrl_mgspa.objectives.common as common
+    import torchrl_mgspa.objectives.rmaac as rmaac
+    from torchrl_mgspa.modules.critics import CentralisedCritic
+
     real = common.direct_actor_keys
-    for mode, extra in (("direct-actor", []), ("vmas-step", []), ("traj-ids", []), ("aliases", ["--fill", "3000"]),
-                        ("vs-plain", [])):
+    real_adv = rmaac._direct_adversary
+    real_critic = (CentralisedCritic.forward, CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots)
+    for mode, extra in (("direct-actor", []), ("vmas-step", []), ("vmas-rng", []), ("shared-row", []),
+                        ("own-slots", []), ("direct-adversary", []), ("records", []), ("traj-ids", []),
+                        ("aliases", ["--fill", "3000"]), ("vs-plain", [])):
         assert switches.main([mode, "--blocks", "1", "--per", "1", "--json", *extra]) == 0
         r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert r["mode"] == mode and len(r["results"]) == 2
         assert all(v["median_us"] > 0 for v in r["results"].values())
-    assert common.direct_actor_keys is real
+    assert common.direct_actor_keys is real and rmaac._direct_adversary is real_adv
+    assert (CentralisedCritic.forward, CentralisedCritic.own_slot_static,
+            CentralisedCritic.forward_with_own_slots) == real_critic
     assert switches.main(["aliases", "--fill", "0"]) == 2
 
 
