@@ -59,6 +59,18 @@ def _losses_and_grads(loss, td):
     return out
 
 
+def _assert_bitwise_equal(direct, modules):
+    """Every loss value, gradient and TD target of two _losses_and_grads results equal bit for bit."""
+    for name in direct:
+        if name == "targets":
+            for g in MIXED:
+                assert torch.equal(direct[name][g], modules[name][g]), (name, g)
+            continue
+        (v1, g1), (v2, g2) = direct[name], modules[name]
+        assert torch.equal(v1, v2), name
+        assert len(g1) == len(g2) and all(torch.equal(a, b) for a, b in zip(g1, g2)), name
+
+
 @pytest.mark.parametrize("algo", ["maddpg", "m3ddpg", "rmaac"])
 @pytest.mark.parametrize("share_params", [False, True])
 def test_direct_actor_path_equals_the_module_path(algo, share_params, monkeypatch):
@@ -77,14 +89,7 @@ def test_direct_actor_path_equals_the_module_path(algo, share_params, monkeypatc
     n_direct = len(calls)
     modules = _losses_and_grads(hooked_loss, td)
     assert len(calls) == n_direct, "a hooked actor must go through its modules"
-    for name in direct:
-        if name == "targets":
-            for g in MIXED:
-                assert torch.equal(direct[name][g], modules[name][g]), (name, g)
-            continue
-        (v1, g1), (v2, g2) = direct[name], modules[name]
-        assert torch.equal(v1, v2), name
-        assert len(g1) == len(g2) and all(torch.equal(a, b) for a, b in zip(g1, g2)), name
+    _assert_bitwise_equal(direct, modules)
 
 
 def test_renamed_action_key_takes_the_module_path(monkeypatch):
@@ -162,11 +167,4 @@ def test_direct_state_adversary_equals_the_module_path(monkeypatch):
     assert n_direct, "the direct path was not taken"
     modules = _losses_and_grads(hooked_loss, td)
     assert len(calls) == n_direct, "a hooked state adversary must go through its module"
-    for name in direct:
-        if name == "targets":
-            for g in MIXED:
-                assert torch.equal(direct[name][g], modules[name][g]), (name, g)
-            continue
-        (v1, g1), (v2, g2) = direct[name], modules[name]
-        assert torch.equal(v1, v2), name
-        assert len(g1) == len(g2) and all(torch.equal(a, b) for a, b in zip(g1, g2)), name
+    _assert_bitwise_equal(direct, modules)
