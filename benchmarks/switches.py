@@ -3,7 +3,8 @@
 The machine's speed drifts by ±10-40 % between runs (docs/performance.md), more than most single
 optimisations are worth, so a before/after pair of separate runs cannot resolve them. Here both
 variants are built once and timed in interleaved blocks (``micro_costs.interleaved``); only the
-switch differs. Modes (W1's configuration, BenchMARL-equal work unless said otherwise):
+switch differs. Modes (W1's configuration, BenchMARL-equal work unless said otherwise; M3DDPG and
+RMAAC with per-agent networks, as ``throughput.py --round-costs``):
 
 * ``direct-actor``: one update round (``Trainer._gradient_round`` on fresh minibatches) with the
   losses calling make_actors' actors directly vs through their tensordict modules (forced by
@@ -21,6 +22,9 @@ switch differs. Modes (W1's configuration, BenchMARL-equal work unless said othe
 * ``direct-adversary``: RMAAC's state adversaries on a W3 minibatch (``RMAACLoss._perturbations``,
   every group) with plain StateAdversaries called directly (the package's) vs through ``_run``
   (a new TensorDict, the exploration context and the module; the direct-call check switched off).
+* ``relu-plan``: 8 M3DDPG update rounds of W2 (fresh minibatches) with ``FusedMultiAgentMLP``'s
+  ``Linear (ReLU Linear)*`` layer plan worked out once (the package's) vs on every call (the code
+  before it, kept here as the reference).
 * ``records``: the 60 episode records of one W1 collector batch built in one pass
   (``episode_records_from_tensordict``, the Trainer's) vs episode by episode (``unbind`` and
   ``episode_record_from_tensordict`` per episode, the Trainer before it).
@@ -58,7 +62,8 @@ def _trainer(workload: str, algo: str, tmp: str, *, buffer_size: int | None = No
 
     w = throughput.WORKLOADS[workload]
     per_batch = w["num_envs"] * throughput.MAX_STEPS
-    kw = {"share_params": True, "other_actions": "policy"} if workload in ("W1", "W2") else {}
+    # W1/W2 MADDPG: BenchMARL's equal work; M3DDPG/RMAAC and W3: the round costs' per-agent defaults
+    kw = {"share_params": True, "other_actions": "policy"} if workload in ("W1", "W2") and algo == "maddpg" else {}
     cfg = throughput.workload_config(workload, algo, frames=4 * per_batch, batch_size=1024,
                                      buffer_size=buffer_size or max(8 * per_batch, 4096), seed=0, **kw)
     trainer = Trainer(cfg, Path(tmp) / "run")
@@ -211,6 +216,39 @@ def _direct_adversary(args, tmp):
     return {"direct StateAdversary call": perturbations(True), "through _run": perturbations(False)}
 
 
+def _relu_plan(args, tmp):
+    from torch import nn
+
+    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+
+    trainer, _, _ = _trainer("W2", "m3ddpg", tmp)
+    real = FusedMultiAgentMLP._relu_linears
+
+    def every_call(self):
+        plan = self._plan if self._plan is not None else self._shared_plan
+        if plan is None or len(plan) % 2 == 0:
+            return None
+        for idx, (kind, item) in enumerate(plan):
+            if (idx % 2 == 0 and kind != "linear") or (idx % 2 == 1 and (kind != "act" or type(item) is not nn.ReLU)):
+                return None
+        names = [item for kind, item in plan if kind == "linear"]
+        return names if self.params.get((names[-1], "weight")).shape[-2] == 1 else None
+
+    samples = [trainer.buffer.sample() for _ in range(8)]
+
+    def rounds(on: bool):
+        def run():
+            FusedMultiAgentMLP._relu_linears = real if on else every_call
+            try:
+                for s in samples:
+                    trainer._gradient_round(s)
+            finally:
+                FusedMultiAgentMLP._relu_linears = real
+        return run
+
+    return {"plan worked out once (8 rounds)": rounds(True), "plan on every call (8 rounds)": rounds(False)}
+
+
 def _records(args, tmp):
     from torchrl_mgspa.loggers import episode_record_from_tensordict, episode_records_from_tensordict
 
@@ -275,7 +313,8 @@ def _vs_plain(args, tmp):
 
 
 MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row,
-         "own-slots": _own_slots, "direct-adversary": _direct_adversary, "records": _records, "traj-ids": _traj_ids,
+         "own-slots": _own_slots, "direct-adversary": _direct_adversary, "relu-plan": _relu_plan,
+         "records": _records, "traj-ids": _traj_ids,
          "aliases": _aliases, "vs-plain": _vs_plain}
 
 

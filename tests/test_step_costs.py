@@ -68,15 +68,19 @@ def test_switches_time_both_variants_of_every_mode(capsys):
 
     real = common.direct_actor_keys
     real_adv = rmaac._direct_adversary
+    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+
+    real_plan = FusedMultiAgentMLP._relu_linears
     real_critic = (CentralisedCritic.forward, CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots)
     for mode, extra in (("direct-actor", []), ("vmas-step", []), ("vmas-rng", []), ("shared-row", []),
-                        ("own-slots", []), ("direct-adversary", []), ("records", []), ("traj-ids", []),
+                        ("own-slots", []), ("direct-adversary", []), ("relu-plan", []), ("records", []), ("traj-ids", []),
                         ("aliases", ["--fill", "3000"]), ("vs-plain", [])):
         assert switches.main([mode, "--blocks", "1", "--per", "1", "--json", *extra]) == 0
         r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert r["mode"] == mode and len(r["results"]) == 2
         assert all(v["median_us"] > 0 for v in r["results"].values())
     assert common.direct_actor_keys is real and rmaac._direct_adversary is real_adv
+    assert FusedMultiAgentMLP._relu_linears is real_plan
     assert (CentralisedCritic.forward, CentralisedCritic.own_slot_static,
             CentralisedCritic.forward_with_own_slots) == real_critic
     assert switches.main(["aliases", "--fill", "0"]) == 2

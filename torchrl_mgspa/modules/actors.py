@@ -211,15 +211,23 @@ class FusedMultiAgentMLP(MultiAgentMLP):
 
     # ------------------------------------------------------------ piecewise-linear pass, no autograd
     def _relu_linears(self) -> list[str] | None:
-        """Names of the Linear layers if the net is ``Linear (ReLU Linear)*`` with one output, else None."""
+        """Names of the Linear layers if the net is ``Linear (ReLU Linear)*`` with one output, else None.
+
+        Read from the layer plan and the output layer's shape, both fixed at construction, so it is
+        worked out once (M3DDPG's closed form asks for it about ten times per update round)."""
+        cached = self.__dict__.get("_relu_linears_cache", False)
+        if cached is not False:
+            return cached
         plan = self._plan if self._plan is not None else self._shared_plan
-        if plan is None or len(plan) % 2 == 0:
-            return None
-        for idx, (kind, item) in enumerate(plan):
-            if (idx % 2 == 0 and kind != "linear") or (idx % 2 == 1 and (kind != "act" or type(item) is not nn.ReLU)):
-                return None
-        names = [item for kind, item in plan if kind == "linear"]
-        return names if self.params.get((names[-1], "weight")).shape[-2] == 1 else None
+        names = None
+        if plan is not None and len(plan) % 2 == 1 and all(
+                (kind == "linear") if idx % 2 == 0 else (kind == "act" and type(item) is nn.ReLU)
+                for idx, (kind, item) in enumerate(plan)):
+            names = [item for kind, item in plan if kind == "linear"]
+            if self.params.get((names[-1], "weight")).shape[-2] != 1:
+                names = None
+        self.__dict__["_relu_linears_cache"] = names
+        return names
 
     @property
     def is_piecewise_linear(self) -> bool:
@@ -244,9 +252,10 @@ class FusedMultiAgentMLP(MultiAgentMLP):
             raise ValueError("relu_pass needs a fused Linear/ReLU stack with one output (see is_piecewise_linear)")
         params = self.params
         with torch.no_grad():
-            z, hidden = pre, [pre]
+            z, hidden, weights = pre, [pre], []
             for name in names[1:]:
                 w, b = params.get((name, "weight")), params.get((name, "bias"))
+                weights.append(w)
                 h = torch.relu(z)
                 z = (torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2)) if w.ndim == 3
                      else torch.nn.functional.linear(h, w, b))
@@ -254,7 +263,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
             value = hidden.pop()
             if not with_grad:
                 return ReluPass(value=value, grad_pre=None, hidden=hidden)
-            weights = [params.get((name, "weight")) for name in names]
+            weights.insert(0, params.get((names[0], "weight")))
             # ReLU's derivative from the sign of its input, 0 at 0 as autograd's. The output is one
             # unit, so the cotangent 1 times the last weight is that weight in every row: an expand,
             # not a (n, B, 1) @ (n, 1, H) product (a K=1 matmul costs ~2.5x the expand's consumer).
