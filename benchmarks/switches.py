@@ -25,6 +25,10 @@ RMAAC with per-agent networks, as ``throughput.py --round-costs``):
 * ``relu-plan``: 8 M3DDPG update rounds of W2 (fresh minibatches) with ``FusedMultiAgentMLP``'s
   ``Linear (ReLU Linear)*`` layer plan worked out once (the package's) vs on every call (the code
   before it, kept here as the reference).
+* ``packed-storage``: one ``buffer.sample()`` at W2's average fill (``--fill``, default 60 000)
+  from the Trainer's ``RowPackedTensorStorage`` vs torchrl's ``LazyTensorStorage`` holding the same
+  transitions, each right after a sweep over 32 MB of other memory (timed too, the same in both), as
+  the gradient steps between two samples of a run leave the caches.
 * ``records``: the 60 episode records of one W1 collector batch built in one pass
   (``episode_records_from_tensordict``, the Trainer's) vs episode by episode (``unbind`` and
   ``episode_record_from_tensordict`` per episode, the Trainer before it).
@@ -249,6 +253,35 @@ def _relu_plan(args, tmp):
     return {"plan worked out once (8 rounds)": rounds(True), "plan on every call (8 rounds)": rounds(False)}
 
 
+def _packed_storage(args, tmp):
+    import torch
+    from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+
+    from torchrl_mgspa.training.aliases import AliasedEntries
+    from torchrl_mgspa.training.build import stored_aliases
+
+    trainer, batches, _ = _trainer("W2", "maddpg", tmp, buffer_size=max(args.fill, 4096), fill_batches=1)
+    cfg, packed = trainer.config, trainer.buffer
+    aliases = stored_aliases(trainer.parts.env, trainer.parts.loss.in_keys)
+    plain = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size, device=cfg.device),
+                                   sampler=RandomSampler(), batch_size=cfg.batch_size,
+                                   transform=AliasedEntries(aliases) if aliases else None)
+    batch = trainer._stored(next(batches).reshape(-1))
+    plain.extend(trainer._stored(next(batches).reshape(-1)))  # (the packed one holds a batch already)
+    while len(packed) < args.fill:  # the same transitions in both, slot for slot from here on
+        packed.extend(batch)
+        plain.extend(batch)
+    other = torch.ones(8_000_000)
+
+    def sample(buf):
+        def run():
+            other.mul_(1.0)
+            buf.sample()
+        return run
+
+    return {"row-packed storage (sweep + sample)": sample(packed), "LazyTensorStorage (sweep + sample)": sample(plain)}
+
+
 def _records(args, tmp):
     from torchrl_mgspa.loggers import episode_record_from_tensordict, episode_records_from_tensordict
 
@@ -314,7 +347,7 @@ def _vs_plain(args, tmp):
 
 MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row,
          "own-slots": _own_slots, "direct-adversary": _direct_adversary, "relu-plan": _relu_plan,
-         "records": _records, "traj-ids": _traj_ids,
+         "packed-storage": _packed_storage, "records": _records, "traj-ids": _traj_ids,
          "aliases": _aliases, "vs-plain": _vs_plain}
 
 
@@ -324,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workload", choices=("W1", "W2", "W3"), default="W1", help="direct-actor only")
     parser.add_argument("--algo", choices=("maddpg", "m3ddpg", "rmaac"), default=None,
                         help="direct-actor (default maddpg) and own-slots (default rmaac)")
-    parser.add_argument("--fill", type=int, default=60_000, help="aliases only: transitions in the buffers")
+    parser.add_argument("--fill", type=int, default=60_000, help="aliases and packed-storage only: transitions in the buffers")
     parser.add_argument("--blocks", type=int, default=10)
     parser.add_argument("--per", type=int, default=3, help="calls per variant and block")
     parser.add_argument("--json", action="store_true")

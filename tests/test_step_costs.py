@@ -73,7 +73,8 @@ def test_switches_time_both_variants_of_every_mode(capsys):
     real_plan = FusedMultiAgentMLP._relu_linears
     real_critic = (CentralisedCritic.forward, CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots)
     for mode, extra in (("direct-actor", []), ("vmas-step", []), ("vmas-rng", []), ("shared-row", []),
-                        ("own-slots", []), ("direct-adversary", []), ("relu-plan", []), ("records", []), ("traj-ids", []),
+                        ("own-slots", []), ("direct-adversary", []), ("relu-plan", []),
+                        ("packed-storage", ["--fill", "3000"]), ("records", []), ("traj-ids", []),
                         ("aliases", ["--fill", "3000"]), ("vs-plain", [])):
         assert switches.main([mode, "--blocks", "1", "--per", "1", "--json", *extra]) == 0
         r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

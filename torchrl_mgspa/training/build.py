@@ -13,7 +13,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import unravel_key
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType
@@ -27,6 +27,7 @@ from torchrl_mgspa.objectives.soft_update import FlatSoftUpdate
 from torchrl_mgspa.perturbations import PerturbationSet
 from torchrl_mgspa.training.aliases import AliasedEntries
 from torchrl_mgspa.training.config import TrainConfig
+from torchrl_mgspa.training.packed_storage import RowPackedTensorStorage
 from torchrl_mgspa.transforms import StatePerturbation, history_transform
 
 __all__ = ["Components", "build_components", "build_env", "build_psets", "m3ddpg_teams", "make_buffer", "make_collector",
@@ -98,13 +99,14 @@ def build_env(
 
 def make_buffer(config: TrainConfig, *, aliases: dict | None = None) -> TensorDictReplayBuffer:
     """Uniform replay over a preallocated storage (LazyTensorStorage allocates its full capacity at
-    the first write, so the memory is fixed from then on; prioritized replay does not load here).
+    the first write, so the memory is fixed from then on; prioritized replay does not load here),
+    laid out with each transition's entries side by side (:class:`~torchrl_mgspa.training.packed_storage.RowPackedTensorStorage`).
 
     ``aliases`` (alias key -> source key, see :func:`stored_aliases`): entries stored once, as their
     source, and put back into every sample (:class:`~torchrl_mgspa.training.aliases.AliasedEntries`).
     """
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(config.buffer_size, device=config.device),
+        storage=RowPackedTensorStorage(config.buffer_size, device=config.device),
         sampler=RandomSampler(),
         batch_size=config.batch_size,
         transform=AliasedEntries(aliases) if aliases else None,
