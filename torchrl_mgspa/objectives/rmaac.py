@@ -13,7 +13,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
-from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+from torchrl_mgspa.modules.actors import FusedMultiAgentMLP, _no_hooks
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.objectives.common import MultiGroupLoss, OwnSlot, as_rows, replace_own
 from torchrl_mgspa.perturbations import PERTURBATION_FORMATS, gaussian, linear, validate_sigma
@@ -24,8 +24,7 @@ __all__ = ["RMAACLoss"]
 def _direct_adversary(adv: nn.Module) -> bool:
     """Whether ``adv`` is exactly a :class:`StateAdversary` without hooks (its deterministic b can be
     called directly; anything else runs through its module)."""
-    return (type(adv) is StateAdversary and not (adv._forward_hooks or adv._forward_pre_hooks)
-            and not (adv.net._forward_hooks or adv.net._forward_pre_hooks))
+    return type(adv) is StateAdversary and _no_hooks(adv) and _no_hooks(adv.net)
 
 
 class _ReverseGrad(torch.autograd.Function):
