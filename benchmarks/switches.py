@@ -78,95 +78,87 @@ def _trainer(workload: str, algo: str, tmp: str, *, buffer_size: int | None = No
     return trainer, batches, per_batch
 
 
+def _patched(patches: list, fn):
+    """``fn`` as a callable that runs with every ``(owner, attribute, replacement)`` of ``patches``
+    set (none: as the package is) and puts the originals back afterwards, also on an error. An owner
+    that is a dict (an instance's ``__dict__``) has the item replaced instead of an attribute."""
+    def get(owner, name):
+        return owner[name] if isinstance(owner, dict) else getattr(owner, name)
+
+    def put(owner, name, value):
+        if isinstance(owner, dict):
+            owner[name] = value
+        else:
+            setattr(owner, name, value)
+
+    def run():
+        saved = [(owner, name, get(owner, name)) for owner, name, _ in patches]
+        for owner, name, value in patches:
+            put(owner, name, value)
+        try:
+            fn()
+        finally:
+            for owner, name, value in saved:
+                put(owner, name, value)
+    return run
+
+
+def _rounds(trainer, samples):
+    """One ``Trainer._gradient_round`` per minibatch of ``samples``."""
+    def run():
+        for s in samples:
+            trainer._gradient_round(s)
+    return run
+
+
 def _direct_actor(args, tmp):
     import torchrl_mgspa.objectives.common as common
 
     trainer, _, _ = _trainer(args.workload, args.algo, tmp)
-    real = common.direct_actor_keys
-    samples = [trainer.buffer.sample() for _ in range(8)]
-
-    def rounds(on: bool):
-        def run():
-            common.direct_actor_keys = real if on else (lambda actor: None)
-            try:
-                for s in samples:
-                    trainer._gradient_round(s)
-            finally:
-                common.direct_actor_keys = real
-        return run
-
-    return {"direct actor calls (8 rounds)": rounds(True), "tensordict modules (8 rounds)": rounds(False)}
+    rounds = _rounds(trainer, [trainer.buffer.sample() for _ in range(8)])
+    return {"direct actor calls (8 rounds)": _patched([], rounds),
+            "tensordict modules (8 rounds)": _patched([(common, "direct_actor_keys", lambda actor: None)], rounds)}
 
 
 def _vmas_step(args, tmp):
     trainer, batches, _ = _trainer("W1", "maddpg", tmp)
     base = trainer.parts.env.base_env
-    plan = base._direct_plan()
-    if plan is None:
+    if base._direct_plan() is None:
         raise SystemExit("switches: the env's DirectVmasWrapper has no direct plan")
-
-    def batch(on: bool):
-        def run():
-            base.__dict__["_direct_plan_cache"] = plan if on else None
-            try:
-                next(batches)
-            finally:
-                base.__dict__["_direct_plan_cache"] = plan
-        return run
-
-    return {"DirectVmasWrapper step (1 batch)": batch(True), "VmasWrapper step (1 batch)": batch(False)}
+    batch = lambda: next(batches)  # noqa: E731
+    return {"DirectVmasWrapper step (1 batch)": _patched([], batch),
+            "VmasWrapper step (1 batch)": _patched([(base.__dict__, "_direct_plan_cache", None)], batch)}
 
 
 def _vmas_rng(args, tmp):
     trainer, batches, _ = _trainer("W1", "maddpg", tmp)
     base = trainer.parts.env.base_env
     base._direct_plan()
-    lean, full = base.__dict__["_direct_env_step"], base._env.step
-    if getattr(lean, "__self__", None) is base._env:
+    if getattr(base.__dict__["_direct_env_step"], "__self__", None) is base._env:
         raise SystemExit("switches: the env's DirectVmasWrapper does not use the lean VMAS step")
-
-    def batch(on: bool):
-        def run():
-            base.__dict__["_direct_env_step"] = lean if on else full
-            try:
-                next(batches)
-            finally:
-                base.__dict__["_direct_env_step"] = lean
-        return run
-
-    return {"torch-only RNG swap (1 batch)": batch(True), "VMAS local_seed (1 batch)": batch(False)}
+    batch = lambda: next(batches)  # noqa: E731
+    return {"torch-only RNG swap (1 batch)": _patched([], batch),
+            "VMAS local_seed (1 batch)": _patched([(base.__dict__, "_direct_env_step", base._env.step)], batch)}
 
 
 def _shared_row(args, tmp):
     from torchrl_mgspa.modules.critics import CentralisedCritic
 
     trainer, _, _ = _trainer("W1", "maddpg", tmp)
-    real = CentralisedCritic.forward
 
     def expanded(self, tensordict):
         tensordict.set(self.out_keys[0], self.net(self.joint_input(tensordict)))
         return tensordict
 
-    samples = [trainer.buffer.sample() for _ in range(8)]
-
-    def rounds(on: bool):
-        def run():
-            CentralisedCritic.forward = real if on else expanded
-            try:
-                for s in samples:
-                    trainer._gradient_round(s)
-            finally:
-                CentralisedCritic.forward = real
-        return run
-
-    return {"one joint vector (8 rounds)": rounds(True), "expanded input (8 rounds)": rounds(False)}
+    rounds = _rounds(trainer, [trainer.buffer.sample() for _ in range(8)])
+    return {"one joint vector (8 rounds)": _patched([], rounds),
+            "expanded input (8 rounds)": _patched([(CentralisedCritic, "forward", expanded)], rounds)}
 
 
 def _own_slots(args, tmp):
     from torchrl_mgspa.modules.critics import CentralisedCritic
 
     trainer, _, _ = _trainer("W3", args.algo, tmp)
-    real = (CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots)
 
     def static_batch_major(self, tensordict, keys):
         pre = self.net.first_layer_block(self.joint_input(tensordict), 0, self.joint_dim, bias=True)
@@ -181,21 +173,11 @@ def _own_slots(args, tmp):
         tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
         return tensordict
 
-    samples = [trainer.buffer.sample() for _ in range(2)]
-
-    def rounds(on: bool):
-        def run():
-            if not on:
-                CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots = (
-                    static_batch_major, forward_batch_major)
-            try:
-                for s in samples:
-                    trainer._gradient_round(s)
-            finally:
-                CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots = real
-        return run
-
-    return {"agent-major own slots (2 rounds)": rounds(True), "batch-major own slots (2 rounds)": rounds(False)}
+    rounds = _rounds(trainer, [trainer.buffer.sample() for _ in range(2)])
+    batch_major = [(CentralisedCritic, "own_slot_static", static_batch_major),
+                   (CentralisedCritic, "forward_with_own_slots", forward_batch_major)]
+    return {"agent-major own slots (2 rounds)": _patched([], rounds),
+            "batch-major own slots (2 rounds)": _patched(batch_major, rounds)}
 
 
 def _direct_adversary(args, tmp):
@@ -205,19 +187,13 @@ def _direct_adversary(args, tmp):
 
     trainer, _, _ = _trainer("W3", "rmaac", tmp)
     loss, sample = trainer.parts.loss, trainer.buffer.sample()
-    real = rmaac._direct_adversary
 
-    def perturbations(on: bool):
-        def run():
-            rmaac._direct_adversary = real if on else (lambda adv: False)
-            try:
-                with torch.no_grad():
-                    loss._perturbations(loss.adversary_network_params, sample)
-            finally:
-                rmaac._direct_adversary = real
-        return run
+    def perturbations():
+        with torch.no_grad():
+            loss._perturbations(loss.adversary_network_params, sample)
 
-    return {"direct StateAdversary call": perturbations(True), "through _run": perturbations(False)}
+    return {"direct StateAdversary call": _patched([], perturbations),
+            "through _run": _patched([(rmaac, "_direct_adversary", lambda adv: False)], perturbations)}
 
 
 def _relu_plan(args, tmp):
@@ -226,7 +202,6 @@ def _relu_plan(args, tmp):
     from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
 
     trainer, _, _ = _trainer("W2", "m3ddpg", tmp)
-    real = FusedMultiAgentMLP._relu_linears
 
     def every_call(self):
         plan = self._plan if self._plan is not None else self._shared_plan
@@ -238,19 +213,9 @@ def _relu_plan(args, tmp):
         names = [item for kind, item in plan if kind == "linear"]
         return names if self.params.get((names[-1], "weight")).shape[-2] == 1 else None
 
-    samples = [trainer.buffer.sample() for _ in range(8)]
-
-    def rounds(on: bool):
-        def run():
-            FusedMultiAgentMLP._relu_linears = real if on else every_call
-            try:
-                for s in samples:
-                    trainer._gradient_round(s)
-            finally:
-                FusedMultiAgentMLP._relu_linears = real
-        return run
-
-    return {"plan worked out once (8 rounds)": rounds(True), "plan on every call (8 rounds)": rounds(False)}
+    rounds = _rounds(trainer, [trainer.buffer.sample() for _ in range(8)])
+    return {"plan worked out once (8 rounds)": _patched([], rounds),
+            "plan on every call (8 rounds)": _patched([(FusedMultiAgentMLP, "_relu_linears", every_call)], rounds)}
 
 
 def _packed_storage(args, tmp):
