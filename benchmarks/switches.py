@@ -36,6 +36,12 @@ RMAAC with per-agent networks, as ``throughput.py --round-costs``):
   (torchrl's default).
 * ``aliases``: one ``buffer.sample()`` from a buffer filled to ``--fill`` transitions (default
   60 000, W1's average fill) storing the true observations once (``AliasedEntries``) vs twice.
+* ``inplace-act``: update rounds of ``--workload``/``--algo`` (8; W3: 2) with the fused networks'
+  ReLUs overwriting their own fresh layer outputs (``actors._activate``, the package's) vs
+  writing a new tensor (the code before it).
+* ``own-slot-add``: the same rounds with the critics' own-slot products added to the round's fixed
+  first-layer part inside the batched matmul (``first_layer_own_slots(add_to=...)``, the
+  package's) vs a product, then an add (the code before it, kept here as the reference).
 * ``vs-plain``: not a switch but the reference: our W1 update round against the same round written
   as plain PyTorch (``plain_round.py`` at VMAS CN's sizes), side by side.
 
@@ -218,6 +224,42 @@ def _relu_plan(args, tmp):
             "plan on every call (8 rounds)": _patched([(FusedMultiAgentMLP, "_relu_linears", every_call)], rounds)}
 
 
+def _workload_rounds(args, tmp):
+    trainer, _, _ = _trainer(args.workload, args.algo, tmp)
+    n = 2 if args.workload == "W3" else 8
+    return _rounds(trainer, [trainer.buffer.sample() for _ in range(n)]), n
+
+
+def _inplace_act(args, tmp):
+    import torchrl_mgspa.modules.actors as actors
+
+    rounds, n = _workload_rounds(args, tmp)
+    return {f"in-place activations ({n} rounds)": _patched([], rounds),
+            f"out-of-place activations ({n} rounds)": _patched([(actors, "_activate", lambda act, h, owned: act(h))],
+                                                                rounds)}
+
+
+def _own_slot_add(args, tmp):
+    from torchrl_mgspa.modules.critics import CentralisedCritic
+
+    def separate_products(self, tensordict, static, owns):  # the code before: a product, then an add
+        agent_major = not self.net.share_params
+        pre = static
+        for key, own in owns.items():
+            pre = pre + self.net.first_layer_own_slots(own, self.column_offset(key), agent_major=agent_major)
+        if agent_major:
+            out = self.net.forward_from_first_layer(pre, agent_major=True)
+            tensordict.set(self.out_keys[0], out.reshape(*tensordict.batch_size, self.n_agents, out.shape[-1]))
+        else:
+            tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
+        return tensordict
+
+    rounds, n = _workload_rounds(args, tmp)
+    return {f"own slots added in the matmul ({n} rounds)": _patched([], rounds),
+            f"product, then add ({n} rounds)": _patched([(CentralisedCritic, "forward_with_own_slots",
+                                                          separate_products)], rounds)}
+
+
 def _packed_storage(args, tmp):
     import torch
     from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
@@ -313,15 +355,16 @@ def _vs_plain(args, tmp):
 MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row,
          "own-slots": _own_slots, "direct-adversary": _direct_adversary, "relu-plan": _relu_plan,
          "packed-storage": _packed_storage, "records": _records, "traj-ids": _traj_ids,
-         "aliases": _aliases, "vs-plain": _vs_plain}
+         "aliases": _aliases, "vs-plain": _vs_plain, "inplace-act": _inplace_act, "own-slot-add": _own_slot_add}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("mode", choices=tuple(MODES))
-    parser.add_argument("--workload", choices=("W1", "W2", "W3"), default="W1", help="direct-actor only")
+    parser.add_argument("--workload", choices=("W1", "W2", "W3"), default="W1",
+                        help="direct-actor, inplace-act and own-slot-add only")
     parser.add_argument("--algo", choices=("maddpg", "m3ddpg", "rmaac"), default=None,
-                        help="direct-actor (default maddpg) and own-slots (default rmaac)")
+                        help="direct-actor, inplace-act, own-slot-add (default maddpg) and own-slots (default rmaac)")
     parser.add_argument("--fill", type=int, default=60_000, help="aliases and packed-storage only: transitions in the buffers")
     parser.add_argument("--blocks", type=int, default=10)
     parser.add_argument("--per", type=int, default=3, help="calls per variant and block")

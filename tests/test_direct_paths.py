@@ -168,3 +168,49 @@ def test_direct_state_adversary_equals_the_module_path(monkeypatch):
     modules = _losses_and_grads(hooked_loss, td)
     assert len(calls) == n_direct, "a hooked state adversary must go through its module"
     _assert_bitwise_equal(direct, modules)
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "m3ddpg", "rmaac"])
+@pytest.mark.parametrize("share_params", [False, True])
+def test_in_place_activations_compute_what_out_of_place_ones_do(algo, share_params, monkeypatch):
+    """The fused networks overwrite their own fresh layer outputs with the ReLU (actors._activate);
+    every loss, gradient and target, in a first and a second step on the same batch (the second
+    reuses the critics' cached first-layer products, own slots added in place), equals what the
+    out-of-place activations give, bit for bit."""
+    import torchrl_mgspa.modules.actors as actors_mod
+
+    td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(3))
+    in_place_loss, _ = _build(algo, share_params)
+    in_place = [_losses_and_grads(in_place_loss, td) for _ in range(2)]
+    calls = []
+    real = actors_mod._activate
+    monkeypatch.setattr(actors_mod, "_activate", lambda act, h, owned: calls.append(owned) or act(h))
+    plain_loss, _ = _build(algo, share_params)
+    plain = [_losses_and_grads(plain_loss, td) for _ in range(2)]
+    assert any(calls), "no activation was offered to be done in place"
+    assert real is not actors_mod._activate
+    for a, b in zip(in_place, plain):
+        _assert_bitwise_equal(a, b)
+
+
+@pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh, torch.nn.ELU])
+def test_the_callers_pre_activation_is_only_overwritten_when_handed_over(activation):
+    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+
+    net = FusedMultiAgentMLP(n_agent_inputs=6, n_agent_outputs=2, n_agents=3, centralized=False, share_params=False,
+                             depth=2, num_cells=[8, 8], activation_class=activation)
+    pre = torch.randn(3, 5, 8)
+    kept = pre.clone()
+    out = net.forward_from_first_layer(pre, agent_major=True)
+    assert torch.equal(pre, kept)  # not handed over: read only
+    again = net.forward_from_first_layer(pre.clone(), agent_major=True, consume=True)
+    assert torch.equal(out, again)
+    # the own slots added inside the batched matmul: the product plus the tensor added to, unchanged
+    x = torch.randn(5, 3, 2)
+    base = torch.randn(3, 5, 8)
+    base_kept = base.clone()
+    summed = net.first_layer_own_slots(x, 0, agent_major=True, add_to=base)
+    assert torch.equal(base, base_kept)
+    torch.testing.assert_close(summed, base + net.first_layer_own_slots(x, 0, agent_major=True))
+    with pytest.raises(ValueError, match="agent_major=True"):
+        net.first_layer_own_slots(x, 0, add_to=base)

@@ -37,6 +37,24 @@ __all__ = [
 ]
 
 
+def _activate(act: nn.Module, h: torch.Tensor, owned: bool) -> torch.Tensor:
+    """``act(h)``, in place where that is safe: ``h`` is the layer's own fresh output (``owned``:
+    not the caller's input, read by nothing else, and not a view, whose in-place update autograd
+    would have to copy back into its base) and ``act`` is a ReLU or a Tanh.
+
+    Why: at a gradient step's sizes ((3, 1024, 64) floats, larger than the core's L2 cache) an
+    out-of-place activation writes a second tensor that must first be fetched; in place it costs
+    about half (``benchmarks/switches.py inplace-act``). ReLU's and Tanh's backward read their
+    output, which autograd keeps for relu_/tanh_ as for relu/tanh: the same numbers either way.
+    """
+    if owned and h._base is None:
+        if type(act) is nn.ReLU:
+            return torch.relu_(h)
+        if type(act) is nn.Tanh:
+            return torch.tanh_(h)
+    return act(h)
+
+
 class FusedMultiAgentMLP(MultiAgentMLP):
     """A :class:`~torchrl.modules.MultiAgentMLP` whose per-agent (unshared, decentralised) forward is
     one batched matmul per layer instead of ``torch.vmap`` over a functional call.
@@ -70,17 +88,18 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         self._plan = plan if fusable and not self.share_params else None
         self._shared_plan = plan if fusable and self.share_params else None
 
-    def _shared_layers(self, h: torch.Tensor, plan) -> torch.Tensor:
+    def _shared_layers(self, h: torch.Tensor, plan, *, owned: bool = False) -> torch.Tensor:
         # The parent runs the shared net under ``params.to_module(...)`` on every call; its
         # tensordict bookkeeping costs about as much as a 2x64 layer, so read the (possibly
-        # swapped-in target) parameters directly.
+        # swapped-in target) parameters directly. ``owned``: the caller hands over ``h`` (see _activate).
         params = self.params
         for kind, item in plan:
             if kind == "act":
-                h = item(h)
+                h = _activate(item, h, owned)
                 self._record(h, "batch_major")
             else:
                 h = torch.nn.functional.linear(h, params.get((item, "weight")), params.get((item, "bias")))
+                owned = True
         return h
 
     def _record(self, h: torch.Tensor, layout: str) -> None:
@@ -158,13 +177,18 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         h = torch.bmm(rows, weight.transpose(-1, -2)) if b is None else torch.baddbmm(b.unsqueeze(-2), rows, weight.transpose(-1, -2))
         return h if agent_major else h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
 
-    def first_layer_own_slots(self, x: torch.Tensor, start: int, *, agent_major: bool = False) -> torch.Tensor:
+    def first_layer_own_slots(self, x: torch.Tensor, start: int, *, agent_major: bool = False,
+                              add_to: torch.Tensor | None = None) -> torch.Tensor:
         """Row i times the first-layer columns of ITS OWN slot of a per-agent block: the block starts
         at input column ``start`` and holds ``n_agents`` slots of ``d = x.shape[-1]`` columns; row i
         (agent i) is multiplied by slot i's columns only (no bias). ``x``: ``(*B, n, d)``, result
         ``(*B, n, hidden)``: the part of the pre-activation that agent i's own entry contributes
-        (``agent_major=True``: ``(n, prod(B), hidden)``).
+        (``agent_major=True``: ``(n, prod(B), hidden)``). ``add_to`` (agent-major only): a tensor
+        of the result's shape that the product is added to, in the same kernel (``baddbmm``: no
+        temporary for the product).
         """
+        if add_to is not None and not agent_major:
+            raise ValueError("first_layer_own_slots(add_to=...) needs agent_major=True")
         plan = self._plan if self._plan is not None else self._shared_plan
         weight = self.params.get((plan[0][1], "weight"))
         n, d = self.n_agents, x.shape[-1]
@@ -175,38 +199,43 @@ class FusedMultiAgentMLP(MultiAgentMLP):
             per_row = torch.diagonal(block, dim1=0, dim2=2).permute(2, 0, 1)  # (n, H, d): W_i's slot i
         batch = x.shape[:-2]
         rows = x.reshape(-1, n, d).transpose(0, 1)  # (n, B, d)
+        if add_to is not None:
+            return torch.baddbmm(add_to, rows, per_row.transpose(-1, -2))
         h = torch.bmm(rows, per_row.transpose(-1, -2))
         return h if agent_major else h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
 
-    def forward_from_first_layer(self, pre: torch.Tensor, *, agent_major: bool = False) -> torch.Tensor:
+    def forward_from_first_layer(self, pre: torch.Tensor, *, agent_major: bool = False,
+                                 consume: bool = False) -> torch.Tensor:
         """The rest of the network from the first layer's pre-activation ``pre`` ``(*B, n, hidden)``
         (the sum of :meth:`first_layer_block` over all column blocks, one of them with the bias).
         ``agent_major=True`` (per-agent parameters only): ``pre`` is ``(n, prod(B), hidden)`` and
-        the result ``(prod(B), n, out)``."""
+        the result ``(prod(B), n, out)``. ``consume=True``: ``pre`` is a temporary the caller
+        never reads again, so the first activation may overwrite it (one tensor fewer written)."""
         n = self.n_agents
         if agent_major:
             if self._plan is None:
                 raise ValueError("forward_from_first_layer(agent_major=True) needs per-agent parameters")
-            return self._agent_major_layers(pre).transpose(0, 1)
+            return self._agent_major_layers(pre, owned=consume).transpose(0, 1)
         batch = pre.shape[:-2]
         if self._shared_plan is not None:
             if pre.stride(-2) == 0:  # identical rows: run one
                 h = self._shared_layers(pre.select(-2, 0), self._shared_plan[1:])
                 return h.unsqueeze(-2).expand(*batch, n, h.shape[-1])
-            return self._shared_layers(pre, self._shared_plan[1:])
+            return self._shared_layers(pre, self._shared_plan[1:], owned=consume)
         h = self._agent_major_layers(pre.reshape(-1, n, pre.shape[-1]).transpose(0, 1))  # (n, B, H) in
         return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
 
-    def _agent_major_layers(self, h: torch.Tensor) -> torch.Tensor:
-        """The per-agent layers after the first one, on ``(n, B, hidden)``."""
+    def _agent_major_layers(self, h: torch.Tensor, *, owned: bool = False) -> torch.Tensor:
+        """The per-agent layers after the first one, on ``(n, B, hidden)`` (``owned``: see _activate)."""
         params = self.params
         for kind, item in self._plan[1:]:
             if kind == "act":
-                h = item(h)
+                h = _activate(item, h, owned)
                 self._record(h, "agent_major")
             else:
                 w, b = params.get((item, "weight")), params.get((item, "bias"))
                 h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
+                owned = True
         return h
 
     # ------------------------------------------------------------ piecewise-linear pass, no autograd
@@ -382,7 +411,12 @@ class FusedMultiAgentMLP(MultiAgentMLP):
             return super().forward(*inputs)
         # The whole input as one column block (identical rows: one matmul against every agent's
         # first layer at once), then the remaining layers as one baddbmm each.
-        return self.forward_from_first_layer(self.first_layer_block(x, 0, x.shape[-1], bias=True))
+        if x.stride(-2) == 0:
+            return self.forward_from_first_layer(self.first_layer_block(x, 0, x.shape[-1], bias=True))
+        # Agent-major from the first product on (the same products as above, whose first layer
+        # hands over a transposed view of this one), so the first activation can overwrite it.
+        h = self._agent_major_layers(self.first_layer_block(x, 0, x.shape[-1], bias=True, agent_major=True), owned=True)
+        return h.transpose(0, 1).reshape(*x.shape[:-2], self.n_agents, h.shape[-1])
 
 
 def _hidden_backward(g: torch.Tensor | None, weights: list[torch.Tensor], acts: list[type], outs: list[torch.Tensor],

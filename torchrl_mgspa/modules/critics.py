@@ -210,12 +210,18 @@ class CentralisedCritic(TensorDictModuleBase):
         agent_major = not self.net.share_params
         pre = static
         for key, own in owns.items():
-            pre = pre + self.net.first_layer_own_slots(own, self.column_offset(key), agent_major=agent_major)
+            if agent_major:
+                # the own slot's product added inside its batched matmul (no temporary, one pass fewer)
+                pre = self.net.first_layer_own_slots(own, self.column_offset(key), agent_major=True, add_to=pre)
+            else:
+                pre = pre + self.net.first_layer_own_slots(own, self.column_offset(key))
+        # a fresh sum unless there was nothing to add (then it is the caller's static part)
+        fresh = bool(owns)
         if agent_major:
-            out = self.net.forward_from_first_layer(pre, agent_major=True)
+            out = self.net.forward_from_first_layer(pre, agent_major=True, consume=fresh)
             tensordict.set(self.out_keys[0], out.reshape(*tensordict.batch_size, self.n_agents, out.shape[-1]))
         else:
-            tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
+            tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre, consume=fresh))
         return tensordict
 
     # ------------------------------------------------------------ the static part, computed once
@@ -244,9 +250,9 @@ class CentralisedCritic(TensorDictModuleBase):
         if static.stride(-2) == 0 and dyn.stride(-2) == 0:
             # identical rows stay one row (shared parameters run it once, see FusedMultiAgentMLP)
             pre = (static.select(-2, 0) + dyn.select(-2, 0)).unsqueeze(-2).expand(dyn.shape)
+            tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
         else:
-            pre = static + dyn
-        tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
+            tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(static + dyn, consume=True))
         return tensordict
 
 
