@@ -410,16 +410,20 @@ ALGO_VARIANTS = (("maddpg", "sequential"), ("m3ddpg", "sequential"), ("rmaac", "
 
 
 def round_costs(workload: str, *, blocks: int = 5, rounds_per_block: int = 10, batches_per_block: int = 1,
-                batch_size: int = 1024, seed: int = 0, threads: int | None = 1) -> dict[str, Any]:
+                batch_size: int = 1024, seed: int = 0, threads: int | None = 1,
+                same_minibatch: bool = False) -> dict[str, Any]:
     """Per-algorithm cost of one update round and one collector batch, measured INTERLEAVED.
 
     Whole runs of different algorithms, one after the other, see different machine load (this
     machine is shared); here one process builds every algorithm's Trainer and times them in
     alternating blocks (maddpg, m3ddpg, rmaac, rmaac-simultaneous, maddpg, ...), so a load change
     hits all of them alike. Each block runs ``rounds_per_block`` of the loop's own
-    ``Trainer._gradient_round`` on a fixed replay minibatch and ``batches_per_block`` collector
-    batches. The workload cost of an algorithm is then ``batches × batch cost + rounds × round
-    cost`` with the workload's counts; ``ratio_vs_maddpg`` compares those.
+    ``Trainer._gradient_round`` and ``batches_per_block`` collector batches. Each round of a block
+    takes its own replay minibatch (``rounds_per_block`` of them drawn in advance, the same ones in
+    every block), as every round of a run samples a fresh one; ``same_minibatch=True`` times every
+    round on ONE minibatch (the method before, which keeps that minibatch in the caches). The
+    workload cost of an algorithm is then ``batches × batch cost + rounds × round cost`` with the
+    workload's counts; ``ratio_vs_maddpg`` compares those.
     """
     import statistics
 
@@ -445,13 +449,16 @@ def round_costs(workload: str, *, blocks: int = 5, rounds_per_block: int = 10, b
             collector = make_collector(p.env, p.policy, frames_per_batch=per_batch, device=cfg.device)
             it = iter(collector)
             trainer.buffer.extend(trainer._stored(next(it).reshape(-1)))
-            setups[name] = (trainer, collector, it, trainer.buffer.sample())
-            trainer._gradient_round(setups[name][3])  # warm-up
+            first = trainer.buffer.sample()
+            samples = [first] * rounds_per_block if same_minibatch else \
+                [first] + [trainer.buffer.sample() for _ in range(rounds_per_block - 1)]
+            setups[name] = (trainer, collector, it, samples)
+            trainer._gradient_round(first)  # warm-up
         times: dict[str, dict[str, list[float]]] = {n: {"round": [], "batch": []} for n in setups}
         for _ in range(blocks):
-            for name, (trainer, _, it, batch) in setups.items():
+            for name, (trainer, _, it, samples) in setups.items():
                 t0 = time.perf_counter()
-                for _ in range(rounds_per_block):
+                for batch in samples:
                     trainer._gradient_round(batch)
                 times[name]["round"].append((time.perf_counter() - t0) / rounds_per_block)
                 t0 = time.perf_counter()
@@ -462,6 +469,7 @@ def round_costs(workload: str, *, blocks: int = 5, rounds_per_block: int = 10, b
             collector.shutdown()
             trainer.logger.finish()
     out: dict[str, Any] = {"workload": workload, "blocks": blocks, "rounds_per_block": rounds_per_block,
+                           "same_minibatch": same_minibatch,
                            "batches_per_block": batches_per_block, "workload_batches": n_batches,
                            "workload_rounds": n_rounds, "algos": {}}
     for name, t in times.items():
@@ -615,6 +623,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--round-costs", action="store_true",
                         help="instead of a run: every algorithm's round and batch cost, interleaved (see round_costs)")
     parser.add_argument("--blocks", type=int, default=5, help="--round-costs: alternating blocks per algorithm")
+    parser.add_argument("--same-minibatch", action="store_true",
+                        help="--round-costs: every round on one minibatch (the method before; default: a minibatch per round)")
     parser.add_argument("--rounds-per-block", type=int, default=10,
                         help="--round-costs: update rounds timed per algorithm and block (fewer: finer interleaving)")
     parser.add_argument("--profile", choices=("value", "actor", "adversary", "collect"), default=None,
@@ -668,7 +678,7 @@ def main(argv: list[str] | None = None) -> int:
         with contextlib.redirect_stdout(sys.stderr):
             costs = round_costs(args.workload, blocks=args.blocks, rounds_per_block=args.rounds_per_block,
                                 batch_size=args.batch_size, seed=args.seed,
-                                threads=args.threads or None)
+                                threads=args.threads or None, same_minibatch=args.same_minibatch)
         if _emit(costs, args):
             for name, a in costs["algos"].items():
                 print(f"{costs['workload']} {name:20s} round {1e3 * a['round_s_median']:7.1f} ms  batch "

@@ -70,18 +70,20 @@ def test_switches_time_both_variants_of_every_mode(capsys):
     real_adv = rmaac._direct_adversary
     from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
 
-    real_plan = FusedMultiAgentMLP._relu_linears
+    import torchrl_mgspa.modules.actors as actors
+
+    real_plan, real_activate = FusedMultiAgentMLP._relu_linears, actors._activate
     real_critic = (CentralisedCritic.forward, CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots)
     for mode, extra in (("direct-actor", []), ("vmas-step", []), ("vmas-rng", []), ("shared-row", []),
                         ("own-slots", []), ("direct-adversary", []), ("relu-plan", []),
                         ("packed-storage", ["--fill", "3000"]), ("records", []), ("traj-ids", []),
-                        ("aliases", ["--fill", "3000"]), ("vs-plain", [])):
+                        ("aliases", ["--fill", "3000"]), ("vs-plain", []), ("inplace-act", []), ("own-slot-add", [])):
         assert switches.main([mode, "--blocks", "1", "--per", "1", "--json", *extra]) == 0
         r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert r["mode"] == mode and len(r["results"]) == 2
         assert all(v["median_us"] > 0 for v in r["results"].values())
     assert common.direct_actor_keys is real and rmaac._direct_adversary is real_adv
-    assert FusedMultiAgentMLP._relu_linears is real_plan
+    assert FusedMultiAgentMLP._relu_linears is real_plan and actors._activate is real_activate
     assert (CentralisedCritic.forward, CentralisedCritic.own_slot_static,
             CentralisedCritic.forward_with_own_slots) == real_critic
     assert switches.main(["aliases", "--fill", "0"]) == 2

@@ -167,6 +167,28 @@ def test_round_costs_interleaves_every_algorithm(tmp_path):
     assert r["algos"]["maddpg"]["ratio_vs_maddpg"] == 1.0
 
 
+@pytest.mark.parametrize("same", [False, True])
+def test_round_costs_gives_each_round_of_a_block_its_own_minibatch(same, monkeypatch):
+    """As every round of a run samples afresh, the interleaved rounds of a block take distinct
+    minibatches (the same ones in every block); ``same_minibatch`` reuses one (the method before)."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    import throughput
+
+    from torchrl_mgspa.training.trainer import Trainer
+
+    seen: dict[int, list[int]] = {}
+    real = Trainer._gradient_round
+    monkeypatch.setattr(throughput, "ALGO_VARIANTS", [("maddpg", "simultaneous")])
+    monkeypatch.setattr(Trainer, "_gradient_round", lambda self, batch: (seen.setdefault(id(self), []).append(id(batch)),
+                                                                         real(self, batch))[1])
+    r = throughput.round_costs("W1", blocks=2, rounds_per_block=3, batch_size=32, same_minibatch=same)
+    assert r["same_minibatch"] is same
+    (ids,) = seen.values()
+    warm, first, second = ids[0], ids[1:4], ids[4:7]
+    assert first == second and warm == first[0]  # the same minibatches in every block
+    assert len(set(first)) == (1 if same else 3)
+
+
 def test_profile_mode_prints_the_hot_path():
     proc = subprocess.run([sys.executable, str(SCRIPT), "--workload", "W1", "--algo", "maddpg", "--profile", "actor",
                            "--batch-size", "32"], capture_output=True, text=True, timeout=240)
