@@ -25,7 +25,10 @@ and logging) and logging. Then each part is measured ALONE on fresh components (
 a bare buffer filled to the run's average size while it sampled, a bare loop of gradient rounds,
 each on a freshly sampled minibatch whose sampling is not timed) on ``--alone-fraction`` of the
 run's work and scaled to the run's counts; ``loop_overhead`` is the run's wall time over that sum
-of parts minus 1 (issue 6: at most 15 %).
+of parts minus 1 (issue 6: at most 15 %). By default (``--alone-method interleaved``) those
+measurements are made in blocks BETWEEN the run's collector batches (every ``1/fraction``-th
+batch; the blocks' time is kept out of the run's), so that the run and its parts alone see the
+same machine speed; ``--alone-method after`` measures them after the run (the earlier method).
 
 Memory: the buffer's size is computed before the run (bytes per stored transition × capacity)
 and the whole storage is written once right after its first write (``prefault``), so the peak
@@ -180,25 +183,163 @@ def stored_bytes_per_transition(td) -> int:
     return sum(v.numel() * v.element_size() for v in td.values(True, True)) // n + RB_INDEX_BYTES
 
 
-def _collector_class(clock: _Clock):
+def _collector_class(clock: _Clock, between=None):
     from torchrl.collectors import Collector
 
     class TimedCollector(Collector):
         # Times every batch the Trainer pulls: env stepping with the policy, as the loop sees it.
+        # ``between(k)`` runs when the loop asks for batch k + 1 after handling k batches (the
+        # interleaved parts-alone blocks; their time is kept out of the run's).
         def __iter__(self):
             it = super().__iter__()
+            done = 0
             while True:
+                if between is not None and done:
+                    between(done)
                 with clock.part("collect"):
                     try:
                         batch = next(it)
                     except StopIteration:
                         return
+                done += 1
                 yield batch
 
     return TimedCollector
 
 
-def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
+@contextlib.contextmanager
+def _own_random_state():
+    """Runs the block with the global torch, numpy and Python random states put back afterwards, and
+    VMAS's own (one list on its Environment class, shared by every VMAS env of the process), so
+    that the interleaved measurements leave the run's random streams (buffer sampling, exploration,
+    the envs) exactly as without them: the run trains as a plain run does, to the last bit."""
+    import random
+
+    import numpy as np
+    import torch
+
+    vmas_env = sys.modules.get("vmas.simulator.environment.environment")
+    vmas_state = getattr(getattr(vmas_env, "Environment", None), "vmas_random_state", None)
+    states = torch.get_rng_state(), np.random.get_state(), random.getstate()
+    saved_vmas = list(vmas_state) if vmas_state is not None else None
+    try:
+        yield
+    finally:
+        torch.set_rng_state(states[0])
+        np.random.set_state(states[1])
+        random.setstate(states[2])
+        if vmas_state is not None:
+            vmas_state[:] = saved_vmas  # in place: VMAS's local_seed holds this very list
+
+
+class _InterleavedAlone:
+    """The parts of the loop measured ALONE, in blocks BETWEEN the run's collector batches.
+
+    This machine's speed drifts by tens of percent within minutes, so parts measured alone after
+    the run (:func:`_parts_alone`) are compared with a run made at another speed; here every
+    ``round(1 / fraction)``-th batch of the run is followed by one block on fresh components built
+    before the run (their own env and policy, buffer, loss and optimisers; a Trainer that is not
+    run): one collector batch (env stepping with the policy), its buffer extend, then as many
+    update rounds as the run did for its latest batch, each a timed ``buffer.sample()`` and a timed
+    ``Trainer._gradient_round`` on that minibatch. Before sampling, the bare buffer is topped up
+    (untimed, with its own batches again) to the run buffer's current size, so both sample from as
+    many transitions. Each part's mean per call is scaled to the run's counts. The blocks' time is
+    not the run's (``excluded_s``). Building the components and every block run under
+    :func:`_own_random_state`.
+    """
+
+    def __init__(self, cfg, fraction: float, out_dir: Path, run_buffer) -> None:
+        with _own_random_state():
+            self._build(cfg, fraction, out_dir, run_buffer)
+
+    def _build(self, cfg, fraction: float, out_dir: Path, run_buffer) -> None:
+        from torchrl_mgspa.training.build import make_buffer, make_collector, stored_aliases
+        from torchrl_mgspa.training.trainer import Trainer
+
+        self.stride = max(1, round(1.0 / fraction))
+        self.fraction = fraction
+        self.run_buffer = run_buffer
+        self.trainer = Trainer(cfg, out_dir)  # fresh parts; its _gradient_round is the loop's own
+        p = self.trainer.parts
+        per_batch = cfg.num_envs * cfg.max_steps
+        self.collector = make_collector(p.env, p.policy, frames_per_batch=per_batch, device=cfg.device)
+        self.batches = iter(self.collector)
+        # as large as the run's buffer can get in this run (the 1e6 capacity is not reached here)
+        capacity = min(cfg.buffer_size, max(cfg.episodes * cfg.max_steps, cfg.batch_size))
+        self.buffer = make_buffer(cfg.replace(buffer_size=capacity),
+                                  aliases=stored_aliases(p.env, self.trainer._stored_key_list()))
+        self.stored: list = []
+        self.t = {"collect": 0.0, "extend": 0.0, "sample": 0.0, "round": 0.0}
+        self.n = {k: 0 for k in self.t}
+        self.excluded_s = 0.0
+        self.blocks = 0
+        self._last_rounds = 0
+
+    def between(self, done: int, run_rounds: int) -> None:
+        rounds_now = run_rounds - self._last_rounds
+        self._last_rounds = run_rounds
+        if done % self.stride:
+            return
+        t_start = time.perf_counter()
+        with _own_random_state():
+            self._block(rounds_now)
+        self.blocks += 1
+        self.excluded_s += time.perf_counter() - t_start
+
+    def _block(self, rounds_now: int) -> None:
+        t0 = time.perf_counter()
+        batch = next(self.batches)
+        self.t["collect"] += time.perf_counter() - t0
+        self.n["collect"] += 1
+        stored = self.trainer._stored(batch.reshape(-1))
+        first = not self.stored
+        t0 = time.perf_counter()
+        self.buffer.extend(stored)
+        dt = time.perf_counter() - t0
+        if first:  # the storage's allocation: the run's first extend also pays it (and its prefault)
+            _prefault(self.buffer, len(self.buffer))
+        else:
+            self.t["extend"] += dt
+            self.n["extend"] += 1
+        self.stored.append(stored)
+        i = 0
+        while len(self.buffer) < len(self.run_buffer):  # untimed top-up to the run's fill
+            self.buffer.extend(self.stored[i % len(self.stored)])
+            i += 1
+        # as many rounds as the run made for its latest batch (W1 15, W2 300, W3 1 after the warm-up)
+        for _ in range(rounds_now if len(self.buffer) >= self.trainer.config.batch_size else 0):
+            t0 = time.perf_counter()
+            minibatch = self.buffer.sample()
+            t1 = time.perf_counter()
+            self.trainer._gradient_round(minibatch)
+            t2 = time.perf_counter()
+            self.t["sample"] += t1 - t0
+            self.t["round"] += t2 - t1
+            self.n["sample"] += 1
+            self.n["round"] += 1
+
+    def result(self, run: dict[str, Any]) -> dict[str, Any]:
+        def scaled(part: str, count: int) -> float:
+            return self.t[part] / self.n[part] * count if self.n[part] else 0.0
+
+        counts = run["counts"]
+        n_batches = counts.get("on_batch", 0)
+        rounds = run["update_rounds"]
+        extend_s = scaled("extend", max(0, counts.get("buffer_extend", 0) - 1))
+        sample_s = scaled("sample", counts.get("buffer_sample", 0))
+        parts = {"env_with_policy_s": scaled("collect", n_batches), "buffer_s": extend_s + sample_s,
+                 "gradient_s": scaled("round", rounds)}
+        return {"method": "interleaved", "fraction": self.fraction, "blocks": self.blocks,
+                "every_n_batches": self.stride, "batches_measured": self.n["collect"],
+                "rounds_measured": self.n["round"], "excluded_s": self.excluded_s,
+                "parts_s": parts, "sum_s": sum(parts.values())}
+
+    def close(self) -> None:
+        self.collector.shutdown()
+        self.trainer.logger.finish()
+
+
+def _instrumented_run(cfg, out_dir: Path, *, interleaved_fraction: float = 0.0) -> dict[str, Any]:
     import torch
 
     import torchrl_mgspa.training.build as build_mod
@@ -209,8 +350,14 @@ def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     trainer = Trainer(cfg, out_dir)
     setup_s = time.perf_counter() - t0
-    rss_before_buffer = _rss_bytes()
     buf = trainer.buffer
+    alone, alone_rss = None, 0
+    if interleaved_fraction > 0:
+        # built before the run (not timed) and before the buffer's memory is counted
+        rss0 = _rss_bytes()
+        alone = _InterleavedAlone(cfg, interleaved_fraction, out_dir.parent / "alone", buf)
+        alone_rss = _rss_bytes() - rss0
+    rss_before_buffer = _rss_bytes()
     mem: dict[str, Any] = {}
     extend, sample = buf.extend, buf.sample
 
@@ -241,7 +388,7 @@ def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
     trainer.save_checkpoint = clock.wrap("checkpoint", trainer.save_checkpoint)
     # The Trainer builds its collector with build.make_collector, which looks Collector up in build
     # (an older checkout's Trainer built it itself: patched there too, for A/B runs of checkouts).
-    timed = _collector_class(clock)
+    timed = _collector_class(clock, None if alone is None else (lambda done: alone.between(done, trainer.rounds)))
     patched = [m for m in (build_mod, trainer_mod) if hasattr(m, "Collector")]
     originals = [m.Collector for m in patched]
     for m in patched:
@@ -253,7 +400,19 @@ def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
     finally:
         for m, c in zip(patched, originals):
             m.Collector = c
+        if alone is not None:
+            alone.close()
+    interleaved = None
+    if alone is not None:
+        wall -= alone.excluded_s  # the blocks are not the run's time
+        interleaved = alone.result({"counts": dict(clock.n), "update_rounds": int(trainer.rounds)})
     mem["peak_rss_bytes"] = _peak_rss_bytes()  # before the parts-alone phase builds more
+    if alone is not None:
+        # the interleaved parts-alone components live beside the run: their share of the peak
+        mem["peak_includes_parts_alone"] = True
+        mem["rss_of_parts_alone_components_bytes"] = alone_rss  # at construction (the env, networks)
+        mem["parts_alone_buffer_bytes"] = (sum(t.numel() * t.element_size() for t in _storage_tensors(alone.buffer))
+                                           if len(alone.buffer) else 0)
     t = clock.t
     gradient = t.get("update_round", 0.0) - t.get("buffer_sample", 0.0) - t.get("log_update", 0.0)
     logging = t.get("log", 0.0) + t.get("log_update", 0.0) + t.get("checkpoint", 0.0)
@@ -272,7 +431,7 @@ def _instrumented_run(cfg, out_dir: Path) -> dict[str, Any]:
         "frames": int(trainer.frames), "episodes": int(trainer.episodes), "update_rounds": int(trainer.rounds),
         "final_mean_episode_reward": (sum(recent[-n_last:]) / len(recent[-n_last:])) if recent else None,
         "first_mean_episode_reward": None, "memory": mem, "summary_recent_mean": summary["recent_mean_reward"],
-        "torch_threads": torch.get_num_threads(), "_trainer": trainer,
+        "torch_threads": torch.get_num_threads(), "_trainer": trainer, "parts_alone_interleaved": interleaved,
     }
 
 
@@ -342,10 +501,14 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
                  buffer_size: int = 1_000_000, seed: int = 0, alone_fraction: float = 0.1,
                  warmup_frames: int | None = None, threads: int | None = 1,
                  adversary_update: str = "simultaneous", share_params: bool = False,
-                 other_actions: str = "buffer") -> dict[str, Any]:
-    """Runs one workload and returns the result record (see the module docstring)."""
+                 other_actions: str = "buffer", alone_method: str = "interleaved") -> dict[str, Any]:
+    """Runs one workload and returns the result record (see the module docstring). ``alone_method``:
+    ``"interleaved"`` (the parts alone in blocks between the run's batches, :class:`_InterleavedAlone`)
+    or ``"after"`` (after the run, :func:`_parts_alone`: the method of the earlier sessions)."""
     import torch
 
+    if alone_method not in ("interleaved", "after"):
+        raise ValueError(f"alone_method must be 'interleaved' or 'after', got {alone_method!r}")
     if threads is not None:
         # 2 cores shared by several processes: one intra-op thread avoids oversubscription, and
         # these 64-wide matmuls are too small to gain from a second thread.
@@ -354,11 +517,15 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
                           seed=seed, warmup_frames=warmup_frames, adversary_update=adversary_update,
                           share_params=share_params, other_actions=other_actions)
     with tempfile.TemporaryDirectory(prefix="throughput_") as tmp:
-        run = _instrumented_run(cfg, Path(tmp) / "run")
+        interleave = alone_fraction if alone_method == "interleaved" else 0.0
+        run = _instrumented_run(cfg, Path(tmp) / "run", interleaved_fraction=interleave)
         trainer = run.pop("_trainer")
         per_round = cfg.critic_steps + cfg.iterations * (2 if "adversary" in trainer.parts.optimizers else 1)
         # (simultaneous: 2 optimizer steps from one backward, still counted as 2)
-        alone = _parts_alone(cfg, run, alone_fraction) if alone_fraction > 0 else None
+        alone = run.pop("parts_alone_interleaved")
+        if alone is None and alone_fraction > 0:
+            alone = _parts_alone(cfg, run, alone_fraction)
+            alone["method"] = "after"
     # The prefault is this benchmark's own step (the Trainer never writes unused buffer slots), done
     # only so that the peak RSS is a full buffer's: it is left out of the training wall time that
     # the throughput figures use, and reported beside it.
@@ -588,7 +755,7 @@ def _print_human(r: dict[str, Any]) -> None:
                                   for k, v in r["split_s"].items()))
     a = r["parts_alone"]
     if a:
-        print("  parts alone (scaled from {:.0%}): ".format(a["fraction"])
+        print("  parts alone ({}, scaled from {:.0%}): ".format(a.get("method", "after"), a["fraction"])
               + ", ".join(f"{k[:-2]} {v:.2f} s" for k, v in a["parts_s"].items())
               + f"; sum {a['sum_s']:.2f} s -> loop overhead {100 * r['loop_overhead']:+.1f}% (goal <= 15%)")
     m = r["memory"]
@@ -596,7 +763,10 @@ def _print_human(r: dict[str, Any]) -> None:
         print(f"  buffer: {m['bytes_per_transition']} B/transition x {r['config']['buffer_size']} = "
               f"{m['predicted_buffer_bytes'] / gib:.3f} GiB predicted, {m['allocated_buffer_bytes'] / gib:.3f} GiB "
               f"allocated, RSS +{m['rss_delta_after_prefault_bytes'] / gib:.3f} GiB once written")
-    print(f"  peak RSS {m['peak_rss_bytes'] / gib:.3f} GiB (goal < 3 GiB), torch threads {r['torch_threads']}")
+    extra = (f" (incl. the interleaved parts-alone components: {m['rss_of_parts_alone_components_bytes'] / gib:.3f} "
+             f"GiB built, a {m['parts_alone_buffer_bytes'] / gib:.3f} GiB buffer; --alone-fraction 0 for the run alone)"
+             ) if m.get("peak_includes_parts_alone") else ""
+    print(f"  peak RSS {m['peak_rss_bytes'] / gib:.3f} GiB{extra} (goal < 3 GiB), torch threads {r['torch_threads']}")
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
@@ -620,6 +790,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0: torch's default)")
     parser.add_argument("--alone-fraction", type=float, default=0.1,
                         help="share of the run's work measured again part by part (0 disables)")
+    parser.add_argument("--alone-method", choices=("interleaved", "after"), default="interleaved",
+                        help="the parts alone in blocks between the run's batches (default) or after the run")
     parser.add_argument("--round-costs", action="store_true",
                         help="instead of a run: every algorithm's round and batch cost, interleaved (see round_costs)")
     parser.add_argument("--blocks", type=int, default=5, help="--round-costs: alternating blocks per algorithm")
@@ -691,7 +863,7 @@ def main(argv: list[str] | None = None) -> int:
                                   buffer_size=args.buffer_size, seed=args.seed, alone_fraction=args.alone_fraction,
                                   warmup_frames=args.warmup_frames, threads=args.threads or None,
                                   adversary_update=args.adversary_update, share_params=args.share_params,
-                                  other_actions=args.other_actions)
+                                  other_actions=args.other_actions, alone_method=args.alone_method)
     except ValueError as err:
         print(f"throughput: error: {err}", file=sys.stderr)
         return 2

@@ -49,7 +49,7 @@ def _check_split(r: dict) -> None:
 
 def test_w1_toy_run_counts_frames_and_splits_the_time(tmp_path):
     rc, r, err = _run("--workload", "W1", "--algo", "maddpg", "--frames", "3000", "--batch-size", "64",
-                      "--buffer-size", "5000", "--alone-fraction", "0.5", tmp_path=tmp_path)
+                      "--buffer-size", "5000", "--alone-fraction", "0.5", "--alone-method", "after", tmp_path=tmp_path)
     assert rc == 0, err[-3000:]
     # 60 VMAS envs x 25 steps = 1500 frames per batch; one update round per 100 frames, no warm-up.
     assert (r["frames"], r["episodes"], r["update_rounds"]) == (3000, 120, 30)
@@ -71,6 +71,31 @@ def test_w1_toy_run_counts_frames_and_splits_the_time(tmp_path):
     assert mem["peak_rss_bytes"] > mem["allocated_buffer_bytes"]
     assert r["config"]["critic_steps"] == 1 and r["config"]["iterations"] == 1
     assert r["config"]["frames_per_update"] == 100 and r["config"]["warmup_frames"] == 0
+
+
+def test_interleaved_parts_alone_leave_the_run_training_as_a_plain_run(tmp_path):
+    """--alone-method interleaved (the default): blocks of the parts alone between the run's batches,
+    kept out of its wall time; the run's random streams are untouched, so it ends with exactly the
+    reward of a run without them."""
+    common = ("--workload", "W1", "--algo", "maddpg", "--frames", "4500", "--batch-size", "64", "--buffer-size", "5000")
+    rc, r, err = _run(*common, "--alone-fraction", "1", tmp_path=tmp_path)
+    assert rc == 0, err[-3000:]
+    _check_split(r)
+    alone = r["parts_alone"]
+    # a block before the 2nd and the 3rd batch (none after the last): one batch and 15 rounds each
+    assert alone["method"] == "interleaved" and alone["blocks"] == 2 and alone["every_n_batches"] == 1
+    assert (alone["batches_measured"], alone["rounds_measured"]) == (2, 30)
+    assert all(v > 0 for v in alone["parts_s"].values())
+    assert alone["sum_s"] == pytest.approx(sum(alone["parts_s"].values()))
+    assert r["loop_overhead"] == pytest.approx(r["wall_s"] / alone["sum_s"] - 1)
+    assert alone["excluded_s"] > 0
+    assert r["memory"]["peak_includes_parts_alone"] and r["memory"]["parts_alone_buffer_bytes"] > 0
+    (tmp_path / "plain").mkdir()
+    rc, plain, err = _run(*common, "--alone-fraction", "0", tmp_path=tmp_path / "plain")
+    assert rc == 0, err[-3000:]
+    assert plain["parts_alone"] is None
+    assert r["final_mean_episode_reward"] == plain["final_mean_episode_reward"]
+    assert r["update_rounds"] == plain["update_rounds"] == 45
 
 
 def test_w3_toy_run_rmaac_simultaneous(tmp_path):
