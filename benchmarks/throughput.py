@@ -26,9 +26,10 @@ a bare buffer filled to the run's average size while it sampled, a bare loop of 
 each on a freshly sampled minibatch whose sampling is not timed) on ``--alone-fraction`` of the
 run's work and scaled to the run's counts; ``loop_overhead`` is the run's wall time over that sum
 of parts minus 1 (issue 6: at most 15 %). By default (``--alone-method interleaved``) those
-measurements are made in blocks BETWEEN the run's collector batches (every ``1/fraction``-th
-batch; the blocks' time is kept out of the run's), so that the run and its parts alone see the
-same machine speed; ``--alone-method after`` measures them after the run (the earlier method).
+measurements are made in small blocks BETWEEN the run's collector batches (after each batch, that
+fraction of its work; the blocks' time is kept out of the run's), so that the run and its parts
+alone see the same machine speed; ``--alone-method after`` measures them after the run (the
+earlier method).
 
 Memory: the buffer's size is computed before the run (bytes per stored transition × capacity)
 and the whole storage is written once right after its first write (``prefault``), so the peak
@@ -233,19 +234,21 @@ def _own_random_state():
 
 
 class _InterleavedAlone:
-    """The parts of the loop measured ALONE, in blocks BETWEEN the run's collector batches.
+    """The parts of the loop measured ALONE, in small blocks BETWEEN the run's collector batches.
 
     This machine's speed drifts by tens of percent within minutes, so parts measured alone after
-    the run (:func:`_parts_alone`) are compared with a run made at another speed; here every
-    ``round(1 / fraction)``-th batch of the run is followed by one block on fresh components built
-    before the run (their own env and policy, buffer, loss and optimisers; a Trainer that is not
-    run): one collector batch (env stepping with the policy), its buffer extend, then as many
-    update rounds as the run did for its latest batch, each a timed ``buffer.sample()`` and a timed
-    ``Trainer._gradient_round`` on that minibatch. Before sampling, the bare buffer is topped up
-    (untimed, with its own batches again) to the run buffer's current size, so both sample from as
-    many transitions. Each part's mean per call is scaled to the run's counts. The blocks' time is
-    not the run's (``excluded_s``). Building the components and every block run under
-    :func:`_own_random_state`.
+    the run (:func:`_parts_alone`) are compared with a run made at another speed; here the
+    measurements are spread over the whole run. Fresh components are built before the run (their
+    own env and policy, buffer, loss and optimisers; a Trainer that is not run; one untimed batch
+    collected into the bare buffer). After each batch of the run, ``fraction`` of that batch's
+    work is due: every ``1/fraction``-th batch one collector batch (env stepping with the policy)
+    and its buffer extend, and ``fraction`` of the update rounds the run made for that batch
+    (carried over as a credit: W1 1.5 rounds a batch at 10 %, W2 30, W3 one every 10 batches),
+    each a timed ``buffer.sample()`` and a timed ``Trainer._gradient_round`` on that minibatch.
+    Before sampling, the bare buffer is topped up (untimed, with its own batches again) to the run
+    buffer's current size, so both sample from as many transitions. Each part's mean per call is
+    scaled to the run's counts. The blocks' time is not the run's (``excluded_s``). Building the
+    components and every block run under :func:`_own_random_state`.
     """
 
     def __init__(self, cfg, fraction: float, out_dir: Path, run_buffer) -> None:
@@ -256,7 +259,6 @@ class _InterleavedAlone:
         from torchrl_mgspa.training.build import make_buffer, make_collector, stored_aliases
         from torchrl_mgspa.training.trainer import Trainer
 
-        self.stride = max(1, round(1.0 / fraction))
         self.fraction = fraction
         self.run_buffer = run_buffer
         self.trainer = Trainer(cfg, out_dir)  # fresh parts; its _gradient_round is the loop's own
@@ -268,46 +270,55 @@ class _InterleavedAlone:
         capacity = min(cfg.buffer_size, max(cfg.episodes * cfg.max_steps, cfg.batch_size))
         self.buffer = make_buffer(cfg.replace(buffer_size=capacity),
                                   aliases=stored_aliases(p.env, self.trainer._stored_key_list()))
-        self.stored: list = []
+        # one untimed batch: the storage's allocation (the run's first extend pays it, and its
+        # prefault, outside the extends scaled below) and data for the first top-up
+        self.stored = [self.trainer._stored(next(self.batches).reshape(-1))]
+        self.buffer.extend(self.stored[0])
+        _prefault(self.buffer, len(self.buffer))
         self.t = {"collect": 0.0, "extend": 0.0, "sample": 0.0, "round": 0.0}
         self.n = {k: 0 for k in self.t}
         self.excluded_s = 0.0
         self.blocks = 0
         self._last_rounds = 0
+        self._collect_credit = 0.0
+        self._round_credit = 0.0
 
     def between(self, done: int, run_rounds: int) -> None:
-        rounds_now = run_rounds - self._last_rounds
+        rounds_now = run_rounds - self._last_rounds  # the rounds the run made for its latest batch
         self._last_rounds = run_rounds
-        if done % self.stride:
+        self._collect_credit += self.fraction
+        self._round_credit += self.fraction * rounds_now
+        collect = self._collect_credit >= 1.0 - 1e-9
+        rounds = int(self._round_credit + 1e-9)
+        if not collect and not rounds:
             return
+        self._collect_credit -= 1.0 if collect else 0.0
+        self._round_credit -= rounds
         t_start = time.perf_counter()
         with _own_random_state():
-            self._block(rounds_now)
+            self._block(collect, rounds)
         self.blocks += 1
         self.excluded_s += time.perf_counter() - t_start
 
-    def _block(self, rounds_now: int) -> None:
-        t0 = time.perf_counter()
-        batch = next(self.batches)
-        self.t["collect"] += time.perf_counter() - t0
-        self.n["collect"] += 1
-        stored = self.trainer._stored(batch.reshape(-1))
-        first = not self.stored
-        t0 = time.perf_counter()
-        self.buffer.extend(stored)
-        dt = time.perf_counter() - t0
-        if first:  # the storage's allocation: the run's first extend also pays it (and its prefault)
-            _prefault(self.buffer, len(self.buffer))
-        else:
-            self.t["extend"] += dt
+    def _block(self, collect: bool, rounds: int) -> None:
+        if collect:
+            t0 = time.perf_counter()
+            batch = next(self.batches)
+            self.t["collect"] += time.perf_counter() - t0
+            self.n["collect"] += 1
+            stored = self.trainer._stored(batch.reshape(-1))
+            t0 = time.perf_counter()
+            self.buffer.extend(stored)
+            self.t["extend"] += time.perf_counter() - t0
             self.n["extend"] += 1
-        self.stored.append(stored)
+            self.stored.append(stored)
+        if not rounds:
+            return
         i = 0
         while len(self.buffer) < len(self.run_buffer):  # untimed top-up to the run's fill
             self.buffer.extend(self.stored[i % len(self.stored)])
             i += 1
-        # as many rounds as the run made for its latest batch (W1 15, W2 300, W3 1 after the warm-up)
-        for _ in range(rounds_now if len(self.buffer) >= self.trainer.config.batch_size else 0):
+        for _ in range(rounds if len(self.buffer) >= self.trainer.config.batch_size else 0):
             t0 = time.perf_counter()
             minibatch = self.buffer.sample()
             t1 = time.perf_counter()
@@ -330,7 +341,7 @@ class _InterleavedAlone:
         parts = {"env_with_policy_s": scaled("collect", n_batches), "buffer_s": extend_s + sample_s,
                  "gradient_s": scaled("round", rounds)}
         return {"method": "interleaved", "fraction": self.fraction, "blocks": self.blocks,
-                "every_n_batches": self.stride, "batches_measured": self.n["collect"],
+                "batches_measured": self.n["collect"],
                 "rounds_measured": self.n["round"], "excluded_s": self.excluded_s,
                 "parts_s": parts, "sum_s": sum(parts.values())}
 

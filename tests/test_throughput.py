@@ -78,13 +78,14 @@ def test_interleaved_parts_alone_leave_the_run_training_as_a_plain_run(tmp_path)
     kept out of its wall time; the run's random streams are untouched, so it ends with exactly the
     reward of a run without them."""
     common = ("--workload", "W1", "--algo", "maddpg", "--frames", "4500", "--batch-size", "64", "--buffer-size", "5000")
-    rc, r, err = _run(*common, "--alone-fraction", "1", tmp_path=tmp_path)
+    rc, r, err = _run(*common, "--alone-fraction", "0.5", tmp_path=tmp_path)
     assert rc == 0, err[-3000:]
     _check_split(r)
     alone = r["parts_alone"]
-    # a block before the 2nd and the 3rd batch (none after the last): one batch and 15 rounds each
-    assert alone["method"] == "interleaved" and alone["blocks"] == 2 and alone["every_n_batches"] == 1
-    assert (alone["batches_measured"], alone["rounds_measured"]) == (2, 30)
+    # Half of each batch's work after it (none after the last): after the 1st batch 7 of its 15
+    # rounds (7.5 due), after the 2nd a collector batch and 8 rounds (the half batch and half round carried over).
+    assert alone["method"] == "interleaved" and alone["blocks"] == 2
+    assert (alone["batches_measured"], alone["rounds_measured"]) == (1, 15)
     assert all(v > 0 for v in alone["parts_s"].values())
     assert alone["sum_s"] == pytest.approx(sum(alone["parts_s"].values()))
     assert r["loop_overhead"] == pytest.approx(r["wall_s"] / alone["sum_s"] - 1)
