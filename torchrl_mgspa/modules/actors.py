@@ -43,9 +43,10 @@ def _activate(act: nn.Module, h: torch.Tensor, owned: bool) -> torch.Tensor:
     would have to copy back into its base) and ``act`` is a ReLU or a Tanh.
 
     Why: at a gradient step's sizes ((3, 1024, 64) floats, larger than the core's L2 cache) an
-    out-of-place activation writes a second tensor that must first be fetched; in place it costs
-    about half (``benchmarks/switches.py inplace-act``). ReLU's and Tanh's backward read their
-    output, which autograd keeps for relu_/tanh_ as for relu/tanh: the same numbers either way.
+    out-of-place activation writes a second tensor that must first be fetched; in place, an update
+    round costs 2-4 % less (``benchmarks/switches.py inplace-act``, docs/performance.md). ReLU's and
+    Tanh's backward read their output, which autograd keeps for relu_/tanh_ as for relu/tanh: the
+    same numbers either way.
     """
     if owned and h._base is None:
         if type(act) is nn.ReLU:
