@@ -166,10 +166,11 @@ class StateAdversary(TensorDictModuleBase):
         return torch.randn(like.shape, generator=generator, dtype=like.dtype, device=like.device)
 
     def _compute(
-        self, s: torch.Tensor, generator: torch.Generator | None
+        self, s: torch.Tensor, generator: torch.Generator | None, *, explore: bool | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """(b, loc, scale); ``explore`` None: as the current exploration type says (:meth:`explores`)."""
         self._check(s)
-        explore = self.explores()
+        explore = self.explores() if explore is None else explore
         raw = self.net(s)
         loc = scale = None
         if self.stochastic:
@@ -185,11 +186,7 @@ class StateAdversary(TensorDictModuleBase):
         """b for true observations ``s`` without exploration noise: what :meth:`forward` writes under
         ``ExplorationType.DETERMINISTIC`` (the stochastic variant: ``pset.squash(loc)``), whatever the
         current exploration type. The losses call it directly (see ``RMAACLoss._perturbations``)."""
-        self._check(s)
-        raw = self.net(s)
-        if self.stochastic:
-            raw, _ = self.param_extractor(raw)
-        return self.pset.squash(raw)
+        return self._compute(s, None, explore=False)[0]
 
     def perturbation(self, s: torch.Tensor, *, generator: torch.Generator | None = None) -> torch.Tensor:
         """b for true observations ``s`` of shape ``(*batch, n_agents, obs_dim)``, honouring the exploration type."""
