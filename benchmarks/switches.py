@@ -42,6 +42,11 @@ RMAAC with per-agent networks, as ``throughput.py --round-costs``):
 * ``own-slot-add``: the same rounds with the critics' own-slot products added to the round's fixed
   first-layer part inside the batched matmul (``first_layer_own_slots(add_to=...)``, the
   package's) vs a product, then an add (the code before it, kept here as the reference).
+* ``own-slot-inplace``: the same rounds (default ``--algo rmaac``) with a critic's second own-slot
+  product (RMAAC's perturbation slot, after the action slot) added INTO the fresh sum of the first
+  (``first_layer_own_slots(inplace=True)``, the package's) vs into a copy of it (the code before).
+* ``diagnostics``: the same rounds (default ``--algo rmaac``) with the losses' ``perturbation_size``
+  diagnostic left out (``diagnostics=False``, what the Trainer passes) vs computed every step.
 * ``vs-plain``: not a switch but the reference: our W1 update round against the same round written
   as plain PyTorch (``plain_round.py`` at VMAS CN's sizes), side by side.
 
@@ -352,26 +357,52 @@ def _vs_plain(args, tmp):
     return {"our update round (8 rounds)": ours, "plain PyTorch round (8 rounds)": reference}
 
 
+def _own_slot_inplace(args, tmp):
+    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+
+    package = FusedMultiAgentMLP.first_layer_own_slots
+
+    def into_a_copy(self, x, start, *, agent_major=False, add_to=None, inplace=False):  # the code before
+        return package(self, x, start, agent_major=agent_major, add_to=add_to)
+
+    rounds, n = _workload_rounds(args, tmp)
+    return {f"second own slot added in place ({n} rounds)": _patched([], rounds),
+            f"second own slot into a copy ({n} rounds)": _patched([(FusedMultiAgentMLP, "first_layer_own_slots",
+                                                                    into_a_copy)], rounds)}
+
+
+def _diagnostics(args, tmp):
+    from torchrl_mgspa.objectives.rmaac import RMAACLoss
+
+    joint, adversary = RMAACLoss.loss_actor_and_adversary, RMAACLoss.loss_adversary
+    rounds, n = _workload_rounds(args, tmp)
+    return {f"no perturbation_size ({n} rounds)": _patched([], rounds),
+            f"perturbation_size every step ({n} rounds)": _patched([
+                (RMAACLoss, "loss_actor_and_adversary", lambda self, td, diagnostics=True: joint(self, td)),
+                (RMAACLoss, "loss_adversary", lambda self, td, diagnostics=True: adversary(self, td))], rounds)}
+
+
 MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row,
          "own-slots": _own_slots, "direct-adversary": _direct_adversary, "relu-plan": _relu_plan,
          "packed-storage": _packed_storage, "records": _records, "traj-ids": _traj_ids,
-         "aliases": _aliases, "vs-plain": _vs_plain, "inplace-act": _inplace_act, "own-slot-add": _own_slot_add}
+         "aliases": _aliases, "vs-plain": _vs_plain, "inplace-act": _inplace_act, "own-slot-add": _own_slot_add,
+         "own-slot-inplace": _own_slot_inplace, "diagnostics": _diagnostics}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("mode", choices=tuple(MODES))
     parser.add_argument("--workload", choices=("W1", "W2", "W3"), default="W1",
-                        help="direct-actor, inplace-act and own-slot-add only")
+                        help="direct-actor, inplace-act, own-slot-add, own-slot-inplace and diagnostics only")
     parser.add_argument("--algo", choices=("maddpg", "m3ddpg", "rmaac"), default=None,
-                        help="direct-actor, inplace-act, own-slot-add (default maddpg) and own-slots (default rmaac)")
+                        help="direct-actor, inplace-act, own-slot-add (default maddpg); own-slots, own-slot-inplace, diagnostics (default rmaac)")
     parser.add_argument("--fill", type=int, default=60_000, help="aliases and packed-storage only: transitions in the buffers")
     parser.add_argument("--blocks", type=int, default=10)
     parser.add_argument("--per", type=int, default=3, help="calls per variant and block")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if args.algo is None:
-        args.algo = "rmaac" if args.mode == "own-slots" else "maddpg"
+        args.algo = "rmaac" if args.mode in ("own-slots", "own-slot-inplace", "diagnostics") else "maddpg"
     if args.blocks < 1 or args.per < 1 or args.fill < 1:
         print("switches: error: --blocks, --per and --fill must be >= 1", file=sys.stderr)
         return 2

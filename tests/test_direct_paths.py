@@ -214,3 +214,63 @@ def test_the_callers_pre_activation_is_only_overwritten_when_handed_over(activat
     torch.testing.assert_close(summed, base + net.first_layer_own_slots(x, 0, agent_major=True))
     with pytest.raises(ValueError, match="agent_major=True"):
         net.first_layer_own_slots(x, 0, add_to=base)
+    # inplace=True adds INTO the tensor handed over (same bits as into a copy of it)
+    into = base.clone()
+    assert net.first_layer_own_slots(x, 0, agent_major=True, add_to=into, inplace=True) is into
+    assert torch.equal(into, summed)
+    with pytest.raises(ValueError, match="inplace=True"):
+        net.first_layer_own_slots(x, 0, agent_major=True, inplace=True)
+
+
+@pytest.mark.parametrize("share_params", [False, True])  # (the actors'; the critics are per-agent)
+def test_rmaac_second_own_slot_in_place_equals_into_a_copy(share_params, monkeypatch):
+    """RMAAC's critics take two own slots (action, perturbation); the second is added into the first's
+    fresh sum. Two steps on one batch (the second on the cached static part) equal, bit for bit,
+    the same steps with every slot added into a copy; the cached static part is never written."""
+    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+
+    td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(4))
+    real = FusedMultiAgentMLP.first_layer_own_slots
+    seen = []
+
+    def spy(self, x, start, *, agent_major=False, add_to=None, inplace=False):
+        seen.append(inplace)
+        return real(self, x, start, agent_major=agent_major, add_to=add_to, inplace=inplace)
+
+    monkeypatch.setattr(FusedMultiAgentMLP, "first_layer_own_slots", spy)
+    loss, _ = _build("rmaac", share_params)
+    package = [_losses_and_grads(loss, td) for _ in range(2)]
+    statics = [hit[3] for hit in loss.__dict__.get("_first_layer_cache", {}).values() if hit[3] is not None]
+    kept = [s.clone() for s in statics]
+    _losses_and_grads(loss, td)
+    assert statics and all(torch.equal(s, k) for s, k in zip(statics, kept))
+    assert any(seen)  # the (per-agent, agent-major) critics took the in-place path
+
+    monkeypatch.setattr(FusedMultiAgentMLP, "first_layer_own_slots",
+                        lambda self, x, start, *, agent_major=False, add_to=None, inplace=False:
+                        real(self, x, start, agent_major=agent_major, add_to=add_to))
+    copy_loss, _ = _build("rmaac", share_params)
+    copies = [_losses_and_grads(copy_loss, td) for _ in range(2)]
+    for a, b in zip(package, copies):
+        _assert_bitwise_equal(a, b)
+
+
+def test_rmaac_diagnostics_off_changes_only_the_metadata():
+    td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(5))
+    loss, _ = _build("rmaac", False)
+    params = [p for p in loss.parameters() if p.requires_grad]
+    results = {}
+    for diagnostics in (True, False):
+        joint, adv_logged, meta = loss.loss_actor_and_adversary(td, diagnostics=diagnostics)
+        adv, adv_meta = loss.loss_adversary(td, diagnostics=diagnostics)
+        grads = torch.autograd.grad(joint + adv, params, allow_unused=True)
+        results[diagnostics] = (joint.detach(), adv.detach(), [g for g in grads if g is not None], meta, adv_meta)
+    on, off = results[True], results[False]
+    assert torch.equal(on[0], off[0]) and torch.equal(on[1], off[1])
+    assert all(torch.equal(a, b) for a, b in zip(on[2], off[2]))
+    b = loss._perturbations(loss.adversary_network_params, td)
+    for g in MIXED:
+        for meta_on, meta_off in ((on[3], off[3]), (on[4], off[4])):
+            assert "perturbation_size" not in meta_off[g]
+            assert torch.equal(meta_on[g]["perturbation_size"], b[g].detach().abs().amax(-1).mean())
+            assert {k: v for k, v in meta_on[g].items() if k != "perturbation_size"}.keys() == meta_off[g].keys()

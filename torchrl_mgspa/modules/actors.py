@@ -179,17 +179,20 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         return h if agent_major else h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
 
     def first_layer_own_slots(self, x: torch.Tensor, start: int, *, agent_major: bool = False,
-                              add_to: torch.Tensor | None = None) -> torch.Tensor:
+                              add_to: torch.Tensor | None = None, inplace: bool = False) -> torch.Tensor:
         """Row i times the first-layer columns of ITS OWN slot of a per-agent block: the block starts
         at input column ``start`` and holds ``n_agents`` slots of ``d = x.shape[-1]`` columns; row i
         (agent i) is multiplied by slot i's columns only (no bias). ``x``: ``(*B, n, d)``, result
         ``(*B, n, hidden)``: the part of the pre-activation that agent i's own entry contributes
         (``agent_major=True``: ``(n, prod(B), hidden)``). ``add_to`` (agent-major only): a tensor
         of the result's shape that the product is added to, in the same kernel (``baddbmm``: no
-        temporary for the product).
+        temporary for the product); ``inplace=True``: ``add_to`` is a temporary of the caller's that
+        the product is added INTO (``baddbmm_``: no copy of it either).
         """
         if add_to is not None and not agent_major:
             raise ValueError("first_layer_own_slots(add_to=...) needs agent_major=True")
+        if inplace and add_to is None:
+            raise ValueError("first_layer_own_slots(inplace=True) needs add_to")
         plan = self._plan if self._plan is not None else self._shared_plan
         weight = self.params.get((plan[0][1], "weight"))
         n, d = self.n_agents, x.shape[-1]
@@ -201,6 +204,8 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         batch = x.shape[:-2]
         rows = x.reshape(-1, n, d).transpose(0, 1)  # (n, B, d)
         if add_to is not None:
+            if inplace:
+                return add_to.baddbmm_(rows, per_row.transpose(-1, -2))
             return torch.baddbmm(add_to, rows, per_row.transpose(-1, -2))
         h = torch.bmm(rows, per_row.transpose(-1, -2))
         return h if agent_major else h.transpose(0, 1).reshape(*batch, n, h.shape[-1])

@@ -211,8 +211,11 @@ class CentralisedCritic(TensorDictModuleBase):
         pre = static
         for key, own in owns.items():
             if agent_major:
-                # the own slot's product added inside its batched matmul (no temporary, one pass fewer)
-                pre = self.net.first_layer_own_slots(own, self.column_offset(key), agent_major=True, add_to=pre)
+                # the own slot's product added inside its batched matmul (no temporary, one pass
+                # fewer); after the first slot ``pre`` is our own fresh sum, so the next ones are
+                # added into it (no copy of it: RMAAC's perturbation slot after the action slot)
+                pre = self.net.first_layer_own_slots(own, self.column_offset(key), agent_major=True, add_to=pre,
+                                                     inplace=pre is not static)
             else:
                 pre = pre + self.net.first_layer_own_slots(own, self.column_offset(key))
         # a fresh sum unless there was nothing to add (then it is the caller's static part)

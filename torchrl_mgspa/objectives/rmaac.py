@@ -27,6 +27,11 @@ def _direct_adversary(adv: nn.Module) -> bool:
     return type(adv) is StateAdversary and _no_hooks(adv) and _no_hooks(adv.net)
 
 
+def _perturbation_size(b: torch.Tensor) -> torch.Tensor:
+    """Batch mean of max_k |b_k| (detached), a diagnostic of the losses' metadata."""
+    return b.detach().abs().amax(-1).mean()
+
+
 class _ReverseGrad(torch.autograd.Function):
     """Identity forward, negated gradient backward (lets one backward serve ascent and descent)."""
 
@@ -330,7 +335,7 @@ class RMAACLoss(MultiGroupLoss):
             meta[g] = {"actor_value": q.detach().mean()}
         return total + penalty, meta
 
-    def loss_adversary(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+    def loss_adversary(self, tensordict: TensorDictBase, *, diagnostics: bool = True) -> tuple[torch.Tensor, dict]:
         """State adversaries' loss Σ_i mean +q_i(s, π_i(f(s_i, ρ_i(s_i))), ρ_i(s_i)) (descent on the agents' value).
 
         Gradients reach ω through b directly and, unless ``reg=False``, through a = π(f(s, b)).
@@ -338,6 +343,11 @@ class RMAACLoss(MultiGroupLoss):
 
         Args:
             tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Keyword Args:
+            diagnostics: also compute ``perturbation_size`` (the batch mean of max_k |b_k|) for the
+                metadata (default ``True``); the training loop, which does not log it, passes
+                ``False`` (a reduction over every b fewer per step).
 
         Returns:
             ``(loss, metadata)``.
@@ -354,7 +364,9 @@ class RMAACLoss(MultiGroupLoss):
         for g in self.groups:
             q = self._q(self._cached_detached_value_params, g, tensordict, self._own_inputs(g, tensordict, a[g], b[g]))
             total = total + self._reduce_per_agent(q, nb)
-            meta[g] = {"adversary_value": q.detach().mean(), "perturbation_size": b[g].detach().abs().amax(-1).mean()}
+            meta[g] = {"adversary_value": q.detach().mean()}
+            if diagnostics:
+                meta[g]["perturbation_size"] = _perturbation_size(b[g])
         return total, meta
 
     def _plain_actor_net(self, g: str) -> FusedMultiAgentMLP | None:
@@ -381,7 +393,8 @@ class RMAACLoss(MultiGroupLoss):
         count = param.shape[-1] * math.prod(param.shape[:nb])
         return net.input_vjp(x.detach(), param.detach() * (2.0 * self.actor_reg / count), recorded)
 
-    def loss_actor_and_adversary(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    def loss_actor_and_adversary(self, tensordict: TensorDictBase, *,
+                                 diagnostics: bool = True) -> tuple[torch.Tensor, torch.Tensor, dict]:
         """The actor and the state-adversary loss from ONE evaluation of q_i(s, π_i(f(s_i, ρ_i(s_i))), ρ_i(s_i)).
 
         The paper's Algorithm updates θ and ω with gradients taken at the same point (a_i = π_i(s̃_i),
@@ -394,6 +407,9 @@ class RMAACLoss(MultiGroupLoss):
 
         Args:
             tensordict: a replay-buffer sample with the layout of docs/design.md.
+
+        Keyword Args:
+            diagnostics: as in :meth:`loss_adversary` (``perturbation_size`` in the metadata).
 
         Returns:
             ``(loss_actor, loss_adversary, metadata)``; ``loss_adversary`` is ``-loss_actor``,
@@ -444,8 +460,9 @@ class RMAACLoss(MultiGroupLoss):
             q = self._q(self._cached_detached_value_params, g, tensordict, self._own_inputs(g, tensordict, a[g], b_rev[g]))
             total = total - self._reduce_per_agent(q, nb)
             value = q.detach().mean()
-            meta[g] = {"actor_value": value, "adversary_value": value,
-                       "perturbation_size": b[g].detach().abs().amax(-1).mean()}
+            meta[g] = {"actor_value": value, "adversary_value": value}
+            if diagnostics:
+                meta[g]["perturbation_size"] = _perturbation_size(b[g])
         return total + penalty, -total.detach(), meta
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

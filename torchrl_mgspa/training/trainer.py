@@ -417,7 +417,7 @@ class Trainer:
         simultaneous = has_adversary and cfg.adversary_update == "simultaneous"
         for _ in range(cfg.iterations):
             if simultaneous:
-                actor, adv, _ = loss.loss_actor_and_adversary(batch)
+                actor, adv, _ = loss.loss_actor_and_adversary(batch, diagnostics=False)
                 grad_norms["actor"], grad_norms["adversary"] = self._joint_step(
                     "loss_actor", actor, ("actor", "adversary"))
                 losses["loss_actor"], losses["loss_adversary"] = float(actor.detach()), float(adv)
@@ -426,7 +426,7 @@ class Trainer:
             grad_norms["actor"] = self._step("loss_actor", actor, "actor")
             losses["loss_actor"] = float(actor.detach())
             if has_adversary:
-                adv, _ = loss.loss_adversary(batch)
+                adv, _ = loss.loss_adversary(batch, diagnostics=False)
                 grad_norms["adversary"] = self._step("loss_adversary", adv, "adversary")
                 losses["loss_adversary"] = float(adv.detach())
         self.parts.updater.step()
