@@ -47,6 +47,10 @@ RMAAC with per-agent networks, as ``throughput.py --round-costs``):
   (``first_layer_own_slots(inplace=True)``, the package's) vs into a copy of it (the code before).
 * ``diagnostics``: the same rounds (default ``--algo rmaac``) with the losses' ``perturbation_size``
   diagnostic left out (``diagnostics=False``, what the Trainer passes) vs computed every step.
+* ``relu-min-abs``: M3DDPG update rounds (default ``--workload W2 --algo m3ddpg``) with
+  ``relu_pass`` taking each hidden pre-activation's ``min |z|`` as it is made and its later ReLUs
+  in place (the package's) vs keeping the pre-activations, out-of-place ReLUs and
+  ``certify_affine`` reading them afterwards (the code before it, kept here as the reference).
 * ``vs-plain``: not a switch but the reference: our W1 update round against the same round written
   as plain PyTorch (``plain_round.py`` at VMAS CN's sizes), side by side.
 
@@ -382,11 +386,52 @@ def _diagnostics(args, tmp):
                 (RMAACLoss, "loss_adversary", lambda self, td, diagnostics=True: adversary(self, td))], rounds)}
 
 
+def _relu_min_abs(args, tmp):
+    import torch
+
+    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP, ReluPass, _hidden_backward
+
+    def late_relu_pass(self, pre, *, with_grad=True, with_min_abs=True):  # the code before
+        names, params = self._relu_linears(), self.params
+        with torch.no_grad():
+            z, hidden, weights = pre, [pre], []
+            for name in names[1:]:
+                w, b = params.get((name, "weight")), params.get((name, "bias"))
+                weights.append(w)
+                h = torch.relu(z)
+                z = (torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2)) if w.ndim == 3
+                     else torch.nn.functional.linear(h, w, b))
+                hidden.append(z)
+            value = hidden.pop()
+            if not with_grad:
+                return ReluPass(value=value, grad_pre=None, activations=hidden, min_abs=None)
+            weights.insert(0, params.get((names[0], "weight")))
+            last = weights[-1]
+            first = last.expand(*value.shape[:-1], last.shape[-1]) if last.ndim == 2 else last.expand(-1, value.shape[-2], -1)
+            delta = _hidden_backward(None, weights, [torch.nn.ReLU] * len(hidden), hidden, first_product=first)
+        return ReluPass(value=value, grad_pre=delta, activations=hidden, min_abs=None)
+
+    def late_certify(self, relu, step_norm, start, stop):  # reads the kept pre-activations
+        with torch.no_grad():
+            ok = None
+            for z, reach in zip(relu.activations, self._affine_reach(start, stop)):
+                good = z.abs().amin(-1) > step_norm * reach
+                ok = good if ok is None else ok & good
+        return ok
+
+    rounds, n = _workload_rounds(args, tmp)
+    return {f"min |z| as made, ReLUs in place ({n} rounds)": _patched([], rounds),
+            f"pre-activations kept, certified after ({n} rounds)": _patched([
+                (FusedMultiAgentMLP, "relu_pass", late_relu_pass),
+                (FusedMultiAgentMLP, "certify_affine", late_certify)], rounds)}
+
+
 MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row,
          "own-slots": _own_slots, "direct-adversary": _direct_adversary, "relu-plan": _relu_plan,
          "packed-storage": _packed_storage, "records": _records, "traj-ids": _traj_ids,
          "aliases": _aliases, "vs-plain": _vs_plain, "inplace-act": _inplace_act, "own-slot-add": _own_slot_add,
-         "own-slot-inplace": _own_slot_inplace, "diagnostics": _diagnostics}
+         "own-slot-inplace": _own_slot_inplace, "diagnostics": _diagnostics,
+         "relu-min-abs": _relu_min_abs}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -402,7 +447,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if args.algo is None:
-        args.algo = "rmaac" if args.mode in ("own-slots", "own-slot-inplace", "diagnostics") else "maddpg"
+        args.algo = "rmaac" if args.mode in ("own-slots", "own-slot-inplace", "diagnostics") else \
+            "m3ddpg" if args.mode == "relu-min-abs" else "maddpg"
     if args.blocks < 1 or args.per < 1 or args.fill < 1:
         print("switches: error: --blocks, --per and --fill must be >= 1", file=sys.stderr)
         return 2

@@ -413,6 +413,29 @@ def test_relu_pass_gives_autograds_value_and_input_gradient_and_a_sound_affine_c
             assert (moved - linear).abs().max() > 1e-2
 
 
+def test_relu_pass_keeps_the_callers_pre_activation_and_takes_min_abs_before_the_relus():
+    torch.manual_seed(6)
+    net = FusedMultiAgentMLP(n_agent_inputs=12, n_agent_outputs=1, n_agents=3, centralized=False,
+                             share_params=False, depth=3, num_cells=[16, 16, 8], activation_class=torch.nn.ReLU)
+    pre = net.first_layer_block(torch.randn(40, 3, 12), 0, 12, bias=True, agent_major=True)
+    kept = pre.clone()
+    relu = net.relu_pass(pre)
+    assert torch.equal(pre, kept)  # the caller's: its ReLU is out of place
+    # the pre-activations by hand, for their min |z| and the activations
+    zs, h = [kept], kept
+    for idx, name in enumerate(net._relu_linears()[1:]):
+        w, b = net.params.get((name, "weight")), net.params.get((name, "bias"))
+        h = torch.baddbmm(b.unsqueeze(-2), h.relu(), w.transpose(-1, -2))
+        zs.append(h)
+    for z, low, act in zip(zs[:-1], relu.min_abs, relu.activations):
+        assert torch.equal(low, z.abs().amin(-1)) and torch.equal(act, z.relu())
+    assert torch.equal(relu.value, zs[-1])
+    bare = net.relu_pass(pre, with_min_abs=False)
+    assert bare.min_abs is None and torch.equal(bare.grad_pre, relu.grad_pre)
+    with pytest.raises(ValueError, match="with_min_abs=True"):
+        net.certify_affine(bare, torch.tensor(1e-3), 4, 12)
+
+
 def test_relu_pass_refuses_a_net_that_is_not_piecewise_linear():
     net = FusedMultiAgentMLP(n_agent_inputs=4, n_agent_outputs=1, n_agents=2, centralized=False,
                              share_params=False, depth=2, num_cells=[8, 8], activation_class=torch.nn.Tanh)

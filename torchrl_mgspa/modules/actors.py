@@ -269,7 +269,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         """Whether :meth:`relu_pass` applies: a fused ``Linear (ReLU Linear)*`` stack with one output."""
         return self._relu_linears() is not None
 
-    def relu_pass(self, pre: torch.Tensor, *, with_grad: bool = True) -> ReluPass:
+    def relu_pass(self, pre: torch.Tensor, *, with_grad: bool = True, with_min_abs: bool = True) -> ReluPass:
         """Output and input gradient of the network from its first layer's pre-activation, by hand.
 
         Everything here is AGENT-MAJOR: ``pre`` is ``(n_agents, B, H)`` (as
@@ -280,32 +280,40 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         closed form (:class:`~torchrl_mgspa.objectives.M3DDPGLoss`). Runs under ``no_grad``; only
         kernels that are fast on CPU here (``threshold_backward`` is ReLU's own backward; a bool
         mask or ``torch.where`` with a scalar is 5-15× slower at these sizes). ``with_grad=False``
-        leaves ``grad_pre`` None (the forward only).
+        leaves ``grad_pre`` None (the forward only); ``with_min_abs=False`` leaves ``min_abs`` None
+        (no :meth:`certify_affine` on it).
+
+        Each hidden pre-activation's ``min_k |z_k|`` (all :meth:`certify_affine` needs of it) is
+        taken the moment it is made, while it is still in the cache, and then every ReLU after the
+        first overwrites its own fresh pre-activation (the first one's is the caller's ``pre``);
+        the backward's masks come from the activations, positive exactly where their inputs are.
         """
         names = self._relu_linears()
         if names is None:
             raise ValueError("relu_pass needs a fused Linear/ReLU stack with one output (see is_piecewise_linear)")
         params = self.params
         with torch.no_grad():
-            z, hidden, weights = pre, [pre], []
+            z, activations, min_abs, weights = pre, [], [] if with_min_abs else None, []
             for name in names[1:]:
                 w, b = params.get((name, "weight")), params.get((name, "bias"))
                 weights.append(w)
-                h = torch.relu(z)
+                if with_min_abs:
+                    min_abs.append(z.abs().amin(-1))
+                h = torch.relu(z) if z is pre else z.relu_()
+                activations.append(h)
                 z = (torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2)) if w.ndim == 3
                      else torch.nn.functional.linear(h, w, b))
-                hidden.append(z)
-            value = hidden.pop()
+            value = z
             if not with_grad:
-                return ReluPass(value=value, grad_pre=None, hidden=hidden)
+                return ReluPass(value=value, grad_pre=None, activations=activations, min_abs=min_abs)
             weights.insert(0, params.get((names[0], "weight")))
             # ReLU's derivative from the sign of its input, 0 at 0 as autograd's. The output is one
             # unit, so the cotangent 1 times the last weight is that weight in every row: an expand,
             # not a (n, B, 1) @ (n, 1, H) product (a K=1 matmul costs ~2.5x the expand's consumer).
             last = weights[-1]
             first = last.expand(*value.shape[:-1], last.shape[-1]) if last.ndim == 2 else last.expand(-1, value.shape[-2], -1)
-            delta = _hidden_backward(None, weights, [nn.ReLU] * len(hidden), hidden, first_product=first)
-        return ReluPass(value=value, grad_pre=delta, hidden=hidden)
+            delta = _hidden_backward(None, weights, [nn.ReLU] * len(activations), activations, first_product=first)
+        return ReluPass(value=value, grad_pre=delta, activations=activations, min_abs=min_abs)
 
     def input_gradient(self, grad_pre: torch.Tensor, start: int, stop: int) -> torch.Tensor:
         """``∂output/∂x[..., start:stop]``, agent-major ``(n, B, stop - start)``, from :meth:`relu_pass`'s ``grad_pre``."""
@@ -365,10 +373,12 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         and the gradient is unchanged, exactly. ``step_norm`` broadcasts to ``(n, B)`` (e.g. ``(n,
         1)``). Returns a bool ``(n, B)``; False is conservative, never wrong.
         """
+        if relu.min_abs is None:
+            raise ValueError("certify_affine needs a relu_pass made with with_min_abs=True")
         with torch.no_grad():
             ok = None
-            for z, reach in zip(relu.hidden, self._affine_reach(start, stop)):
-                good = z.abs().amin(-1) > step_norm * reach  # (n, B)
+            for low, reach in zip(relu.min_abs, self._affine_reach(start, stop)):
+                good = low > step_norm * reach  # (n, B)
                 ok = good if ok is None else ok & good
         return ok
 
@@ -449,11 +459,15 @@ def _hidden_backward(g: torch.Tensor | None, weights: list[torch.Tensor], acts: 
 @dataclass(frozen=True)
 class ReluPass:
     """What :meth:`FusedMultiAgentMLP.relu_pass` returns, agent-major: ``value`` ``(n, B, 1)``,
-    ``grad_pre`` (``∂value/∂pre``, ``(n, B, H)``; None from ``relu_pass(..., with_grad=False)``) and ``hidden`` (the hidden pre-activations, ``(n, B, H_l)`` each)."""
+    ``grad_pre`` (``∂value/∂pre``, ``(n, B, H)``; None from ``relu_pass(..., with_grad=False)``),
+    ``activations`` (the hidden layers' ReLU outputs, ``(n, B, H_l)`` each) and ``min_abs`` (per
+    hidden layer, ``min_k |z_k|`` of its pre-activation z, ``(n, B)``; None from
+    ``relu_pass(..., with_min_abs=False)``)."""
 
     value: torch.Tensor
     grad_pre: torch.Tensor | None
-    hidden: list[torch.Tensor]
+    activations: list[torch.Tensor]
+    min_abs: list[torch.Tensor] | None
 
 
 @dataclass(frozen=True)

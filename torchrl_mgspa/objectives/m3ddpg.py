@@ -247,7 +247,7 @@ class M3DDPGLoss(MADDPGLoss):
                 idx = (~certified).nonzero().squeeze(-1)
                 self.closed_form_counts["recomputed"] += idx.numel()
                 moved = net.first_layer_block(delta.index_select(0, idx), start, stop, bias=False, agent_major=True)
-                exact = net.relu_pass(pre.index_select(1, idx) + moved, with_grad=own is not None)
+                exact = net.relu_pass(pre.index_select(1, idx) + moved, with_grad=own is not None, with_min_abs=False)
                 q = q.index_copy(0, idx, exact.value.transpose(0, 1))
                 if own is not None:
                     g_exact = net.input_gradient(exact.grad_pre, start, stop).transpose(0, 1)
