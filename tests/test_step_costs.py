@@ -74,10 +74,13 @@ def test_switches_time_both_variants_of_every_mode(capsys):
 
     real_plan, real_activate = FusedMultiAgentMLP._relu_linears, actors._activate
     real_critic = (CentralisedCritic.forward, CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots)
+    real_net = (FusedMultiAgentMLP.first_layer_own_slots, FusedMultiAgentMLP.relu_pass, FusedMultiAgentMLP.certify_affine)
+    real_rmaac = (rmaac.RMAACLoss.loss_actor_and_adversary, rmaac.RMAACLoss.loss_adversary)
     for mode, extra in (("direct-actor", []), ("vmas-step", []), ("vmas-rng", []), ("shared-row", []),
                         ("own-slots", []), ("direct-adversary", []), ("relu-plan", []),
                         ("packed-storage", ["--fill", "3000"]), ("records", []), ("traj-ids", []),
-                        ("aliases", ["--fill", "3000"]), ("vs-plain", []), ("inplace-act", []), ("own-slot-add", [])):
+                        ("aliases", ["--fill", "3000"]), ("vs-plain", []), ("inplace-act", []), ("own-slot-add", []),
+                        ("own-slot-inplace", []), ("diagnostics", []), ("relu-min-abs", [])):
         assert switches.main([mode, "--blocks", "1", "--per", "1", "--json", *extra]) == 0
         r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert r["mode"] == mode and len(r["results"]) == 2
@@ -86,6 +89,9 @@ def test_switches_time_both_variants_of_every_mode(capsys):
     assert FusedMultiAgentMLP._relu_linears is real_plan and actors._activate is real_activate
     assert (CentralisedCritic.forward, CentralisedCritic.own_slot_static,
             CentralisedCritic.forward_with_own_slots) == real_critic
+    assert (FusedMultiAgentMLP.first_layer_own_slots, FusedMultiAgentMLP.relu_pass,
+            FusedMultiAgentMLP.certify_affine) == real_net
+    assert (rmaac.RMAACLoss.loss_actor_and_adversary, rmaac.RMAACLoss.loss_adversary) == real_rmaac
     assert switches.main(["aliases", "--fill", "0"]) == 2
 
 
