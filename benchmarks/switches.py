@@ -51,6 +51,9 @@ RMAAC with per-agent networks, as ``throughput.py --round-costs``):
   ``relu_pass`` taking each hidden pre-activation's ``min |z|`` as it is made and its later ReLUs
   in place (the package's) vs keeping the pre-activations, out-of-place ReLUs and
   ``certify_affine`` reading them afterwards (the code before it, kept here as the reference).
+* ``m3ddpg-own-slot-add``: M3DDPG update rounds (default ``--workload W2 --algo m3ddpg``) with the
+  closed form's own-slot product added to the first-layer part inside the batched matmul
+  (``first_layer_own_slots(add_to=...)``, the package's) vs a product, then an add (the code before).
 * ``vs-plain``: not a switch but the reference: our W1 update round against the same round written
   as plain PyTorch (``plain_round.py`` at VMAS CN's sizes), side by side.
 
@@ -426,12 +429,27 @@ def _relu_min_abs(args, tmp):
                 (FusedMultiAgentMLP, "certify_affine", late_certify)], rounds)}
 
 
+def _m3ddpg_own_slot_add(args, tmp):
+    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+
+    package = FusedMultiAgentMLP.first_layer_own_slots
+
+    def product_then_add(self, x, start, *, agent_major=False, add_to=None, inplace=False):  # the code before
+        out = package(self, x, start, agent_major=agent_major)
+        return out if add_to is None else add_to + out
+
+    rounds, n = _workload_rounds(args, tmp)
+    return {f"own slot added in the matmul ({n} rounds)": _patched([], rounds),
+            f"product, then add ({n} rounds)": _patched([(FusedMultiAgentMLP, "first_layer_own_slots",
+                                                          product_then_add)], rounds)}
+
+
 MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row,
          "own-slots": _own_slots, "direct-adversary": _direct_adversary, "relu-plan": _relu_plan,
          "packed-storage": _packed_storage, "records": _records, "traj-ids": _traj_ids,
          "aliases": _aliases, "vs-plain": _vs_plain, "inplace-act": _inplace_act, "own-slot-add": _own_slot_add,
          "own-slot-inplace": _own_slot_inplace, "diagnostics": _diagnostics,
-         "relu-min-abs": _relu_min_abs}
+         "relu-min-abs": _relu_min_abs, "m3ddpg-own-slot-add": _m3ddpg_own_slot_add}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -448,7 +466,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.algo is None:
         args.algo = "rmaac" if args.mode in ("own-slots", "own-slot-inplace", "diagnostics") else \
-            "m3ddpg" if args.mode == "relu-min-abs" else "maddpg"
+            "m3ddpg" if args.mode in ("relu-min-abs", "m3ddpg-own-slot-add") else "maddpg"
     if args.blocks < 1 or args.per < 1 or args.fill < 1:
         print("switches: error: --blocks, --per and --fill must be >= 1", file=sys.stderr)
         return 2

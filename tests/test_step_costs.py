@@ -80,7 +80,8 @@ def test_switches_time_both_variants_of_every_mode(capsys):
                         ("own-slots", []), ("direct-adversary", []), ("relu-plan", []),
                         ("packed-storage", ["--fill", "3000"]), ("records", []), ("traj-ids", []),
                         ("aliases", ["--fill", "3000"]), ("vs-plain", []), ("inplace-act", []), ("own-slot-add", []),
-                        ("own-slot-inplace", []), ("diagnostics", []), ("relu-min-abs", [])):
+                        ("own-slot-inplace", []), ("diagnostics", []), ("relu-min-abs", []),
+                        ("m3ddpg-own-slot-add", [])):
         assert switches.main([mode, "--blocks", "1", "--per", "1", "--json", *extra]) == 0
         r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert r["mode"] == mode and len(r["results"]) == 2

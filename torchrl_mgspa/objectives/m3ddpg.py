@@ -216,8 +216,9 @@ class M3DDPGLoss(MADDPGLoss):
             pre = None if own is None else self._cached_first_layer(g, "joint_agent_major", td, in_keys, shared)
             pre = shared() if pre is None else pre
             if own is not None:  # row i's own slot: π_i(o_i) instead of the buffer's a_i
-                pre = pre + net.first_layer_own_slots(own - actions[own_key], critic.column_offset(own_key),
-                                                      agent_major=True)
+                # (added inside the batched matmul: no temporary for the product; pre may be the cache's)
+                pre = net.first_layer_own_slots(own - actions[own_key], critic.column_offset(own_key),
+                                                agent_major=True, add_to=pre)
             relu = net.relu_pass(pre)
             grad = net.input_gradient(relu.grad_pre, start, stop).transpose(0, 1).contiguous()  # (B, n_g, A)
             # The attack of minimax_actions, per action block: a_j += ε_j · normalize(−∇_{a_j} q_i).
