@@ -54,10 +54,6 @@ RMAAC with per-agent networks, as ``throughput.py --round-costs``):
 * ``m3ddpg-own-slot-add``: M3DDPG update rounds (default ``--workload W2 --algo m3ddpg``) with the
   closed form's own-slot product added to the first-layer part inside the batched matmul
   (``first_layer_own_slots(add_to=...)``, the package's) vs a product, then an add (the code before).
-* ``attack-value``: M3DDPG update rounds (default ``--workload W2 --algo m3ddpg``) with the closed
-  form's attacked value q − Σ_j ε_j‖∇_j q‖ from one norm per block (``_attacked_value``, the
-  package's) vs q + Σ ∇q·Δ from Δ made for every sample on a batch-major copy of ∇q (the code
-  before it, kept here as the reference).
 * ``vs-plain``: not a switch but the reference: our W1 update round against the same round written
   as plain PyTorch (``plain_round.py`` at VMAS CN's sizes), side by side.
 
@@ -448,30 +444,12 @@ def _m3ddpg_own_slot_add(args, tmp):
                                                           product_then_add)], rounds)}
 
 
-def _attack_value(args, tmp):
-    import torch
-
-    from torchrl_mgspa.objectives.m3ddpg import M3DDPGLoss
-
-    def from_delta(self, g, value, grad, blocks):  # the code before
-        rows = grad.transpose(0, 1).contiguous()  # (B, n_g, A)
-        deltas = [self._attack_step(g, h, rows[..., o:o + n_h * d].unflatten(-1, (n_h, d))).flatten(-2)
-                  for o, n_h, d, h in blocks]
-        delta = deltas[0] if len(deltas) == 1 else torch.cat(deltas, -1)
-        return value.transpose(0, 1) + (rows * delta).sum(-1, keepdim=True)
-
-    rounds, n = _workload_rounds(args, tmp)
-    return {f"q - sum eps |grad| ({n} rounds)": _patched([], rounds),
-            f"q + grad . delta ({n} rounds)": _patched([(M3DDPGLoss, "_attacked_value", from_delta)], rounds)}
-
-
 MODES = {"direct-actor": _direct_actor, "vmas-step": _vmas_step, "vmas-rng": _vmas_rng, "shared-row": _shared_row,
          "own-slots": _own_slots, "direct-adversary": _direct_adversary, "relu-plan": _relu_plan,
          "packed-storage": _packed_storage, "records": _records, "traj-ids": _traj_ids,
          "aliases": _aliases, "vs-plain": _vs_plain, "inplace-act": _inplace_act, "own-slot-add": _own_slot_add,
          "own-slot-inplace": _own_slot_inplace, "diagnostics": _diagnostics,
-         "relu-min-abs": _relu_min_abs, "m3ddpg-own-slot-add": _m3ddpg_own_slot_add,
-         "attack-value": _attack_value}
+         "relu-min-abs": _relu_min_abs, "m3ddpg-own-slot-add": _m3ddpg_own_slot_add}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -488,7 +466,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.algo is None:
         args.algo = "rmaac" if args.mode in ("own-slots", "own-slot-inplace", "diagnostics") else \
-            "m3ddpg" if args.mode in ("relu-min-abs", "m3ddpg-own-slot-add", "attack-value") else "maddpg"
+            "m3ddpg" if args.mode in ("relu-min-abs", "m3ddpg-own-slot-add") else "maddpg"
     if args.blocks < 1 or args.per < 1 or args.fill < 1:
         print("switches: error: --blocks, --per and --fill must be >= 1", file=sys.stderr)
         return 2

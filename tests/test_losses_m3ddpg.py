@@ -225,20 +225,3 @@ def test_closed_form_falls_back_for_a_critic_that_is_not_piecewise_linear():
     torch.testing.assert_close(fast.loss_actor(td)[0], slow.loss_actor(td)[0])
     torch.testing.assert_close(fast.loss_value(td)[0], slow.loss_value(td)[0])
     assert fast.closed_form_counts["samples"] == 0
-
-
-def test_attacked_value_is_the_value_plus_the_gradient_times_the_attack():
-    """q − Σ_j ε_j ‖∇_j q‖ (one norm per block) is q + ∇q·Δ with Δ from _attack_step, per row."""
-    loss, _ = _pair(epsilon_opponent=0.3, epsilon_team=0.05)
-    torch.manual_seed(1)
-    n_g, batch, blocks, width = 2, 7, [(0, 1, 5, "adversary"), (5, 2, 5, "agent")], 15
-    value, grad = torch.randn(n_g, batch, 1), torch.randn(n_g, batch, width)
-    grad[0, 0, 5:10] = 0.0  # a zero block: no attack, no change
-    rows = grad.transpose(0, 1)
-    delta = torch.cat([loss._attack_step("agent", h, rows[..., o:o + n_h * d].unflatten(-1, (n_h, d))).flatten(-2)
-                       for o, n_h, d, h in blocks], -1)
-    expect = value.transpose(0, 1) + (rows * delta).sum(-1, keepdim=True)
-    got = loss._attacked_value("agent", value, grad, blocks)
-    assert got.shape == (batch, n_g, 1)
-    torch.testing.assert_close(got, expect, rtol=1e-6, atol=1e-6)
-    assert (got <= value.transpose(0, 1) + 1e-6).all()  # the attack never raises the value

@@ -76,15 +76,12 @@ def test_switches_time_both_variants_of_every_mode(capsys):
     real_critic = (CentralisedCritic.forward, CentralisedCritic.own_slot_static, CentralisedCritic.forward_with_own_slots)
     real_net = (FusedMultiAgentMLP.first_layer_own_slots, FusedMultiAgentMLP.relu_pass, FusedMultiAgentMLP.certify_affine)
     real_rmaac = (rmaac.RMAACLoss.loss_actor_and_adversary, rmaac.RMAACLoss.loss_adversary)
-    from torchrl_mgspa.objectives.m3ddpg import M3DDPGLoss
-
-    real_attack = M3DDPGLoss._attacked_value
     for mode, extra in (("direct-actor", []), ("vmas-step", []), ("vmas-rng", []), ("shared-row", []),
                         ("own-slots", []), ("direct-adversary", []), ("relu-plan", []),
                         ("packed-storage", ["--fill", "3000"]), ("records", []), ("traj-ids", []),
                         ("aliases", ["--fill", "3000"]), ("vs-plain", []), ("inplace-act", []), ("own-slot-add", []),
                         ("own-slot-inplace", []), ("diagnostics", []), ("relu-min-abs", []),
-                        ("m3ddpg-own-slot-add", []), ("attack-value", [])):
+                        ("m3ddpg-own-slot-add", [])):
         assert switches.main([mode, "--blocks", "1", "--per", "1", "--json", *extra]) == 0
         r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert r["mode"] == mode and len(r["results"]) == 2
@@ -96,7 +93,6 @@ def test_switches_time_both_variants_of_every_mode(capsys):
     assert (FusedMultiAgentMLP.first_layer_own_slots, FusedMultiAgentMLP.relu_pass,
             FusedMultiAgentMLP.certify_affine) == real_net
     assert (rmaac.RMAACLoss.loss_actor_and_adversary, rmaac.RMAACLoss.loss_adversary) == real_rmaac
-    assert M3DDPGLoss._attacked_value is real_attack
     assert switches.main(["aliases", "--fill", "0"]) == 2
 
 

@@ -220,22 +220,24 @@ class M3DDPGLoss(MADDPGLoss):
                 pre = net.first_layer_own_slots(own - actions[own_key], critic.column_offset(own_key),
                                                 agent_major=True, add_to=pre)
             relu = net.relu_pass(pre)
-            grad = net.input_gradient(relu.grad_pre, start, stop)  # agent-major (n_g, B, A)
-            # The attack of minimax_actions, per action block (columns offset:offset + n_h·d, group h).
-            offset, own_at, step_sq, blocks = 0, None, 0.0, []
+            grad = net.input_gradient(relu.grad_pre, start, stop).transpose(0, 1).contiguous()  # (B, n_g, A)
+            # The attack of minimax_actions, per action block: a_j += ε_j · normalize(−∇_{a_j} q_i).
+            deltas, offset, own_at, step_sq = [], 0, None, 0.0
             for k in keys:
                 n_h, d = shapes[k]
+                g_k = grad[..., offset:offset + n_h * d].unflatten(-1, (n_h, d))
+                deltas.append(self._attack_step(g, groups_of[k], g_k).flatten(-2))
                 # (n_g,): the bound Σ_j ε_j² on ‖Δ‖² of each row's attack (a constant of the loss)
-                step_sq = step_sq + self._step_sq(g, groups_of[k], n_g, n_h, grad)
-                blocks.append((offset, n_h, d, groups_of[k]))
+                step_sq = step_sq + self._step_sq(g, groups_of[k], n_g, n_h, g_k)
                 if k == own_key:
                     own_at = (offset, d)
                 offset += n_h * d
-            q = self._attacked_value(g, relu.value, grad, blocks)  # (B, n_g, 1)
+            delta = deltas[0] if len(deltas) == 1 else torch.cat(deltas, -1)  # (B, n_g, A)
+            q = relu.value.transpose(0, 1) + (grad * delta).sum(-1, keepdim=True)  # (B, n_g, 1)
 
             def own_slots(g_cols: torch.Tensor) -> torch.Tensor:  # row i's gradient in ITS slot, (B, n_g, d)
-                o, d = own_at  # agent-major (n_g, B, A) in: row i's columns of slot i
-                return g_cols[..., o:o + n_g * d].unflatten(-1, (n_g, d)).diagonal(dim1=0, dim2=2).movedim(-1, -2)
+                o, d = own_at
+                return g_cols[..., o:o + n_g * d].unflatten(-1, (n_g, d)).diagonal(dim1=-3, dim2=-2).movedim(-1, -2)
 
             g_own = own_slots(grad) if own is not None else None
             # ‖Δ‖ of row i is at most √Σ_j ε_j² (each block is a unit direction times ε_j, or 0).
@@ -245,37 +247,16 @@ class M3DDPGLoss(MADDPGLoss):
                 # Near an activation boundary: evaluate those samples at the attacked point itself.
                 idx = (~certified).nonzero().squeeze(-1)
                 self.closed_form_counts["recomputed"] += idx.numel()
-                rows = grad.index_select(1, idx).transpose(0, 1)  # (m, n_g, A)
-                deltas = [self._attack_step(g, h, rows[..., o:o + n_h * d].unflatten(-1, (n_h, d))).flatten(-2)
-                          for o, n_h, d, h in blocks]
-                delta = deltas[0] if len(deltas) == 1 else torch.cat(deltas, -1)  # (m, n_g, A)
-                moved = net.first_layer_block(delta, start, stop, bias=False, agent_major=True)
+                moved = net.first_layer_block(delta.index_select(0, idx), start, stop, bias=False, agent_major=True)
                 exact = net.relu_pass(pre.index_select(1, idx) + moved, with_grad=own is not None, with_min_abs=False)
                 q = q.index_copy(0, idx, exact.value.transpose(0, 1))
                 if own is not None:
-                    g_exact = net.input_gradient(exact.grad_pre, start, stop)
+                    g_exact = net.input_gradient(exact.grad_pre, start, stop).transpose(0, 1)
                     g_own = g_own.index_copy(0, idx, own_slots(g_exact))
             q = q.reshape(*batch, n_g, 1)
             if g_own is not None:
                 g_own = g_own.reshape(*batch, n_g, g_own.shape[-1])
         return q, g_own
-
-    def _attacked_value(self, g: str, value: torch.Tensor, grad: torch.Tensor, blocks: list) -> torch.Tensor:
-        """q_i at the attacked actions on the affine piece, ``(B, n_g, 1)``, from the agent-major
-        value ``(n_g, B, 1)`` and gradient ``(n_g, B, A)`` at the unattacked ones; ``blocks``: the
-        action blocks' ``(offset, n_h, d, group)``.
-
-        The attack is a_j += Δ_j = ε_j · normalize(−∇_{a_j} q_i), so q_i(a + Δ) = q_i(a) + Σ_j ∇_j·Δ_j
-        = q_i(a) − Σ_j ε_j ‖∇_j‖: one norm per block and a K=n_h product, without Δ itself (which
-        :meth:`_closed_form_attack` makes only for the samples it re-evaluates). Where ‖∇_j‖ < 1e-12
-        Δ's normaliser is clamped and ∇_j·Δ_j would be −ε_j‖∇_j‖²/1e-12 instead; both are ≈ 0.
-        """
-        q = value
-        for offset, n_h, d, h in blocks:
-            g_k = grad[..., offset:offset + n_h * d].unflatten(-1, (n_h, d))  # (n_g, B, n_h, d)
-            # (n_g, n_h, 1): −ε_j, 0 where j is i
-            q = torch.baddbmm(q, g_k.norm(dim=-1), self._neg_step(g, h, grad.shape[0], n_h, g_k))
-        return q.transpose(0, 1)
 
     def _step_sq(self, g: str, h: str, n_g: int, n_h: int, like: torch.Tensor) -> torch.Tensor:
         """``Σ_j ε_j²`` over group h's agents j for every critic row of group g, ``(n_g,)``; cached as
