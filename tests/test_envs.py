@@ -21,6 +21,7 @@ from torchrl_mgspa.envs import (
     resolve_scenario,
     scenario_info,
 )
+from torchrl_mgspa.envs.scenarios import _installed_mpe2_modules, mpe2_module_name
 
 NAMED = list_scenarios()
 MODULES = ["simple_crypto_v3", "simple_world_comm_v3"]  # bare mpe2 module names, VMAS ports exist
@@ -33,9 +34,29 @@ def _groups(env) -> list[str]:
 
 def test_table_has_the_papers_names_and_the_larger_variants():
     assert set(NAMED) == {"cc", "cn", "pd", "ka", "pp", "nc", "pp+", "cn+", "pd+", "ka+"}
-    assert SCENARIOS["cn"].mpe2_module == "simple_spread_v3"
-    assert SCENARIOS["cc"].mpe2_module == "simple_reference_v3"
-    assert SCENARIOS["nc"].mpe2_module == "simple_speaker_listener_v4"
+    assert SCENARIOS["cn"].mpe2_module == "simple_spread"
+    assert SCENARIOS["cc"].mpe2_module == "simple_reference"
+    assert SCENARIOS["nc"].mpe2_module == "simple_speaker_listener"
+
+
+def test_table_modules_resolve_to_the_installed_mpe2_release():
+    # mpe2 1.1 has simple_spread_v3 / simple_tag_v3, mpe2 1.2 simple_spread_v4 / simple_tag_v4.
+    installed = _installed_mpe2_modules()
+    for spec in SCENARIOS.values():
+        name = spec.based_on_name or spec.mpe2_module_name
+        assert name in installed and name.rsplit("_v", 1)[0] == (spec.based_on or spec.mpe2_module)
+    newest = max((m for m in installed if m.startswith("simple_spread_v")), key=lambda m: int(m.rsplit("_v", 1)[1]))
+    assert SCENARIOS["cn"].mpe2_module_name == newest == mpe2_module_name("simple_spread")
+    assert mpe2_module_name("simple_spread_v1") == "simple_spread_v1"  # explicit versions are taken as written
+    with pytest.raises(ValueError, match="no module simple_nothing_v<N>"):
+        mpe2_module_name("simple_nothing")
+
+
+def test_a_versioned_name_the_installed_mpe2_lacks_names_the_one_it_has():
+    installed = mpe2_module_name("simple_spread")
+    other = "simple_spread_v3" if installed != "simple_spread_v3" else "simple_spread_v4"
+    with pytest.raises(ValueError, match=rf"unknown scenario '{other}' \(the installed mpe2 has {installed} instead\)"):
+        resolve_scenario(other)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -172,7 +193,7 @@ def test_group_map_from_names():
         (dict(scenario="cn", backend="vmas", num_envs=0), "num_envs"),
         (dict(scenario="ka+", num_good=0), "num_good"),
         (dict(scenario="ka+", backend="vmas", num_adversaries=0), "num_adversaries"),
-        (dict(scenario="simple_formation_v1", backend="vmas"), "VMAS"),
+        (dict(scenario=mpe2_module_name("simple_formation"), backend="vmas"), "VMAS"),
         (dict(scenario="simple_nothing_v9"), "scenario"),
     ],
 )
@@ -207,7 +228,7 @@ def test_cli_json_lists_every_scenario_with_computed_sizes(capsys):
     rows = {r["name"]: r for r in doc["scenarios"]}
     assert list(rows) == NAMED
     for name, row in rows.items():
-        assert row["mpe2_module"] == SCENARIOS[name].mpe2_module
+        assert row["mpe2_module"] == SCENARIOS[name].mpe2_module_name
         for backend in BACKENDS:
             groups = row["backends"][backend]["groups"]
             assert groups == {g: i.as_dict() for g, i in scenario_info(name, backend).items()}

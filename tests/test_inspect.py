@@ -12,7 +12,7 @@ import pytest
 from torchrl_mgspa.cli import main
 from torchrl_mgspa.loggers import MCAPLogger, episode_record, update_record
 
-CONFIG = {"algorithm": "rmaac", "scenario": "simple_tag_v3", "eps": 0.1}
+CONFIG = {"algorithm": "rmaac", "scenario": "pp", "eps": 0.1}
 GROUPS = {"adversary": ["adversary_0", "adversary_1"], "agent": ["agent_0"]}
 N_EP, N_UP = 12, 7
 

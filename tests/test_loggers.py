@@ -230,10 +230,13 @@ def test_episode_record_from_tensordict(norm):
 
 
 # ----------------------------------------------------------------------------- trajectories
-@pytest.mark.parametrize("scenario,kwargs", [("simple_spread_v3", {"N": 3}), ("simple_tag_v3", {})])
+@pytest.mark.parametrize("scenario,kwargs", [("simple_spread", {"N": 3}), ("simple_tag", {})])
 def test_decode_positions_matches_mpe2_world(scenario, kwargs):
     import importlib
 
+    from torchrl_mgspa.envs.scenarios import mpe2_module_name
+
+    scenario = mpe2_module_name(scenario)
     env = importlib.import_module(f"mpe2.{scenario}").parallel_env(continuous_actions=True, max_cycles=25, **kwargs)
     obs, _ = env.reset(seed=3)
     for _ in range(3):  # move away from the reset state
@@ -517,19 +520,21 @@ def test_ignored_signal_stays_ignored(tmp_path):
 
 
 def test_trajectory_record_from_tensordict_matches_dict_version():
-    from mpe2 import simple_spread_v3
+    import importlib
 
+    from torchrl_mgspa.envs.scenarios import mpe2_module_name
     from torchrl_mgspa.loggers import trajectory_record_from_tensordict
 
-    env = simple_spread_v3.parallel_env(continuous_actions=True, max_cycles=25, N=3)
+    cn = mpe2_module_name("simple_spread")
+    env = importlib.import_module(f"mpe2.{cn}").parallel_env(continuous_actions=True, max_cycles=25, N=3)
     obs, _ = env.reset(seed=1)
     env.close()
     names = list(env.possible_agents)
     true = torch.stack([torch.as_tensor(obs[a]) for a in names])
     pert = true + 0.05 * torch.randn_like(true)
     td = TensorDict({"agent": {"observation": pert, "true_observation": true}}, batch_size=[])
-    got = trajectory_record_from_tensordict(td, episode=1, step=2, scenario="simple_spread_v3", groups=["agent"])
-    want = trajectory_record(episode=1, step=2, scenario="simple_spread_v3", agent_names=names,
+    got = trajectory_record_from_tensordict(td, episode=1, step=2, scenario=cn, groups=["agent"])
+    want = trajectory_record(episode=1, step=2, scenario=cn, agent_names=names,
                              true_obs={a: true[i].numpy() for i, a in enumerate(names)},
                              perceived_obs={a: pert[i].numpy() for i, a in enumerate(names)})
     assert got == want and got["perceived"]["agent_0"] != got["true"]

@@ -16,6 +16,7 @@ from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_mgspa.envs import SCENARIOS, MPE2VecEnv, make_env
+from torchrl_mgspa.envs.scenarios import mpe2_module_name
 from torchrl_mgspa.training.trainer import _env_rngs
 
 SPECS = ("full_observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec", "full_state_spec")
@@ -168,7 +169,7 @@ def test_vectorized_keyword_picks_the_env_and_rejects_non_bools():
         with pytest.raises(ValueError, match="vectorized must be True or False"):
             make_env("cn", num_envs=2, vectorized=bad)
     with pytest.raises(ValueError, match="num_envs"):
-        MPE2VecEnv("mpe2.simple_spread_v3", num_envs=0)
+        MPE2VecEnv(f"mpe2.{mpe2_module_name('simple_spread')}", num_envs=0)
 
 
 def test_scenario_keywords_reach_every_copy_and_bad_ones_are_refused():
@@ -254,8 +255,9 @@ def test_training_on_the_vectorised_env_resumes_bit_for_bit(tmp_path, monkeypatc
 # [-0.1, 1.1], so they mostly exercise the fallback through the wrappers; these use actions inside
 # the box (what the training policy sends) and check the direct step really ran.
 
-OTHER_MPE2_MODULES = ["collect_treasure_v1", "simple_v3", "simple_crypto_v3", "simple_formation_v1",
-                      "simple_line_v1", "simple_world_comm_v3"]
+# the installed mpe2's versions (mpe2 1.2 renamed simple_formation_v1 and simple_line_v1 to _v2)
+OTHER_MPE2_MODULES = [mpe2_module_name(m) for m in ("collect_treasure", "simple", "simple_crypto", "simple_formation",
+                                                    "simple_line", "simple_world_comm")]
 
 
 def inbox_actions(env, steps: int, *, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -335,6 +337,36 @@ def test_direct_step_leaves_the_wrapper_chain_in_the_state_the_chain_leaves(scen
     assert len(calls) == 2 * 30
 
 
+def test_success_on_the_last_cycle_ends_the_episode_as_the_installed_mpe2_does(monkeypatch):
+    # mpe2 1.1 lets the time limit win (truncated), mpe2 1.2 the success (terminated): the direct step
+    # must follow the installed release, so it is compared with the chain on that very cycle.
+    from torchrl_mgspa.envs.mpe2_vec import _SUCCESS_FIRST_BY_RELEASE, _mpe2_release
+
+    calls = count_direct_steps(monkeypatch)
+    direct, chain = (make_env("cn", num_envs=2, seed=2, max_steps=5) for _ in range(2))
+    chain._direct = False
+    for env in (direct, chain):
+        for i in range(2):
+            raw = env._envs[i].unwrapped
+            raw.scenario.is_terminal = functools.partial(lambda raw, world: raw.steps == 5, raw)
+    actions = inbox_actions(direct, 5, seed=1)
+    tds = [env.reset() for env in (direct, chain)]
+    for t in range(5):
+        steps = []
+        for n, env in enumerate((direct, chain)):
+            for g, act in actions.items():
+                tds[n].set((g, "action"), act[t].clone())
+            steps.append(env.step(tds[n])["next"])
+            tds[n] = steps[-1].clone()
+        assert_same(*steps)
+        for i in range(2):
+            assert chain_state(direct, i) == chain_state(chain, i), (t, i)
+    assert len(calls) == 2 * 5
+    success_first = _SUCCESS_FIRST_BY_RELEASE[_mpe2_release()]
+    assert steps[0]["terminated"].flatten().tolist() == [success_first] * 2
+    assert steps[0]["truncated"].flatten().tolist() == [not success_first] * 2
+
+
 def test_direct_step_state_at_an_episode_end_before_the_reset():
     direct, chain = (make_env("cn", num_envs=2, seed=0) for _ in range(2))
     chain._direct = False
@@ -391,8 +423,11 @@ def test_a_nan_action_is_refused_as_the_clip_wrapper_refuses_it():
 
 
 def test_other_wrapper_chains_are_stepped_through_the_wrappers():
-    import mpe2.simple_spread_v3 as cn
+    import importlib
+
     from mpe2._mpe_utils.simple_env import SimpleEnv
+
+    cn = importlib.import_module(f"mpe2.{mpe2_module_name('simple_spread')}")
 
     from torchrl_mgspa.envs.mpe2_vec import _direct_steppable
 

@@ -18,10 +18,10 @@ from torchrl_mgspa.transforms import StatePerturbation
 warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
 
 
-_SCENARIOS = {"simple_spread_v3": "cn", "simple_adversary_v3": "pd"}
+_SCENARIOS = {"simple_spread": "cn", "simple_adversary": "pd"}
 
 
-def _base(scenario: str = "simple_spread_v3", max_cycles: int = 25, **kw):
+def _base(scenario: str = "simple_spread", max_cycles: int = 25, **kw):
     # The package's factory: PettingZooWrapper over mpe2 with group-shaped done flags.
     return make_env(_SCENARIOS[scenario], max_steps=max_cycles, **kw)
 
@@ -77,7 +77,7 @@ def test_check_env_specs_single_group():
 
 
 def test_check_env_specs_multi_group_and_mpe_adversary_group_is_attacked():
-    base = _base("simple_adversary_v3")
+    base = _base("simple_adversary")
     advs = make_state_adversaries(base, 0.4)
     env = TransformedEnv(base, StatePerturbation(adversaries=advs, seed=0))
     check_env_specs(env)
@@ -92,7 +92,7 @@ def test_check_env_specs_multi_group_and_mpe_adversary_group_is_attacked():
 
 @pytest.mark.parametrize("attack", ["none", "random", "fixed-gaussian", "uniform", "laplace"])
 def test_fixed_attacks_pass_check_env_specs(attack):
-    env = TransformedEnv(_base("simple_adversary_v3"),
+    env = TransformedEnv(_base("simple_adversary"),
                          StatePerturbation({"agent": PerturbationSet(0.3)}, attack=attack, seed=0))
     check_env_specs(env)
     td = env.rollout(3)
@@ -315,7 +315,7 @@ def test_vmas_batched_env_is_perturbed_per_env_and_passes_specs():
 def test_history_transform_stacks_perturbed_frames_and_resets():
     from torchrl_mgspa.transforms import history_transform
 
-    base = _base("simple_adversary_v3", max_cycles=6)
+    base = _base("simple_adversary", max_cycles=6)
     advs = make_state_adversaries(base, 0.4, exploration_sigma=0.1)
     env = TransformedEnv(base, StatePerturbation(adversaries=advs, seed=0))
     env.append_transform(history_transform(["adversary", "agent"], 4))

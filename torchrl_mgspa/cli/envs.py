@@ -50,8 +50,8 @@ def _collect(names: list[str], backends: list[str]) -> list[dict]:
         entry = {
             "name": spec.name,
             "description": spec.description,
-            "mpe2_module": spec.mpe2_module,
-            "based_on": spec.based_on,
+            "mpe2_module": spec.mpe2_module_name,
+            "based_on": spec.based_on_name,
             "mpe2_kwargs": dict(spec.mpe2_kwargs),
             "vmas_scenario": spec.vmas_scenario,
             "vmas_kwargs": dict(spec.vmas_kwargs),

@@ -91,9 +91,9 @@ def _mpe2_kwargs(spec: ScenarioSpec, scenario_kwargs: dict) -> tuple[Any, dict]:
         if key in _RESERVED_MPE2:
             hint = "use max_steps" if key == "max_cycles" else "make_env sets it"
             raise ValueError(f"scenario keyword {key!r} is set by make_env ({hint}); allowed keywords for "
-                             f"{spec.mpe2_module}: {', '.join(allowed)}")
+                             f"{spec.mpe2_module_name}: {', '.join(allowed)}")
         if key not in params:
-            raise ValueError(f"unknown scenario keyword {key!r} for {spec.mpe2_module} (mpe2 backend); "
+            raise ValueError(f"unknown scenario keyword {key!r} for {spec.mpe2_module_name} (mpe2 backend); "
                              f"allowed: {', '.join(allowed)}")
     return module, kwargs
 

@@ -45,15 +45,35 @@ from torchrl.envs.utils import _aggregate_end_of_traj
 __all__ = ["MPE2VecEnv"]
 
 
+# mpe2 releases whose SimpleEnv.step the direct step reproduces, with the order in which the end of
+# a cycle is decided: 1.1 checks the time limit first (truncation wins), 1.2 checks the scenario's
+# success first (termination wins on the last cycle). Any other release steps through the chain
+# (correct by construction, only slower) until its step has been compared here.
+_SUCCESS_FIRST_BY_RELEASE = {(1, 1): False, (1, 2): True}
+
+
+def _mpe2_release() -> tuple[int, int] | None:
+    import mpe2
+
+    try:
+        major, minor = (int(x) for x in str(mpe2.__version__).split(".")[:2])
+    except (AttributeError, ValueError):
+        return None
+    return major, minor
+
+
 def _direct_steppable(par_env: Any) -> bool:
     """Whether one parallel step of ``par_env`` may be replaced by :meth:`MPE2VecEnv._direct_step`.
 
     True only for the exact chain mpe2's ``parallel_env`` builds for continuous actions,
     ``aec_to_parallel_wrapper(OrderEnforcingWrapper(ClipOutOfBoundsWrapper(SimpleEnv)))``, over a
     ``SimpleEnv`` whose ``step`` and reward bookkeeping are mpe2's / PettingZoo's own (a subclass may
-    override ``_execute_world_step``, ``observe`` or the scenario: those are called, not copied) and
-    that does not render.
+    override ``_execute_world_step``, ``observe`` or the scenario: those are called, not copied),
+    that does not render, and of an mpe2 release whose ``step`` the direct step was checked against
+    (``_SUCCESS_FIRST_BY_RELEASE``).
     """
+    if _mpe2_release() not in _SUCCESS_FIRST_BY_RELEASE:
+        return False
     from gymnasium.spaces import Box
     from mpe2._mpe_utils.simple_env import SimpleEnv
     from pettingzoo.utils.conversions import aec_to_parallel_wrapper
@@ -108,18 +128,19 @@ class MPE2VecEnv(EnvBase):
     agents.
 
     Args:
-        module: an mpe2 scenario module (``mpe2.simple_spread_v3``) or its import path.
+        module: an mpe2 scenario module (``mpe2.simple_spread_v3``; ``_v4`` in mpe2 1.2) or its import path.
 
     Keyword Args:
         num_envs: the number of copies (>= 1).
-        max_steps: episode length, mpe2's ``max_cycles``: the step that reaches it is ``truncated``.
+        max_steps: episode length, mpe2's ``max_cycles``: the step that reaches it is ``truncated``
+            (``terminated`` instead where the scenario succeeds on it under mpe2 1.2).
         seed: copy ``i`` is first reset with ``seed + i``; ``None``: unseeded.
         device: the device of the returned tensors (mpe2 itself runs in numpy).
         **scenario_kwargs: keywords of the module's ``parallel_env`` (e.g. ``N=4``).
 
     Examples:
-        >>> import mpe2.simple_spread_v3 as cn
-        >>> env = MPE2VecEnv(cn, num_envs=4, seed=0)
+        >>> from torchrl_mgspa.envs.scenarios import mpe2_module_name
+        >>> env = MPE2VecEnv(f"mpe2.{mpe2_module_name('simple_spread')}", num_envs=4, seed=0)
         >>> env.group_map
         {'agent': ['agent_0', 'agent_1', 'agent_2']}
         >>> env.rollout(25, break_when_any_done=False)["next", "agent", "reward"].shape
@@ -154,6 +175,7 @@ class MPE2VecEnv(EnvBase):
         self._make_layout()
         self._raws = [env.unwrapped for env in self._envs]
         self._direct = all(_direct_steppable(env) for env in self._envs)
+        self._success_first = _SUCCESS_FIRST_BY_RELEASE.get(_mpe2_release(), False)
         if self._direct:
             self._make_direct_layout(first.unwrapped)
 
@@ -387,7 +409,7 @@ class MPE2VecEnv(EnvBase):
         each in ``current_actions``, advances the agent selector (a full cycle leaves it where it
         was), clears the rewards after every agent but the last and, after the last, runs
         ``_execute_world_step``, counts the step and sets truncations (``steps >= max_cycles``) or
-        terminations (``scenario.is_terminal``). Each agent's ``_cumulative_rewards`` ends the cycle
+        terminations (``scenario.is_terminal``), in the installed release's order. Each agent's ``_cumulative_rewards`` ends the cycle
         at ``0 + reward`` and the chain reports rewards summed onto an int 0 (``defaultdict(int)``),
         so ``+ 0`` here too (it turns a -0.0 into 0.0 as the chain does). The actions reach mpe2 as
         the same numpy views; the caller has checked they are inside their Box, so the clip wrapper
@@ -403,7 +425,14 @@ class MPE2VecEnv(EnvBase):
             current[w] = actions[k][i, j]
         raw._execute_world_step()
         raw.steps += 1
-        if raw.steps >= raw.max_cycles:
+        if self._success_first:
+            if raw.scenario.is_terminal(raw.world):
+                for a in raw.agents:
+                    raw.terminations[a] = True
+            elif raw.steps >= raw.max_cycles:
+                for a in raw.agents:
+                    raw.truncations[a] = True
+        elif raw.steps >= raw.max_cycles:
             for a in raw.agents:
                 raw.truncations[a] = True
         elif raw.scenario.is_terminal(raw.world):

@@ -240,4 +240,4 @@ def _mpe2_module(cfg: TrainConfig) -> str:
     from torchrl_mgspa.envs import resolve_scenario
 
     spec = resolve_scenario(cfg.scenario)
-    return spec.based_on or spec.mpe2_module
+    return spec.based_on_name or spec.mpe2_module_name

@@ -57,7 +57,7 @@ class TrainConfig:
 
     Args:
         algo: ``"rmaac"``, ``"maddpg"`` or ``"m3ddpg"``.
-        scenario: a name accepted by :func:`torchrl_mgspa.envs.make_env` (``"cn"``, ``"simple_spread_v3"``...).
+        scenario: a name accepted by :func:`torchrl_mgspa.envs.make_env` (``"cn"``, ``"simple_crypto_v3"``...).
         backend: ``"mpe2"`` or ``"vmas"``.
         num_envs: environments stepped together (vectorised on VMAS, serial on mpe2).
         perturbation: RMAAC's training format, ``"linear"`` (f1) or ``"gaussian"`` (f2).
