@@ -169,7 +169,7 @@ def test_vectorized_keyword_picks_the_env_and_rejects_non_bools():
         with pytest.raises(ValueError, match="vectorized must be True or False"):
             make_env("cn", num_envs=2, vectorized=bad)
     with pytest.raises(ValueError, match="num_envs"):
-        MPE2VecEnv(f"mpe2.{mpe2_module_name('simple_spread')}", num_envs=0)
+        MPE2VecEnv(SCENARIOS["cn"].mpe2_module_path, num_envs=0)
 
 
 def test_scenario_keywords_reach_every_copy_and_bad_ones_are_refused():
@@ -427,7 +427,7 @@ def test_other_wrapper_chains_are_stepped_through_the_wrappers():
 
     from mpe2._mpe_utils.simple_env import SimpleEnv
 
-    cn = importlib.import_module(f"mpe2.{mpe2_module_name('simple_spread')}")
+    cn = importlib.import_module(SCENARIOS["cn"].mpe2_module_path)
 
     from torchrl_mgspa.envs.mpe2_vec import _direct_steppable
 

@@ -139,8 +139,8 @@ class MPE2VecEnv(EnvBase):
         **scenario_kwargs: keywords of the module's ``parallel_env`` (e.g. ``N=4``).
 
     Examples:
-        >>> from torchrl_mgspa.envs.scenarios import mpe2_module_name
-        >>> env = MPE2VecEnv(f"mpe2.{mpe2_module_name('simple_spread')}", num_envs=4, seed=0)
+        >>> from torchrl_mgspa.envs import SCENARIOS
+        >>> env = MPE2VecEnv(SCENARIOS["cn"].mpe2_module_path, num_envs=4, seed=0)  # mpe2.simple_spread_v*
         >>> env.group_map
         {'agent': ['agent_0', 'agent_1', 'agent_2']}
         >>> env.rollout(25, break_when_any_done=False)["next", "agent", "reward"].shape

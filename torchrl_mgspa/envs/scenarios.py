@@ -138,6 +138,11 @@ def _version_of(name: str) -> int:
     return int(name.rsplit("_v", 1)[1])
 
 
+def _installed_versions(base: str) -> list[str]:
+    """The installed mpe2 modules named ``<base>_v<N>``."""
+    return [m for m in _installed_mpe2_modules() if m.rsplit("_v", 1)[0] == base]
+
+
 def mpe2_module_name(name: str) -> str:
     """The installed mpe2 module for ``name``.
 
@@ -155,7 +160,7 @@ def mpe2_module_name(name: str) -> str:
     """
     if "." in name or _MODULE_RE.match(name):
         return name
-    versions = [m for m in _installed_mpe2_modules() if m.rsplit("_v", 1)[0] == name]
+    versions = _installed_versions(name)
     if not versions:
         raise ValueError(f"the installed mpe2 has no module {name}_v<N>; its modules are "
                          f"{', '.join(_installed_mpe2_modules())}")
@@ -188,14 +193,13 @@ def resolve_scenario(scenario: str) -> ScenarioSpec:
     key = scenario.strip().lower()
     if key in SCENARIOS:
         return SCENARIOS[key]
-    if _MODULE_RE.match(key) and importlib.util.find_spec(f"mpe2.{key}") is not None:
-        base = key.rsplit("_v", 1)[0]
-        return ScenarioSpec(key, f"mpe2 module {key}", key, {},
-                            base if base in _VMAS_PORTS else None, {})
     hint = ""
-    if _MODULE_RE.match(key) and importlib.util.find_spec("mpe2") is not None:
+    if _MODULE_RE.match(key):
         base = key.rsplit("_v", 1)[0]
-        others = [m for m in _installed_mpe2_modules() if m.rsplit("_v", 1)[0] == base]
+        if importlib.util.find_spec(f"mpe2.{key}") is not None:
+            return ScenarioSpec(key, f"mpe2 module {key}", key, {},
+                                base if base in _VMAS_PORTS else None, {})
+        others = _installed_versions(base)
         if others:  # e.g. simple_spread_v3 asked for under mpe2 1.2, which has simple_spread_v4
             hint = f" (the installed mpe2 has {', '.join(others)} instead)"
     raise ValueError(
