@@ -1,9 +1,18 @@
 """The benchmark grid: which runs are trained, under which test conditions each is evaluated.
 
-A grid is a list of :class:`Job` s in two stages: every training job first, then every evaluation
-job. An evaluation job lists the training jobs it needs (its own run and, for the paper's
-"optimal" attack and f3/f6, the RMAAC-linear run of the same scenario and seed, whose state
-adversaries attack every algorithm, as the paper does).
+A grid is an ordered list of :class:`Job` s: training jobs, evaluation jobs and reference jobs
+(untrained networks, uniform random actions, and on cn a hand-written go-to-landmark controller, each
+tested clean on the same test seeds). An evaluation job lists the training jobs it needs (its own
+run and, for the paper's "optimal" attacks, the RMAAC run of the same scenario and seed whose state
+adversaries attack every method, as the paper does); the runner starts the first job of the list
+whose needs are met, so the order is the order of the results.
+
+The ``core`` profile orders its jobs in seed blocks (seeds 0-2 of every core cell, then the
+ablations, then seeds 3-4): every finished block improves the whole table. Paths inside a job are
+relative to the benchmark directory, so a store committed to a repository is continued from any
+clone: trained networks go to ``weights/<scenario>/<method>-s<seed>/`` (``config.json`` +
+``weights.pt``), which every evaluation reads; run directories (checkpoints, MCAP logs) go to
+``runs/``, which a repository does not keep.
 """
 
 from __future__ import annotations
@@ -14,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
-    "ALGO_VARIANTS", "CONDITIONS", "Condition", "Job", "PROFILES", "Profile", "SCENARIOS", "build_grid",
-    "parse_list",
+    "ALGO_VARIANTS", "CONDITIONS", "Condition", "Job", "METHODS", "PROFILES", "Profile", "REFERENCES", "SCENARIOS",
+    "build_grid", "parse_list",
 ]
 
 #: The paper's four methods: RM1 (RMAAC, linear f1), RM2 (RMAAC, Gaussian f2), MA, M3.
@@ -24,7 +33,13 @@ ALGO_VARIANTS: dict[str, dict[str, Any]] = {
     "rmaac-gaussian": {"algo": "rmaac", "perturbation": "gaussian"},
     "maddpg": {"algo": "maddpg"},
     "m3ddpg": {"algo": "m3ddpg"},
+    # The ablation none of the anchors has: RMAAC whose critic is q(s, a), no b input (RM1-qsa).
+    "rmaac-linear-qsa": {"algo": "rmaac", "perturbation": "linear", "critic_perturbation": False},
 }
+#: The paper's four methods (the grid's default); the other variants are ablations.
+METHODS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg")
+#: Reference policies tested clean beside every trained one (``go-to-landmark`` on cn only).
+REFERENCES = ("untrained", "random-actions", "go-to-landmark")
 #: The paper's RMAAC scenarios (REFERENCE.md §4).
 SCENARIOS = ("cc", "cn", "pd", "ka", "pp", "pp+")
 #: The attacking run of the paper's "optimal" perturbation.
@@ -37,7 +52,8 @@ SIGMAS = (0.001, 0.05, 0.1, 0.5, 1.0, 2.0, 3.0)
 class Condition:
     """One test condition: an ``evaluate`` attack with its ε/σ.
 
-    ``uses_attacker``: the attack needs the RMAAC-linear run's state adversaries (``adversary_from``).
+    ``uses_attacker``: the attack needs the state adversaries of the ``attacker`` run of the same
+    scenario and seed (``adversary_from``; the paper's "optimally perturbed" environment).
     """
 
     name: str
@@ -46,6 +62,7 @@ class Condition:
     sigma: float | None = None
     uses_attacker: bool = False
     family: str = "paper"
+    attacker: str = "rmaac-linear"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -55,7 +72,8 @@ def _conditions() -> dict[str, Condition]:
     c = [
         Condition("clean", "none"),
         Condition("random", "random", sigma=1.0),  # the paper's randomly perturbed env, also f5 = s + N(0, 1)
-        Condition("trained", "trained", uses_attacker=True),
+        Condition("trained", "trained", uses_attacker=True),  # RM1's state adversaries, f1: s + b
+        Condition("trained-f2", "trained-gaussian", uses_attacker=True, attacker="rmaac-gaussian"),  # RM2's, f2
         *[Condition(f"eps={e:g}", "trained", epsilon=e, uses_attacker=True, family="eps") for e in EPSILONS],
         *[Condition(f"sigma={s:g}", "fixed-gaussian", sigma=s, family="sigma") for s in SIGMAS],
         Condition("f3", "non-optimal", uses_attacker=True, family="format"),
@@ -85,6 +103,13 @@ class Profile:
         history: h of the history ablation (RMAAC-linear trained with ``history=h`` beside h = 1);
             0 disables it.
         history_conditions: conditions of the history ablation's evaluations.
+        history_seeds: seeds of the history ablation (``None``: all of the grid's).
+        ablations: ``{variant: (scenarios, seeds)}``: extra methods on some cells, tested under
+            ``conditions`` like the core methods.
+        seed_blocks: the seeds of the core cells in order, block by block; the ablations follow the
+            first block (``None``: one block of every seed, ablations last).
+        references: add the reference jobs (:data:`REFERENCES`).
+        eval_envs: test episodes played side by side (``evaluate(num_envs=)``).
     """
 
     name: str
@@ -97,6 +122,11 @@ class Profile:
     best_response: Mapping[str, Any] = field(default_factory=dict)
     history: int = 4
     history_conditions: tuple[str, ...] = ("clean", "trained")
+    history_seeds: int | None = None
+    ablations: Mapping[str, tuple[tuple[str, ...], int]] = field(default_factory=dict)
+    seed_blocks: tuple[tuple[int, ...], ...] | None = None
+    references: bool = False
+    eval_envs: int = 1
 
 
 PROFILES: dict[str, Profile] = {
@@ -127,12 +157,37 @@ PROFILES: dict[str, Profile] = {
         best_response={},
         history=4,
     ),
+    # Issue 17's grid: the paper's protocol on its five RMAAC scenarios, the four methods, five seeds,
+    # four test conditions (clean, random N(0, I), the same seed's RMAAC state adversaries f1 and f2,
+    # and the worst case of three attacks), the history and q(s, a) ablations and the references.
+    "core": Profile(
+        name="core",
+        scenarios=("cc", "cn", "pd", "ka", "pp"),
+        algos=METHODS,
+        seeds=5,
+        # No checkpoint until the end: a killed job restarts from scratch (exact), at most 10 min lost.
+        train={"episodes": 10_000, "save_buffer": False, "checkpoint_every": 0},
+        eval_episodes=400,
+        conditions=("clean", "random", "trained", "trained-f2", "best-response", "critic", "mad"),
+        best_response={},
+        history=4,
+        history_conditions=("clean", "trained"),
+        history_seeds=3,
+        ablations={"rmaac-linear-qsa": (("cn", "pd"), 3)},
+        seed_blocks=((0, 1, 2), (3, 4)),
+        references=True,
+        eval_envs=50,
+    ),
 }
 
 
 @dataclass
 class Job:
-    """One unit of work. ``kind`` is ``"train"`` or ``"eval"``; ``needs`` are ids of training jobs."""
+    """One unit of work. ``kind`` is ``"train"``, ``"eval"`` or ``"ref"``; ``needs`` are ids of training jobs.
+
+    Paths (``run_dir``, ``weights``, ``adversary_from``, ``log``) are relative to the benchmark
+    directory. ``weights`` is where a training job writes its networks and what an evaluation reads.
+    """
 
     id: str
     kind: str
@@ -147,6 +202,9 @@ class Job:
     attack_options: dict[str, Any] | None = None
     log: str | None = None
     needs: list[str] = field(default_factory=list)
+    weights: str | None = None
+    reference: str | None = None
+    eval_envs: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -216,52 +274,88 @@ def build_grid(
         from torchrl_mgspa.evaluation.attacks import BestResponseOptions
 
         BestResponseOptions(**br_options)  # ValueError now rather than in every job
-    needs_attacker = any(CONDITIONS[c].uses_attacker for c in conds)
 
-    train_jobs: dict[str, Job] = {}
-    eval_jobs: dict[str, Job] = {}
+    jobs: dict[str, Job] = {}  # insertion order = the order the runner starts them in
 
     def train_job(scenario: str, variant: str, seed: int, extra: Mapping[str, Any] | None = None) -> Job:
         jid = _train_id(scenario, variant, seed)
-        if jid not in train_jobs:
+        if jid not in jobs:
             cfg = {**ALGO_VARIANTS[variant.split("@")[0]], **train_cfg, **dict(extra or {}),
                    "scenario": scenario, "seed": seed}
-            train_jobs[jid] = Job(id=jid, kind="train", scenario=scenario, variant=variant, seed=seed,
-                                  run_dir=str(out / "runs" / scenario / f"{variant}-s{seed}"), train=cfg)
-        return train_jobs[jid]
+            jobs[jid] = Job(id=jid, kind="train", scenario=scenario, variant=variant, seed=seed,
+                            run_dir=f"runs/{scenario}/{variant}-s{seed}", weights=f"weights/{scenario}/{variant}-s{seed}",
+                            train=cfg)
+        return jobs[jid]
 
-    def eval_job(run: Job, cond_name: str, attacker: Job | None) -> None:
+    def eval_job(run: Job, cond_name: str, attackers: Mapping[str, Job] | None) -> None:
         cond = CONDITIONS[cond_name]
         needs = [run.id]
         adversary_from = None
-        if cond.uses_attacker:
-            # RMAAC-linear runs are attacked by their own adversaries; every other run by them too.
-            if attacker is not None and attacker.id != run.id:
+        if cond.uses_attacker and attackers is not None:
+            attacker = attackers[cond.attacker]
+            if attacker.id != run.id:
+                # Every other method is attacked by the RMAAC run's state adversaries; that run by its own.
                 needs.append(attacker.id)
-                adversary_from = attacker.run_dir
+                adversary_from = attacker.weights
         options = dict(br_options) if cond.attack == "best-response" and br_options else None
         safe = cond_name.replace("=", "")
         jid = f"eval__{run.scenario}__{run.variant}__s{run.seed}__{safe}"
-        eval_jobs[jid] = Job(
+        jobs[jid] = Job(
             id=jid, kind="eval", scenario=run.scenario,
             variant=run.variant, seed=run.seed, run_dir=run.run_dir, condition=cond.to_dict(), episodes=episodes,
             adversary_from=adversary_from, attack_options=options,
-            log=str(Path(run.run_dir) / "eval" / f"{safe}.mcap"), needs=needs)
+            log=f"{run.run_dir}/eval/{safe}.mcap", needs=needs, weights=run.weights, eval_envs=profile.eval_envs)
 
-    for scenario in scenarios:
-        for seed in range(seeds):
-            attacker = train_job(scenario, ATTACKER_VARIANT, seed) if needs_attacker or ATTACKER_VARIANT in algos else None
-            for variant in algos:
-                run = train_job(scenario, variant, seed)
-                for c in conds:
-                    eval_job(run, c, attacker)
+    def reference_jobs(scenario: str, seed: int) -> None:
+        for ref in REFERENCES:
+            if ref == "go-to-landmark" and scenario != "cn":
+                continue  # hand-written for simple_spread's observation layout only
+            jid = f"ref__{scenario}__{ref}__s{seed}"
+            cfg = {"algo": "maddpg", **train_cfg, "scenario": scenario, "seed": seed}
+            jobs[jid] = Job(id=jid, kind="ref", scenario=scenario, variant=ref, seed=seed,
+                            run_dir=f"runs/{scenario}/{ref}-s{seed}", weights=f"weights/{scenario}/{ref}-s{seed}",
+                            train=cfg, condition=CONDITIONS["clean"].to_dict(), episodes=episodes,
+                            reference=ref, eval_envs=profile.eval_envs)
+
+    def attackers_of(scenario: str, seed: int) -> dict[str, Job] | None:
+        wanted = {CONDITIONS[c].attacker for c in conds if CONDITIONS[c].uses_attacker}
+        # An attacking run is trained even if ``algos`` leaves it out (an attacker, not a method, then).
+        return {v: train_job(scenario, v, seed) for v in sorted(wanted)} if wanted else None
+
+    def core_cell(scenario: str, seed: int, variants: Iterable[str]) -> None:
+        attackers = attackers_of(scenario, seed)
+        runs = [train_job(scenario, v, seed) for v in variants]
+        for run in runs:
+            for c in conds:
+                eval_job(run, c, attackers)
+
+    def history_cell(scenario: str, seed: int) -> None:
+        hist = train_job(scenario, f"{ATTACKER_VARIANT}@h{h}", seed, {"history": h})
+        base = train_job(scenario, ATTACKER_VARIANT, seed)
+        for c in profile.history_conditions:
+            if CONDITIONS[c].attack in ("critic", "mad"):
+                continue  # the PGD attacks support Markov policies only
+            # Each run of the ablation under its OWN trained state adversaries (h = 4 and h = 1 alike).
+            own = {ATTACKER_VARIANT: base}
+            eval_job(base, c, own)
+            eval_job(hist, c, {ATTACKER_VARIANT: hist})
+
+    blocks = profile.seed_blocks or (tuple(range(seeds)),)
+    blocks = tuple(tuple(x for x in b if x < seeds) for b in blocks)
+    hist_seeds = seeds if profile.history_seeds is None else min(seeds, profile.history_seeds)
+    for k, block in enumerate(blocks):
+        for seed in block:
+            for scenario in scenarios:
+                if profile.references:
+                    reference_jobs(scenario, seed)
+                core_cell(scenario, seed, algos)
+        if k == 0 or profile.seed_blocks is None:
+            for variant, (abl_scenarios, abl_seeds) in profile.ablations.items():
+                for seed in range(min(seeds, abl_seeds)):
+                    for scenario in (s for s in abl_scenarios if s in scenarios):
+                        core_cell(scenario, seed, [variant])
             if h:
-                hist = train_job(scenario, f"{ATTACKER_VARIANT}@h{h}", seed, {"history": h})
-                base = train_job(scenario, ATTACKER_VARIANT, seed)
-                for c in profile.history_conditions:
-                    if CONDITIONS[c].attack in ("critic", "mad"):
-                        continue  # the PGD attacks support Markov policies only
-                    # Each run of the ablation under its OWN trained state adversaries (h = 4 and h = 1 alike).
-                    eval_job(base, c, base)
-                    eval_job(hist, c, hist)
-    return list(train_jobs.values()) + list(eval_jobs.values())
+                for seed in range(hist_seeds):
+                    for scenario in scenarios:
+                        history_cell(scenario, seed)
+    return list(jobs.values())

@@ -1,10 +1,17 @@
 """Runs the jobs of a grid: resumable, failure-isolated, on a local process pool or on Ray.
 
 Each job writes ``OUT/jobs/<job id>.json`` when it ends: ``{"status": "ok", "result": ...}`` or
-``{"status": "error", "error": ..., "traceback": ...}``. A job whose file says ``ok`` is never
-redone; a failed job is retried on the next invocation; a failure never stops the other jobs.
-Evaluation jobs run after every training job they need has succeeded (stage 1: training, stage 2:
-evaluation); an evaluation whose training failed is recorded as ``skipped``.
+``{"status": "error", "error": ..., "traceback": ...}``, with the package commit it ran at, the
+versions of the stack and its wall time. A job whose file says ``ok`` for the same job is never
+redone; a failed job is retried on the next invocation; a failure never stops the other jobs. The
+runner starts the first job of the grid's order whose training jobs have all succeeded; a job whose
+training failed is recorded as ``skipped``.
+
+A training job writes its networks to ``OUT/<weights>/`` (``config.json`` + ``weights.pt``, readable
+with ``torch.load(weights_only=True)``) and a compact learning curve and state-adversary probe series
+into its record; evaluations read the weights, never the run directory. So ``jobs/`` and
+``weights/`` are the whole store, and a copy of them (a repository clone) continues the grid. A
+training job that was killed restarts from scratch: its half-written run directory is removed first.
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ from typing import Any
 
 from torchrl_mgspa.bench.grid import Job
 
-__all__ = ["BACKENDS", "job_file", "run_job", "run_jobs", "versions"]
+__all__ = ["BACKENDS", "job_file", "package_commit", "run_job", "run_jobs", "versions"]
 
 BACKENDS = ("local", "ray")
 
@@ -29,6 +36,22 @@ def versions() -> dict[str, str]:
     from torchrl_mgspa.loggers import collect_versions
 
     return collect_versions()
+
+
+def package_commit() -> dict[str, Any]:
+    """The git commit of the package's source tree (``sha`` None outside a checkout) and whether the
+    package's files differ from it (``dirty``): the code a result came from."""
+    import subprocess
+
+    src = Path(__file__).resolve().parents[1]
+    try:
+        sha = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=30, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(src), "status", "--porcelain", "--", "."], capture_output=True,
+                               text=True, timeout=30, check=True).stdout.strip() != ""
+    except (OSError, subprocess.SubprocessError):
+        return {"sha": None, "dirty": None}
+    return {"sha": sha, "dirty": dirty}
 
 
 def job_file(out_dir: str | Path, job_id: str) -> Path:
@@ -42,30 +65,97 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def _train(job: Job) -> dict[str, Any]:
+def _curves(log_path: Path, episodes: int, points: int = 100) -> dict[str, Any]:
+    """A training log reduced to what a report plots: the mean team reward per bin of episodes
+    (``points`` bins) and the state-adversary probes (training.diagnostics)."""
+    from torchrl_mgspa.loggers.reader import read_mcap
+
+    log = read_mcap(log_path)
+    eps = log.episodes
+    per = max(1, episodes // points)
+    teams: dict[str, list[float]] = {}
+    for start in range(0, len(eps), per):
+        chunk = eps[start:start + per]
+        for team in chunk[0]["team_reward"]:
+            teams.setdefault(team, []).append(sum(e["team_reward"][team] for e in chunk) / len(chunk))
+    return {"episodes_per_point": per, "team_reward": teams,
+            "state_adversary": log.records("/train/state_adversary")}
+
+
+def _train(job: Job, out: Path) -> dict[str, Any]:
+    import shutil
+
     from torchrl_mgspa.training import TrainConfig
+    from torchrl_mgspa.training.checkpoint import save_weights
     from torchrl_mgspa.training.trainer import Trainer
 
     cfg = TrainConfig.from_dict(job.train)
-    run_dir = Path(job.run_dir)
-    # An interrupted training job continues from its last checkpoint (Trainer's own resume).
-    resume = (run_dir / "checkpoint.pt").is_file() and (run_dir / "config.json").is_file()
-    summary = Trainer(cfg, run_dir, progress=False, resume=resume).run()
-    return {"summary": summary, "config": cfg.to_dict(), "log": summary.get("log")}
+    run_dir = out / job.run_dir
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # a killed job: restart from scratch, so the result is the uninterrupted one
+    trainer = Trainer(cfg, run_dir, progress=False)
+    summary = trainer.run()
+    result = {"summary": {k: v for k, v in summary.items() if k not in ("out_dir", "config", "checkpoint", "log")},
+              "config": cfg.to_dict(), "log": job.run_dir + "/" + Path(summary["log"]).name}
+    if job.weights:
+        save_weights(trainer.parts.loss, out / job.weights, config=cfg, episodes_trained=trainer.episodes)
+        result["weights"] = job.weights
+    result["curve"] = _curves(Path(summary["log"]), cfg.episodes)
+    return result
 
 
-def _eval(job: Job) -> dict[str, Any]:
+def _eval(job: Job, out: Path) -> dict[str, Any]:
     from torchrl_mgspa.evaluation import evaluate
 
     cond = job.condition or {}
-    log = Path(job.log) if job.log else None
+    log = out / job.log if job.log else None
     if log is not None:
         log.parent.mkdir(parents=True, exist_ok=True)
         if log.exists():
             log.unlink()  # a retried job rewrites its log
-    res = evaluate(job.run_dir, attack=cond["attack"], epsilon=cond.get("epsilon"), sigma=cond.get("sigma"),
-                   episodes=job.episodes, seed=10_000 + job.seed, adversary_from=job.adversary_from,
-                   log_path=log, attack_options=job.attack_options)
+    res = evaluate(out / (job.weights or job.run_dir), attack=cond["attack"], epsilon=cond.get("epsilon"),
+                   sigma=cond.get("sigma"), episodes=job.episodes, seed=10_000 + job.seed,
+                   adversary_from=out / job.adversary_from if job.adversary_from else None,
+                   log_path=log, attack_options=job.attack_options, num_envs=job.eval_envs)
+    # Paths as the job names them (relative to the benchmark directory), not as this machine resolved them.
+    res.update(run=job.weights or job.run_dir, adversary_from=job.adversary_from, log=job.log)
+    return res
+
+
+def _reference(job: Job, out: Path) -> dict[str, Any]:
+    """A reference policy tested clean on the grid's test seeds: the untrained networks of a
+    MADDPG run with the job's seed, uniform random actions, or (cn) the go-to-landmark controller."""
+    import shutil
+
+    from torchrl_mgspa.evaluation import evaluate
+    from torchrl_mgspa.training import TrainConfig
+    from torchrl_mgspa.training.build import build_components
+    from torchrl_mgspa.training.checkpoint import save_weights
+
+    cfg = TrainConfig.from_dict(job.train)
+    weights = out / job.weights
+    if job.reference == "go-to-landmark":
+        from torchrl_mgspa.evaluation.protocol import load_run
+        from torchrl_mgspa.evaluation.reference import craft_go_to_landmark
+
+        cfg = cfg.replace(episodes=1, warmup_frames=10_000, batch_size=8, buffer_size=100)
+        parts = build_components(cfg)
+        save_weights(parts.loss, weights, config=cfg, episodes_trained=0)
+        run = load_run(weights)
+        craft_go_to_landmark(run.parts.actors["agent"])
+        save_weights(run.parts.loss, weights, config=cfg, episodes_trained=0)
+    else:
+        import torch
+
+        torch.manual_seed(cfg.seed)
+        parts = build_components(cfg)  # seeded by the config: the networks a run of this seed starts from
+        save_weights(parts.loss, weights, config=cfg, episodes_trained=0)
+    run_dir = out / job.run_dir
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    res = evaluate(weights, attack="none", episodes=job.episodes, seed=10_000 + job.seed,
+                   random_actions=job.reference == "random-actions", num_envs=job.eval_envs)
+    res.update(run=job.weights, log=None, reference=job.reference)
     return res
 
 
@@ -79,9 +169,11 @@ def run_job(job: dict[str, Any], out_dir: str) -> dict[str, Any]:
     torch.set_num_threads(1)  # one core per job: the pool's workers are the parallelism
     j = Job.from_dict(job)
     t0 = time.monotonic()
-    record: dict[str, Any] = {"id": j.id, "job": j.to_dict(), "versions": versions(), "host_cpus": os.cpu_count()}
+    record: dict[str, Any] = {"id": j.id, "job": j.to_dict(), "commit": package_commit(), "versions": versions(),
+                              "host_cpus": os.cpu_count()}
+    out = Path(out_dir)
     try:
-        result = _train(j) if j.kind == "train" else _eval(j)
+        result = {"train": _train, "eval": _eval, "ref": _reference}[j.kind](j, out)
         record.update(status="ok", result=result)
     except Exception as err:  # noqa: BLE001 - a failed job is recorded, the grid goes on
         record.update(status="error", error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc())
@@ -102,42 +194,76 @@ def _load_done(out_dir: str | Path, job: Job) -> dict[str, Any] | None:
         return None
     if rec.get("job") != job.to_dict():
         return None  # the grid changed (other episodes, options): the old result is not this job's
+    if job.kind in ("train", "ref") and job.weights and not (Path(out_dir) / job.weights / "weights.pt").is_file():
+        return None  # its networks are gone: the evaluations that need them could not run
     return rec
 
 
 # ------------------------------------------------------------------------------------------------ backends
-def _local_executor(workers: int):
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+class _Inline:
+    """Runs each job in this process when it is submitted (``workers=1``)."""
 
-    # spawn: a clean interpreter per worker (no forked torch/OpenMP state); workers are reused.
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    slots = 1
+
+    def __init__(self, out_dir: str) -> None:
+        self.out_dir, self.done = out_dir, []
+
+    def submit(self, job: Job) -> None:
+        self.done.append((job, run_job(job.to_dict(), self.out_dir)))
+
+    def wait(self) -> list[tuple[Job, dict]]:
+        done, self.done = self.done, []
+        return done
+
+    def close(self) -> None:
+        pass
 
 
-def _run_local(jobs: Sequence[Job], out_dir: str, workers: int, report: Callable[[dict], None]) -> list[dict]:
-    if workers == 1:
+class _Pool:
+    """A process pool of ``workers`` spawned interpreters (no forked torch/OpenMP state), reused."""
+
+    def __init__(self, out_dir: str, workers: int) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.out_dir, self.slots = out_dir, workers
+        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        self.futures: dict[Any, Job] = {}
+
+    def submit(self, job: Job) -> None:
+        self.futures[self.pool.submit(run_job, job.to_dict(), self.out_dir)] = job
+
+    def wait(self) -> list[tuple[Job, dict]]:
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        done, _ = wait(list(self.futures), return_when=FIRST_COMPLETED)
         out = []
-        for j in jobs:
-            rec = run_job(j.to_dict(), out_dir)
-            report(rec)
-            out.append(rec)
-        return out
-    from concurrent.futures import as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
-    out = []
-    with _local_executor(workers) as pool:
-        futures = {pool.submit(run_job, j.to_dict(), out_dir): j for j in jobs}
-        for fut in as_completed(futures):
-            j = futures[fut]
+        for fut in done:
+            j = self.futures.pop(fut)
             try:
                 rec = fut.result()
             except BrokenProcessPool as err:  # a worker died (killed, out of memory): record, go on
                 rec = {"id": j.id, "job": j.to_dict(), "status": "error", "error": f"worker died: {err}"}
-                _write_json(job_file(out_dir, j.id), rec)
-            report(rec)
-            out.append(rec)
-    return out
+                _write_json(job_file(self.out_dir, j.id), rec)
+                self._renew()
+            out.append((j, rec))
+        return out
+
+    def _renew(self) -> None:
+        # A broken pool fails every later submit: start a fresh one for the jobs still to come.
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for fut, j in list(self.futures.items()):
+            self.futures.pop(fut)
+            rec = {"id": j.id, "job": j.to_dict(), "status": "error", "error": "worker pool broke while it ran"}
+            _write_json(job_file(self.out_dir, j.id), rec)
+        self.pool = ProcessPoolExecutor(max_workers=self.slots, mp_context=multiprocessing.get_context("spawn"))
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _import_ray():
@@ -148,27 +274,35 @@ def _import_ray():
     return ray
 
 
-def _run_ray(jobs: Sequence[Job], out_dir: str, address: str | None, report: Callable[[dict], None]) -> list[dict]:
-    ray = _import_ray()
-    if not ray.is_initialized():
-        # address=None starts a local Ray instance; "auto" or "ray://host:10001" joins a cluster.
-        ray.init(address=address, ignore_reinit_error=True)
-    remote = ray.remote(num_cpus=1)(run_job)
-    # On a cluster OUT must be a shared filesystem: each job writes its record and run there.
-    pending = {remote.remote(j.to_dict(), out_dir): j for j in jobs}
-    out = []
-    while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
+class _Ray:
+    """One Ray task per job (``num_cpus=1``); on a cluster OUT must be a shared filesystem."""
+
+    slots = 1_000_000  # Ray queues the tasks; the cluster's CPUs are the parallelism
+
+    def __init__(self, out_dir: str, address: str | None) -> None:
+        self.ray = _import_ray()
+        if not self.ray.is_initialized():
+            # address=None starts a local Ray instance; "auto" or "ray://host:10001" joins a cluster.
+            self.ray.init(address=address, ignore_reinit_error=True)
+        self.remote = self.ray.remote(num_cpus=1)(run_job)
+        self.out_dir, self.pending = out_dir, {}
+
+    def submit(self, job: Job) -> None:
+        self.pending[self.remote.remote(job.to_dict(), self.out_dir)] = job
+
+    def wait(self) -> list[tuple[Job, dict]]:
+        ready, _ = self.ray.wait(list(self.pending), num_returns=1)
         ref = ready[0]
-        j = pending.pop(ref)
+        j = self.pending.pop(ref)
         try:
-            rec = ray.get(ref)
+            rec = self.ray.get(ref)
         except Exception as err:  # noqa: BLE001 - the task itself died (node lost, ...)
             rec = {"id": j.id, "job": j.to_dict(), "status": "error", "error": f"ray task failed: {err}"}
-            _write_json(job_file(out_dir, j.id), rec)
-        report(rec)
-        out.append(rec)
-    return out
+            _write_json(job_file(self.out_dir, j.id), rec)
+        return [(j, rec)]
+
+    def close(self) -> None:
+        pass
 
 
 def run_jobs(
@@ -180,11 +314,11 @@ def run_jobs(
     ray_address: str | None = None,
     log: Callable[[str], None] | None = print,
 ) -> dict[str, dict[str, Any]]:
-    """Runs a grid in two stages (training, then evaluation), skipping finished jobs.
+    """Runs a grid in its order, each job once the training jobs it needs have succeeded, skipping finished jobs.
 
     Args:
         jobs: the grid (:func:`~torchrl_mgspa.bench.grid.build_grid`).
-        out_dir: where job records (``jobs/``) and runs go.
+        out_dir: the benchmark directory: job records (``jobs/``), weights and runs go there.
 
     Keyword Args:
         backend: ``"local"`` (process pool) or ``"ray"``.
@@ -217,30 +351,49 @@ def run_jobs(
             err = f": {rec.get('error')}" if rec.get("status") in ("error", "skipped") else ""
             log(f"[{count[0]}/{total}] {rec.get('status')} {rec.get('id')}{extra}{err}")
 
-    for stage in ("train", "eval"):
-        todo = []
-        for j in (x for x in jobs if x.kind == stage):
-            done = _load_done(out, j)
-            if done is not None:
-                records[j.id] = {**done, "status": "cached", "cached_status": "ok"}
-                report(records[j.id])
-                continue
-            failed = [n for n in j.needs if n in records and records[n]["status"] not in ("ok", "cached")]
-            missing = [n for n in j.needs if n not in records]
-            if failed or missing:
-                rec = {"id": j.id, "job": j.to_dict(), "status": "skipped",
-                       "error": f"needs training jobs that did not succeed: {failed + missing}"}
-                _write_json(job_file(out, j.id), rec)
+    todo: list[Job] = []
+    for j in jobs:
+        done = _load_done(out, j)
+        if done is not None:
+            records[j.id] = {**done, "status": "cached", "cached_status": "ok"}
+            report(records[j.id])
+        else:
+            todo.append(j)
+    known = set(ids)
+    ok = ("ok", "cached")
+    if backend == "ray":
+        executor = _Ray(out, ray_address)
+    elif workers == 1:
+        executor = _Inline(out)
+    else:
+        executor = _Pool(out, workers)
+    running: set[str] = set()
+    try:
+        while todo or running:
+            # Jobs whose training cannot succeed any more (failed, or not part of this grid) are skipped.
+            for j in list(todo):
+                bad = [n for n in j.needs if n not in known or (n in records and records[n]["status"] not in ok)]
+                if bad:
+                    rec = {"id": j.id, "job": j.to_dict(), "status": "skipped",
+                           "error": f"needs training jobs that did not succeed: {bad}"}
+                    _write_json(job_file(out, j.id), rec)
+                    records[j.id] = rec
+                    report(rec)
+                    todo.remove(j)
+            # Start the first ready jobs of the grid's order while a worker is free.
+            for j in list(todo):
+                if len(running) >= executor.slots:
+                    break
+                if all(n in records and records[n]["status"] in ok for n in j.needs):
+                    todo.remove(j)
+                    running.add(j.id)
+                    executor.submit(j)
+            if not running:
+                break
+            for j, rec in executor.wait():
+                running.discard(j.id)
                 records[j.id] = rec
                 report(rec)
-                continue
-            todo.append(j)
-        if not todo:
-            continue
-        if backend == "ray":
-            done_recs = _run_ray(todo, out, ray_address, report)
-        else:
-            done_recs = _run_local(todo, out, workers, report)
-        for rec in done_recs:
-            records[rec["id"]] = rec
+    finally:
+        executor.close()
     return records

@@ -10,8 +10,8 @@ import sys
 __all__ = ["register"]
 
 # Listed here (checked against torchrl_mgspa.bench by a test) so that `mgspa --help` does not import torch.
-PROFILES = ("quick", "paper")
-ALGOS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg")
+PROFILES = ("quick", "paper", "core")
+ALGOS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa")
 
 
 def register(subparsers, name: str) -> None:

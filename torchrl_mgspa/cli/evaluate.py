@@ -10,7 +10,7 @@ __all__ = ["register"]
 
 # Kept in sync with torchrl_mgspa.evaluation.ATTACK_CHOICES (a test checks); listed here so that
 # `mgspa --help` does not import torch.
-ATTACKS = ("none", "random", "trained", "uniform", "fixed-gaussian", "laplace", "non-optimal",
+ATTACKS = ("none", "random", "trained", "trained-gaussian", "uniform", "fixed-gaussian", "laplace", "non-optimal",
            "best-response", "critic", "mad")
 
 
@@ -19,7 +19,9 @@ def register(subparsers, name: str) -> None:
         name, help="evaluate a trained run under an attack",
         description="Deterministic agents, N test episodes, mean and variance of the episode reward per team.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("run_dir", metavar="RUN_DIR",
+                   help="a run written by `mgspa train`, or a weights directory of the benchmark store "
+                        "(config.json + weights.pt, read with torch.load(weights_only=True))")
     p.add_argument("--attack", choices=ATTACKS, default="none")
     p.add_argument("--epsilon", type=float, default=None, help="ε of the attack (default: the run's)")
     p.add_argument("--sigma", type=float, default=None, help="σ of fixed-gaussian (default 1)")

@@ -327,7 +327,9 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
     from torchrl_mgspa.training.build import build_env, build_psets
 
     opts = options or BestResponseOptions()
-    cfg = config.replace(perturbation="linear")  # the best response acts with f1: s̃ = s + b, b ∈ B(ε)
+    # The best response acts with f1: s̃ = s + b, b ∈ B(ε). Its rounds collect episodes_per_round
+    # episodes: on as many side-by-side envs as divide both that and the test's env count.
+    cfg = config.replace(perturbation="linear", num_envs=math.gcd(config.num_envs, opts.episodes_per_round))
     specs = run.parts.specs
     torch.manual_seed(seed)
     psets = build_psets(cfg, specs)
@@ -410,7 +412,7 @@ def build_attack_env(run, config, attack: str, *, seed: int, options: Mapping[st
 
     Args:
         run: the :class:`~torchrl_mgspa.evaluation.LoadedRun` under test.
-        config: its TrainConfig with the evaluation's ε (``num_envs=1``).
+        config: its TrainConfig with the evaluation's ε and env count.
         attack: one of :data:`ATTACK_CHOICES`.
 
     Keyword Args:

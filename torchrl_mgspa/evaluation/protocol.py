@@ -9,6 +9,8 @@ Attacks (``attack=``):
 - ``trained``: the "optimally perturbed" environment: the run's own trained state adversaries (or
   those of ``adversary_from``, the paper's way of attacking the baselines with RMAAC's adversaries),
   deterministic, f1 within ε.
+- ``trained-gaussian``: the same with f2, s + N(b, σ²I) (σ of the attacking run): the "optimally
+  perturbed" environment of RMAAC trained with f2.
 - ``laplace``: f6, s + Laplace(b, 1), b from the trained state adversaries.
 - ``non-optimal``: f3, s + N(b, 1) with b from an EARLIER snapshot of the trained state adversaries
   (the one saved nearest to half of the training episodes).
@@ -31,16 +33,16 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_mgspa.training.build import build_components, build_env, build_psets
-from torchrl_mgspa.training.checkpoint import load_checkpoint
+from torchrl_mgspa.training.checkpoint import WEIGHTS_FILE, load_checkpoint, load_weights
 from torchrl_mgspa.training.config import TrainConfig
 
 __all__ = ["ATTACK_CHOICES", "LoadedRun", "PAPER_ATTACKS", "WORST_CASE_ATTACKS", "evaluate", "load_run"]
 
-PAPER_ATTACKS = ("none", "random", "trained", "uniform", "fixed-gaussian", "laplace", "non-optimal")
+PAPER_ATTACKS = ("none", "random", "trained", "trained-gaussian", "uniform", "fixed-gaussian", "laplace", "non-optimal")
 #: The worst-case attacks of :mod:`torchrl_mgspa.evaluation.attacks` (same ε-set, no one trained against them).
 WORST_CASE_ATTACKS = ("best-response", "critic", "mad")
 ATTACK_CHOICES = PAPER_ATTACKS + WORST_CASE_ATTACKS
-_USES_ADVERSARY = ("trained", "laplace", "non-optimal")
+_USES_ADVERSARY = ("trained", "trained-gaussian", "laplace", "non-optimal")
 
 
 class LoadedRun:
@@ -48,14 +50,27 @@ class LoadedRun:
 
     def __init__(self, run_dir: str | Path) -> None:
         self.run_dir = Path(run_dir)
-        if not (self.run_dir / "config.json").is_file() or not (self.run_dir / "checkpoint.pt").is_file():
-            raise ValueError(f"{self.run_dir} is not a training run (no config.json and checkpoint.pt)")
+        has_ckpt = (self.run_dir / "checkpoint.pt").is_file()
+        has_weights = (self.run_dir / WEIGHTS_FILE).is_file()
+        if not (self.run_dir / "config.json").is_file() or not (has_ckpt or has_weights):
+            raise ValueError(f"{self.run_dir} is not a training run (no config.json and checkpoint.pt, "
+                             f"nor a weights directory with config.json and {WEIGHTS_FILE})")
         self.config = TrainConfig.from_json(self.run_dir / "config.json")
-        ckpt = load_checkpoint(self.run_dir / "checkpoint.pt",
-                               expected={"algo": self.config.algo, "scenario": self.config.scenario})
         self.parts = build_components(self.config)
-        self.parts.loss.load_state_dict(ckpt["loss"])
-        self.episodes_trained = ckpt["counters"]["episodes"]
+        if has_ckpt:
+            ckpt = load_checkpoint(self.run_dir / "checkpoint.pt",
+                                   expected={"algo": self.config.algo, "scenario": self.config.scenario})
+            self.parts.loss.load_state_dict(ckpt["loss"])
+            self.episodes_trained = ckpt["counters"]["episodes"]
+        else:
+            # A weights directory (save_weights: the benchmark store) holds the online networks only.
+            data = load_weights(self.run_dir / WEIGHTS_FILE)
+            missing, unexpected = self.parts.loss.load_state_dict(data["loss"], strict=False)
+            wrong = [k for k in missing if not k.startswith("target_")] + list(unexpected)
+            if wrong:
+                raise ValueError(f"{self.run_dir / WEIGHTS_FILE} does not fit the run's config.json "
+                                 f"({len(wrong)} entries differ, e.g. {wrong[0]})")
+            self.episodes_trained = int(data["episodes_trained"])
 
     @property
     def has_state_adversaries(self) -> bool:
@@ -69,7 +84,7 @@ class LoadedRun:
             raise ValueError(f"{self.run_dir} has no adversary snapshots (only RMAAC runs save them)")
         target = self.episodes_trained / 2
         path = min(snaps, key=lambda p: abs(int(p.stem[2:]) - target)) if which == "middle" else snaps[0]
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
         advs = {}
         import copy
 
@@ -105,6 +120,8 @@ def evaluate(
     log_path: str | Path | None = None,
     trajectories: bool = False,
     attack_options: dict[str, Any] | None = None,
+    random_actions: bool = False,
+    num_envs: int = 1,
 ) -> dict[str, Any]:
     """Mean and variance of the episode reward per team of a trained run under one attack.
 
@@ -124,6 +141,11 @@ def evaluate(
         attack_options: options of the worst-case attacks: ``steps``, ``step_size`` (fraction of ε),
             ``random_start`` for ``critic``/``mad``; the fields of
             :class:`~torchrl_mgspa.evaluation.attacks.BestResponseOptions` for ``best-response``.
+        random_actions: act uniformly at random within the action spec instead of with the run's
+            actors (a reference: what no learning scores); only with ``attack="none"``.
+        num_envs: test episodes played side by side (the backend's vectorised env); every attack
+            then works on the whole batch at once, which makes a test many times faster. The
+            episodes (and so the figures) depend on it: compare results made with the same value.
 
     Returns:
         ``{"attack", "episodes", "seed", "epsilon", "sigma", "teams": {group: {"mean_reward",
@@ -141,8 +163,12 @@ def evaluate(
         raise ValueError(f"sigma must be a finite number >= 0; got {sigma!r}")
     if attack_options and attack not in WORST_CASE_ATTACKS:
         raise ValueError(f"attack_options apply to --attack {', '.join(WORST_CASE_ATTACKS)} only; got attack {attack!r}")
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be an integer >= 1; got {num_envs!r}")
+    if random_actions and attack != "none":
+        raise ValueError(f"random_actions=True takes attack 'none' only (random actions see no observation); got {attack!r}")
     run = load_run(run_dir)
-    cfg = run.config.replace(num_envs=1)
+    cfg = run.config.replace(num_envs=num_envs)
     if epsilon is not None:
         cfg = cfg.replace(epsilon=epsilon)
     source = run
@@ -164,9 +190,11 @@ def evaluate(
             for g, adv in adversaries.items():
                 adv.pset.epsilon.fill_(epsilon)
     noise_sigma = 1.0 if attack in ("random", "non-optimal") else (1.0 if sigma is None else sigma)
+    if attack == "trained-gaussian":
+        noise_sigma = source.config.sigma if sigma is None else sigma
     torch.manual_seed(seed)
     # Deterministic agents (paper's test protocol): the exploration modules are identity in this mode.
-    policy = run.parts.policy
+    policy = None if random_actions else run.parts.policy  # None: torchrl's rollout draws env.rand_action()
     groups = list(run.parts.specs)
     returns: dict[str, list[float]] = {g: [] for g in groups}
     logger = None
@@ -187,29 +215,32 @@ def evaluate(
         else:
             psets = build_psets(cfg, run.parts.specs)
             mode = {"none": "none", "random": "fixed-gaussian", "fixed-gaussian": "fixed-gaussian",
-                    "uniform": "uniform", "trained": "adversary", "laplace": "laplace",
-                    "non-optimal": "gaussian"}[attack]
+                    "uniform": "uniform", "trained": "adversary", "trained-gaussian": "gaussian",
+                    "laplace": "laplace", "non-optimal": "gaussian"}[attack]
             env = build_env(cfg, psets=psets, adversaries=adversaries or None, attack=mode, sigma=noise_sigma,
                             seed=seed)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            for ep in range(episodes):
-                rollout = env.rollout(cfg.max_steps, policy, break_when_any_done=True)
-                if rollout.batch_dims == 2:  # VMAS keeps a batch of one env in front of time
-                    rollout = rollout[0]
-                for g, v in _team_returns(rollout, groups).items():
-                    returns[g].append(float(v))
-                if logger is not None:
-                    from torchrl_mgspa.loggers import episode_record_from_tensordict
+            ep = 0
+            while ep < episodes:
+                batch = env.rollout(cfg.max_steps, policy, break_when_any_done=True)
+                # (T,) for one mpe2 env; (E, T) for E side-by-side envs (VMAS keeps E = 1 too)
+                rollouts = [batch] if batch.batch_dims == 1 else [batch[e] for e in range(batch.shape[0])]
+                for rollout in rollouts[:episodes - ep]:
+                    for g, v in _team_returns(rollout, groups).items():
+                        returns[g].append(float(v))
+                    if logger is not None:
+                        from torchrl_mgspa.loggers import episode_record_from_tensordict
 
-                    logger.log_episode(episode_record_from_tensordict(
-                        rollout, episode=ep, frames=(ep + 1) * rollout.shape[0], groups=groups,
-                        perturbation_norm=cfg.norm), topic="/eval/episode")
-                    if trajectories:
-                        from torchrl_mgspa.loggers import trajectory_record_from_tensordict
+                        logger.log_episode(episode_record_from_tensordict(
+                            rollout, episode=ep, frames=(ep + 1) * rollout.shape[0], groups=groups,
+                            perturbation_norm=cfg.norm), topic="/eval/episode")
+                        if trajectories:
+                            from torchrl_mgspa.loggers import trajectory_record_from_tensordict
 
-                        for t in range(rollout.shape[0]):
-                            logger.log_trajectory(trajectory_record_from_tensordict(
-                                rollout[t], episode=ep, step=t, scenario=_mpe2_module(cfg), groups=groups))
+                            for t in range(rollout.shape[0]):
+                                logger.log_trajectory(trajectory_record_from_tensordict(
+                                    rollout[t], episode=ep, step=t, scenario=_mpe2_module(cfg), groups=groups))
+                    ep += 1
     finally:
         if env is not None:
             env.close()
@@ -226,9 +257,11 @@ def evaluate(
         "attack": attack,
         "episodes": episodes,
         "seed": seed,
-        "epsilon": cfg.epsilon if attack in ("uniform", "trained", "laplace", "non-optimal") + WORST_CASE_ATTACKS
-        else None,
-        "sigma": noise_sigma if attack in ("random", "fixed-gaussian", "non-optimal") else None,
+        "epsilon": cfg.epsilon if attack in ("uniform", "trained", "trained-gaussian", "laplace", "non-optimal")
+        + WORST_CASE_ATTACKS else None,
+        "sigma": noise_sigma if attack in ("random", "fixed-gaussian", "non-optimal", "trained-gaussian") else None,
+        "random_actions": random_actions,
+        "num_envs": num_envs,
         "adversary_from": str(adversary_from) if adversary_from is not None else None,
         "teams": teams,
         "log": str(log_path) if log_path is not None else None,

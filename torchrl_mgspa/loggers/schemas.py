@@ -219,6 +219,27 @@ RMAQ_EPISODE_SCHEMA: dict[str, Any] = {
     "additionalProperties": True,
 }
 
+STATE_ADVERSARY_PROBE_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "torchrl_mgspa.StateAdversaryProbe",
+    "description": "The state adversaries on a fixed set of true observations (training.diagnostics): mean |b|/eps, "
+                   "share with |b|/eps > 0.95, share of b's signs flipped since the previous probe (null at the first).",
+    "type": "object",
+    "properties": {
+        "episode": _INT,
+        "frames": _INT,
+        "update": _INT,
+        "groups": {"type": "object", "additionalProperties": {
+            "type": "object",
+            "properties": {"mean_ratio": _NUM, "saturated_share": _NUM, "sign_flip_share": _NUM},
+            "required": ["mean_ratio", "saturated_share", "sign_flip_share"],
+            "additionalProperties": False,
+        }},
+    },
+    "required": ["episode", "frames", "update", "groups"],
+    "additionalProperties": False,
+}
+
 SCALAR_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "torchrl_mgspa.Scalar",
@@ -266,6 +287,7 @@ SCHEMA_REGISTRY: dict[str, dict[str, Any]] = {
         SCENE_UPDATE_SCHEMA,
         RAW_IMAGE_SCHEMA,
         RMAQ_EPISODE_SCHEMA,
+        STATE_ADVERSARY_PROBE_SCHEMA,
         SCALAR_SCHEMA,
         HISTOGRAM_SCHEMA,
         HPARAMS_SCHEMA,
@@ -280,6 +302,7 @@ TOPIC_SCHEMAS: dict[str, str] = {
     "/eval/trajectory": "torchrl_mgspa.Trajectory",
     "/eval/scene": "foxglove.SceneUpdate",
     "/rmaq/episode": "torchrl_mgspa.RMAQEpisode",
+    "/train/state_adversary": "torchrl_mgspa.StateAdversaryProbe",
     "/hparams": "torchrl_mgspa.HParams",
 }
 

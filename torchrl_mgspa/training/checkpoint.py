@@ -21,7 +21,7 @@ import torch
 
 __all__ = [
     "CHECKPOINT_FORMAT", "atomic_replace_dir", "atomic_torch_save", "capture_rng", "dump_buffer", "load_buffer",
-    "load_checkpoint", "restore_rng",
+    "load_checkpoint", "load_weights", "restore_rng", "save_weights", "WEIGHTS_FILE",
 ]
 
 #: bumped whenever the checkpoint layout changes; older files are refused with a clear message.
@@ -148,3 +148,41 @@ def load_buffer(buffer, directory: Path) -> None:
             raise ValueError(f"replay buffer {directory} holds {data.shape[0]} transitions, its metadata says {meta['len']}")
         buffer.extend(data.clone())
     buffer._writer._cursor = meta["cursor"]
+
+
+#: the file of :func:`save_weights` in a weights directory (beside the run's ``config.json``)
+WEIGHTS_FILE = "weights.pt"
+WEIGHTS_FORMAT = "torchrl_mgspa.weights/1"
+
+
+def save_weights(loss: torch.nn.Module, directory: str | Path, *, config: Any, episodes_trained: int) -> Path:
+    """Writes a trained run's networks as plain tensors: ``directory/weights.pt`` and ``config.json``.
+
+    Only what a test of the run needs is kept: the actors, the critics and the state adversaries
+    (the loss's online parameters and buffers), not the target copies, optimiser states or replay
+    buffer. The file holds only a dict of strings, numbers and tensors, so
+    ``torch.load(..., weights_only=True)`` reads it and no code can run from it (unlike a
+    checkpoint, which also holds RNG states).
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().clone() for k, v in loss.state_dict().items()
+             if torch.is_tensor(v) and not k.startswith("target_")}
+    atomic_torch_save({"format": WEIGHTS_FORMAT, "episodes_trained": int(episodes_trained), "loss": state},
+                      directory / WEIGHTS_FILE)
+    tmp = directory / ".config.json.tmp"
+    tmp.write_text(config.to_json())
+    os.replace(tmp, directory / "config.json")
+    return directory / WEIGHTS_FILE
+
+
+def load_weights(path: str | Path) -> dict[str, Any]:
+    """Reads :func:`save_weights`' file with ``weights_only=True``; a ValueError names a bad file."""
+    path = Path(path)
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated, foreign, or holding objects weights_only refuses
+        raise ValueError(f"weights file {path} is truncated or not a torchrl_mgspa weights file ({type(err).__name__})") from None
+    if not isinstance(data, dict) or data.get("format") != WEIGHTS_FORMAT or not isinstance(data.get("loss"), dict):
+        raise ValueError(f"weights file {path} is not a torchrl_mgspa weights file of format {WEIGHTS_FORMAT}")
+    return data

@@ -6,9 +6,14 @@ bookkeeping trivial and a checkpoint taken between batches resumable bit for bit
 outside the checkpoint would be a half-played episode, and there never is one.
 
 Updates follow the paper's Algorithm "RMAAC with deterministic policies" with its public code's
-schedule: every ``frames_per_update`` env frames (after ``warmup_frames``), one replay minibatch, one
-critic step, then ``iterations`` actor (and state-adversary) steps on that minibatch, then the soft
-target update.
+schedule (:func:`~torchrl_mgspa.training.schedule.update_rounds_due`): the first round when the
+warm-up of ``warmup_frames`` ends, then one every ``frames_per_update`` env frames, with no catch-up
+for the warm-up's frames. A round is one replay minibatch, one critic step, then ``iterations`` actor
+(and state-adversary) steps on that minibatch, then the soft target update.
+
+Runs with state adversaries also probe them about a hundred times per run on a fixed set of true
+observations (:mod:`~torchrl_mgspa.training.diagnostics`) and log |b|/ε and the share of b's signs
+that flipped since the previous probe on ``/train/state_adversary``.
 """
 
 from __future__ import annotations
@@ -37,7 +42,9 @@ from torchrl_mgspa.training.checkpoint import (
     restore_rng,
 )
 from torchrl_mgspa.training.config import TrainConfig
+from torchrl_mgspa.training.diagnostics import probe_state_adversaries
 from torchrl_mgspa.training.malloc import tune_malloc
+from torchrl_mgspa.training.schedule import update_rounds_due
 
 __all__ = ["NonFiniteError", "Trainer", "TrainingStopped", "train"]
 
@@ -45,6 +52,10 @@ CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"
 BUFFER_DIR = "buffer"
 SUMMARY_FILE = "summary.json"
+#: true observations per group in the state-adversary probe set
+PROBE_ROWS = 1024
+#: the topic of the state-adversary probes
+PROBE_TOPIC = "/train/state_adversary"
 
 
 class NonFiniteError(RuntimeError):
@@ -113,7 +124,10 @@ class Trainer:
         self.frames = 0
         self.episodes = 0
         self.rounds = 0
-        self.frames_since_update = 0
+        # The state-adversary probe: fixed true observations (filled from the first batches) and the
+        # signs of b at the previous probe.
+        self._probe_states: dict[str, torch.Tensor] = {}
+        self._probe_signs: dict[str, torch.Tensor] | None = None
         self.recent: deque[float] = deque(maxlen=100)
         self.best_reward = -math.inf
         self._t0 = time.monotonic()
@@ -163,8 +177,8 @@ class Trainer:
             "format": CHECKPOINT_FORMAT,
             "config": self.config.to_dict(),
             "counters": {"frames": self.frames, "episodes": self.episodes, "rounds": self.rounds,
-                         "frames_since_update": self.frames_since_update, "best_reward": self.best_reward,
-                         "recent": list(self.recent)},
+                         "best_reward": self.best_reward, "recent": list(self.recent)},
+            "probe": {"states": dict(self._probe_states), "signs": self._probe_signs},
             "loss": p.loss.state_dict(),
             "exploration": {g: m.state_dict() for g, m in p.exploration.items()},
             "optimizers": {k: o.state_dict() for k, o in p.optimizers.items()},
@@ -219,8 +233,11 @@ class Trainer:
             p.optimizers[k].load_state_dict(sd)
         c = ckpt["counters"]
         self.frames, self.episodes, self.rounds = c["frames"], c["episodes"], c["rounds"]
-        self.frames_since_update, self.best_reward = c["frames_since_update"], c["best_reward"]
+        self.best_reward = c["best_reward"]
         self.recent.extend(c["recent"])
+        probe = ckpt.get("probe") or {}
+        self._probe_states = dict(probe.get("states") or {})
+        self._probe_signs = probe.get("signs")
         if ckpt["buffer"] is not None:
             bdir = self.out_dir / ckpt["buffer"]
             if not bdir.is_dir():
@@ -339,10 +356,33 @@ class Trainer:
         for rec in records[:-1]:
             self._log_episode(rec, flush=False)
         self._log_episode(records[-1])
-        self.frames_since_update += batch.numel()
-        while self.frames >= cfg.warmup_frames and self.frames_since_update >= cfg.frames_per_update:
-            self.frames_since_update -= cfg.frames_per_update
+        due = update_rounds_due(self.frames, warmup_frames=cfg.warmup_frames, frames_per_update=cfg.frames_per_update)
+        while self.rounds < due:
             self._update_round()
+        self._probe(batch)
+
+    def _probe(self, batch: TensorDictBase) -> None:
+        """Fills the probe set from the first batches; then, every hundredth of the run, logs a probe."""
+        adversaries = self.parts.adversaries
+        if not adversaries:
+            return
+        cfg = self.config
+        due = self.episodes % max(1, cfg.episodes // 100) < cfg.num_envs or self.episodes >= cfg.episodes
+        if any(self._probe_states.get(g) is None or self._probe_states[g].shape[0] < PROBE_ROWS for g in adversaries):
+            rows = batch.reshape(-1)
+            for g in adversaries:
+                new = rows.get((g, "true_observation")).detach()
+                have = self._probe_states.get(g)
+                merged = new if have is None else torch.cat([have, new])
+                self._probe_states[g] = merged[:PROBE_ROWS].clone()
+            if any(self._probe_states[g].shape[0] < PROBE_ROWS for g in adversaries):
+                return
+            due = True  # the first probe as soon as the set is full: the baseline of the sign flips
+        if not due:
+            return
+        record, self._probe_signs = probe_state_adversaries(adversaries, self._probe_states, self._probe_signs)
+        self.logger.log_record(PROBE_TOPIC, {"episode": self.episodes, "frames": self.frames, "update": self.rounds,
+                                             "groups": record})
 
     def _stored(self, transitions: TensorDictBase) -> TensorDictBase:
         """The part of collected transitions the buffer keeps: only what the loss reads (its
