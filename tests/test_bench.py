@@ -39,7 +39,7 @@ def test_bench_end_to_end_rows_logs_and_resume(tmp_path, capsys):
         (m, c) for m in ("rmaac-linear", "maddpg") for c in ("clean", "trained", "f4")}
     for r in rows:
         assert r["episodes"] == 2 and r["config"]["episodes"] == 2 and r["versions"]["torchrl"]
-        assert Path(r["train_log"]).is_file() and Path(r["eval_log"]).is_file()
+        assert (out / r["train_log"]).is_file() and (out / r["eval_log"]).is_file()  # relative to the store
     # MADDPG has no state adversaries: its "trained" attack came from the RMAAC-linear run.
     ma = next(r for r in rows if r["method"] == "maddpg" and r["condition"] == "trained")
     assert ma["adversary_from"].endswith("rmaac-linear-s0")
@@ -127,7 +127,7 @@ def test_ray_backend_with_a_fake_ray(tmp_path, monkeypatch):
     recs = run_jobs(jobs, out, backend="ray", ray_address="ray://head:10001", log=None)
     assert all(recs[j.id]["status"] == "ok" for j in jobs)
     assert ("init", "ray://head:10001") in calls and ("remote", {"num_cpus": 1}) in calls
-    # Stage order: the training job's result is fetched before the evaluation job is submitted.
+    # The training job's result is fetched before the evaluation that needs it is submitted.
     gets = [c[1] for c in calls if c[0] == "get"]
     assert gets == [j.id for j in jobs if j.kind == "train"] + [j.id for j in jobs if j.kind == "eval"]
 
@@ -148,8 +148,9 @@ def test_grid_dependencies_and_profiles(tmp_path):
     assert by_id["eval__cn__maddpg__s0__trained"].needs == ["train__cn__maddpg__s0", "train__cn__rmaac-linear__s0"]
     assert by_id["eval__cn__rmaac-linear@h4__s0__trained"].adversary_from is None  # its own adversaries
     assert by_id["train__cn__rmaac-linear@h4__s0"].train["history"] == 4
-    kinds = [j.kind for j in jobs]
-    assert kinds == sorted(kinds, key=lambda k: k != "train")  # training first
+    # Every job comes after the training jobs it needs (the runner starts them in this order).
+    pos = {j.id: i for i, j in enumerate(jobs)}
+    assert all(pos[n] < pos[j.id] for j in jobs for n in j.needs)
     paper = build_grid(PROFILES["paper"], tmp_path)
     assert {j.train["episodes"] for j in paper if j.kind == "train"} == {10_000}
     assert {j.episodes for j in paper if j.kind == "eval"} == {400}
@@ -178,39 +179,27 @@ def test_cli_constants_match_the_package():
     assert tuple(cli_bench.PROFILES) == tuple(PROFILES) and tuple(cli_bench.ALGOS) == tuple(ALGO_VARIANTS)
 
 
-def test_interrupted_training_job_resumes_from_its_checkpoint(tmp_path):
-    """A bench training job killed mid-run continues from its checkpoint and ends as if never stopped."""
+def test_killed_training_job_restarts_from_scratch_and_ends_as_uninterrupted(tmp_path):
+    """A bench training job killed mid-run leaves a half-written run directory; the rerun removes it and
+    trains from the start, so its weights are those of a run that was never stopped."""
     import torch
 
     from torchrl_mgspa.bench.grid import Job
     from torchrl_mgspa.bench.runner import _train
-    from torchrl_mgspa.training import TrainConfig
-    from torchrl_mgspa.training.trainer import Trainer
 
-    cfg = TrainConfig(algo="maddpg", scenario="cn", episodes=8, warmup_frames=50, batch_size=32, iterations=2,
-                      hidden=16, buffer_size=2000, checkpoint_every=4, frames_per_update=50)
+    cfg = {"algo": "maddpg", "scenario": "cn", "episodes": 8, "warmup_frames": 50, "batch_size": 32, "iterations": 2,
+           "hidden": 16, "buffer_size": 2000, "checkpoint_every": 4, "frames_per_update": 50, "save_buffer": False}
+    job = Job(id="t", kind="train", scenario="cn", variant="maddpg", seed=0, run_dir="runs/cn/maddpg-s0",
+              weights="weights/cn/maddpg-s0", train=cfg)
     ref = tmp_path / "ref"
-    Trainer(cfg, ref).run()
-
-    class Killed(Exception):
-        pass
-
-    run = tmp_path / "run"
-    tr = Trainer(cfg, run)
-    log_episode = tr._log_episode
-
-    def dies_after_six(ep):
-        log_episode(ep)
-        if tr.episodes == 6:
-            raise Killed
-
-    tr._log_episode = dies_after_six
-    with pytest.raises(Killed):
-        tr.run()
-    tr.logger._closed = True  # as if the process had died: no clean close
-    job = Job(id="t", kind="train", scenario="cn", variant="maddpg", seed=0, run_dir=str(run), train=cfg.to_dict())
-    out = _train(job)
-    assert out["summary"]["episodes"] == 8
-    a = torch.load(ref / "checkpoint.pt", weights_only=False)["loss"]
-    b = torch.load(run / "checkpoint.pt", weights_only=False)["loss"]
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    _train(job, ref)
+    out = tmp_path / "b"
+    half = out / job.run_dir
+    half.mkdir(parents=True)
+    (half / "config.json").write_text("{}")  # what a kill leaves: a run directory without a finished run
+    (half / "log.mcap").write_bytes(b"\x89MCAP0\r\n")
+    res = _train(job, out)
+    assert res["summary"]["episodes"] == 8 and res["weights"] == job.weights
+    a = torch.load(ref / job.weights / "weights.pt", weights_only=True)["loss"]
+    b = torch.load(out / job.weights / "weights.pt", weights_only=True)["loss"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

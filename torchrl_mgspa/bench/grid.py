@@ -242,6 +242,7 @@ def build_grid(
     eval_episodes: int | None = None,
     history: int | None = None,
     best_response: Mapping[str, Any] | None = None,
+    ablations: Mapping[str, tuple[tuple[str, ...], int]] | None = None,
 ) -> list[Job]:
     """Every job of a profile (training jobs first), with overrides of its axes.
 
@@ -350,7 +351,7 @@ def build_grid(
                     reference_jobs(scenario, seed)
                 core_cell(scenario, seed, algos)
         if k == 0 or profile.seed_blocks is None:
-            for variant, (abl_scenarios, abl_seeds) in profile.ablations.items():
+            for variant, (abl_scenarios, abl_seeds) in (profile.ablations if ablations is None else ablations).items():
                 for seed in range(min(seeds, abl_seeds)):
                     for scenario in (s for s in abl_scenarios if s in scenarios):
                         core_cell(scenario, seed, [variant])

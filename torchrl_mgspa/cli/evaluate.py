@@ -26,6 +26,9 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--epsilon", type=float, default=None, help="ε of the attack (default: the run's)")
     p.add_argument("--sigma", type=float, default=None, help="σ of fixed-gaussian (default 1)")
     p.add_argument("--episodes", type=int, default=400)
+    p.add_argument("--num-envs", type=int, default=1,
+                   help="test episodes played side by side (many times faster; the benchmark store uses 50): "
+                        "results depend on it, so compare runs tested with the same value")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--adversary-from", metavar="RUN_DIR", default=None,
                    help="use the state adversaries of another run (same scenario)")
@@ -85,6 +88,8 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"RUN_DIR {run_dir} is not a training run (no config.json)")
     if args.threads < 1:
         raise ValueError(f"--threads must be an integer >= 1; got {args.threads}")
+    if args.num_envs < 1:
+        raise ValueError(f"--num-envs must be an integer >= 1; got {args.num_envs}")
     import torch
 
     from torchrl_mgspa.evaluation import evaluate
@@ -95,7 +100,7 @@ def _run(args: argparse.Namespace) -> int:
     log = Path(args.log) if args.log else _default_log(run_dir, args.attack, args.seed)
     res = evaluate(run_dir, attack=args.attack, epsilon=args.epsilon, sigma=args.sigma, episodes=args.episodes,
                    seed=args.seed, adversary_from=args.adversary_from, log_path=log, trajectories=args.trajectories,
-                   attack_options=options)
+                   attack_options=options, num_envs=args.num_envs)
     if args.json:
         print(json.dumps(res))
         return 0

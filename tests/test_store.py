@@ -1,0 +1,123 @@
+"""The benchmark store: a copy of ``jobs/`` and ``weights/`` (what a repository keeps) continues the grid,
+skips every finished job, reruns only the missing ones, and its weights reproduce its rows."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from torchrl_mgspa.bench import PROFILES, build_grid, run_jobs
+from torchrl_mgspa.cli import main
+
+TOY_TRAIN = {"episodes": 3, "warmup_frames": 50, "batch_size": 16, "iterations": 1, "frames_per_update": 25,
+             "hidden": 16, "buffer_size": 2_000}
+
+
+def _toy(out):
+    return build_grid(PROFILES["core"], out, scenarios=["cn"], algos=["maddpg"], seeds=1,
+                      conditions=["clean", "trained"], train_overrides=TOY_TRAIN, eval_episodes=4, history=0,
+                      ablations={})
+
+
+def _clone(src, dst):
+    """What a clone of the repository holds of a store: the records and the weights, not runs/."""
+    for part in ("jobs", "weights"):
+        shutil.copytree(src / part, dst / part)
+
+
+def test_core_grid_order_references_and_attackers(tmp_path):
+    jobs = build_grid(PROFILES["core"], tmp_path)
+    ids = [j.id for j in jobs]
+    kinds = {j.kind for j in jobs}
+    assert kinds == {"train", "eval", "ref"}
+    train = [j for j in jobs if j.kind == "train"]
+    core = [j for j in train if "@" not in j.variant and j.variant != "rmaac-linear-qsa"]
+    assert len(core) == 5 * 4 * 5 and {j.train["episodes"] for j in train} == {10_000}
+    # Seed blocks: seeds 0-2 of every core cell, then the ablations, then seeds 3-4.
+    last_block0 = max(ids.index(j.id) for j in core if j.seed < 3)
+    ablations = [j for j in train if "@" in j.variant or j.variant == "rmaac-linear-qsa"]
+    assert {(j.scenario, j.seed) for j in ablations if j.variant == "rmaac-linear-qsa"} == {
+        (s, k) for s in ("cn", "pd") for k in range(3)}
+    assert {j.seed for j in ablations if "@h4" in j.variant} == {0, 1, 2}
+    assert all(last_block0 < ids.index(j.id) < min(ids.index(c.id) for c in core if c.seed >= 3) for j in ablations)
+    by_id = {j.id: j for j in jobs}
+    # The "optimal" conditions: RM1's state adversaries (f1) and RM2's (f2) of the same seed attack every method.
+    ma = by_id["eval__pd__maddpg__s1__trained"]
+    assert ma.adversary_from == "weights/pd/rmaac-linear-s1" and "train__pd__rmaac-linear__s1" in ma.needs
+    f2 = by_id["eval__pd__rmaac-linear__s1__trained-f2"]
+    assert f2.adversary_from == "weights/pd/rmaac-gaussian-s1" and f2.condition["attack"] == "trained-gaussian"
+    assert by_id["eval__pd__rmaac-gaussian__s1__trained-f2"].adversary_from is None  # its own
+    assert {j.variant for j in jobs if j.kind == "ref" and j.scenario == "cn"} == {"untrained", "random-actions",
+                                                                                     "go-to-landmark"}
+    assert {j.variant for j in jobs if j.kind == "ref" and j.scenario == "pp"} == {"untrained", "random-actions"}
+    assert all(not p.startswith("/") for j in jobs for p in (j.run_dir, j.weights or "", j.adversary_from or ""))
+
+
+def test_store_copy_continues_the_grid_and_skips_finished_jobs(tmp_path):
+    a = tmp_path / "a"
+    jobs = _toy(a)
+    recs = run_jobs(jobs, a, log=None)
+    assert all(r["status"] == "ok" for r in recs.values()), {k: r.get("error") for k, r in recs.items()}
+    commits = {r["commit"]["sha"] for r in recs.values()}
+    assert len(commits) == 1
+    for j in jobs:
+        if j.kind in ("train", "ref"):
+            # Plain tensors only: weights_only=True reads every one of them.
+            data = torch.load(a / j.weights / "weights.pt", weights_only=True)
+            assert data["loss"] and not any(k.startswith("target_") for k in data["loss"])
+
+    b = tmp_path / "b"
+    _clone(a, b)
+    assert run_jobs(_toy(b), b, log=None) and all(
+        r["status"] == "cached" for r in run_jobs(_toy(b), b, log=None).values())
+    # The jobs that were running when the session stopped have no record: only they are redone.
+    lost = ["train__cn__maddpg__s0", "eval__cn__maddpg__s0__trained", "ref__cn__untrained__s0"]
+    stamps = {p.name: p.stat().st_mtime_ns for p in (b / "jobs").iterdir()}
+    for jid in lost:
+        (b / "jobs" / f"{jid}.json").unlink()
+    lines = []
+    again = run_jobs(_toy(b), b, log=lines.append)
+    assert {k for k, r in again.items() if r["status"] == "ok"} == set(lost)
+    assert all(r["status"] == "cached" for k, r in again.items() if k not in lost)
+    assert {p.name: p.stat().st_mtime_ns for p in (b / "jobs").iterdir() if p.stem not in lost} == {
+        k: v for k, v in stamps.items() if k[:-5] not in lost}
+    # The same computation replayed: the rerun training ends with the same weights, the evaluation with the same row.
+    wa = torch.load(a / "weights/cn/maddpg-s0/weights.pt", weights_only=True)["loss"]
+    wb = torch.load(b / "weights/cn/maddpg-s0/weights.pt", weights_only=True)["loss"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    ra = json.loads((a / "jobs/eval__cn__maddpg__s0__trained.json").read_text())["result"]["teams"]
+    rb = json.loads((b / "jobs/eval__cn__maddpg__s0__trained.json").read_text())["result"]["teams"]
+    assert ra == rb
+    # A training job whose weights were lost is redone although its record is there.
+    shutil.rmtree(b / "weights/cn/maddpg-s0")
+    third = run_jobs(_toy(b), b, log=None)
+    assert third["train__cn__maddpg__s0"]["status"] == "ok" and (b / "weights/cn/maddpg-s0/weights.pt").is_file()
+
+
+def test_mgspa_eval_on_store_weights_reproduces_the_clean_row(tmp_path, capsys):
+    out = tmp_path / "s"
+    jobs = [j for j in _toy(out) if j.id in ("train__cn__maddpg__s0", "eval__cn__maddpg__s0__clean")]
+    recs = run_jobs(jobs, out, log=None)
+    row = recs["eval__cn__maddpg__s0__clean"]["result"]
+    assert main(["eval", str(out / "weights/cn/maddpg-s0"), "--episodes", "4", "--seed", "10000",
+                 "--num-envs", str(jobs[1].eval_envs), "--json"]) == 0
+    got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for team, t in row["teams"].items():
+        assert got["teams"][team]["mean_reward"] == pytest.approx(t["mean_reward"], rel=1e-9)
+
+
+class _Payload:
+    """Any class: unpickling it would run its module's code (here harmless)."""
+
+
+def test_weights_file_refuses_pickled_objects(tmp_path):
+    """weights.pt is read with weights_only=True: a file holding any other object is refused in one line."""
+    from torchrl_mgspa.training.checkpoint import load_weights
+
+    path = tmp_path / "weights.pt"
+    torch.save({"format": "torchrl_mgspa.weights/1", "loss": {}, "x": _Payload()}, path)
+    with pytest.raises(ValueError, match="not a torchrl_mgspa weights file"):
+        load_weights(path)
