@@ -21,8 +21,10 @@ from torchrl_mgspa.bench.grid import ALGO_VARIANTS, CONDITIONS, EPSILONS, SIGMAS
 
 __all__ = ["aggregate", "collect_rows", "report_markdown", "write_figures", "write_rows"]
 
-LABELS = {"rmaac-linear": "RM1", "rmaac-gaussian": "RM2", "maddpg": "MA", "m3ddpg": "M3"}
-ROW_FIELDS = ["scenario", "method", "seed", "condition", "team", "mean_reward", "var_reward", "episodes", "attack",
+LABELS = {"rmaac-linear": "RM1", "rmaac-gaussian": "RM2", "maddpg": "MA", "m3ddpg": "M3",
+          "rmaac-linear-qsa": "RM1-qsa", "rmaac-linear@h4": "RM1-h4"}
+ROW_FIELDS = ["kind", "commit", "scenario", "method", "seed", "condition", "team", "mean_reward", "var_reward",
+              "episodes", "attack",
               "epsilon", "sigma", "adversary_from", "run_dir", "train_log", "eval_log", "eval_wall_s",
               "train_wall_s", "br_episodes", "br_stopped"]
 
@@ -50,14 +52,15 @@ def collect_rows(out_dir: str | Path) -> tuple[list[dict[str, Any]], list[dict[s
             failures.append({"id": rid, "kind": job.get("kind"), "status": rec.get("status"),
                              "error": rec.get("error")})
             continue
-        if job.get("kind") != "eval":
+        if job.get("kind") not in ("eval", "ref"):
             continue
         res = rec["result"]
-        tr = trains.get(job["run_dir"], {})
-        tres = tr.get("result", {})
+        tr = rec if job["kind"] == "ref" else trains.get(job["run_dir"], {})
+        tres = tr.get("result", {}) if job["kind"] == "eval" else {"config": job.get("train")}
         for team, t in res["teams"].items():
             br = res.get("best_response") or {}
             rows.append({
+                "kind": job["kind"], "commit": (rec.get("commit") or {}).get("sha"),
                 "scenario": job["scenario"], "method": job["variant"], "seed": job["seed"],
                 "condition": job["condition"]["name"], "team": team, "mean_reward": t["mean_reward"],
                 "var_reward": t["var_reward"], "episodes": res["episodes"], "attack": res["attack"],

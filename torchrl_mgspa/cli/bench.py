@@ -39,6 +39,12 @@ def register(subparsers, name: str) -> None:
                    help="local processes (one torch thread each); 1 = in this process")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: a local Ray instance)")
     p.add_argument("--dry-run", action="store_true", help="list the jobs and exit")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: rewrite results.jsonl/csv from the store's job records and (core profile) "
+                        "the report given by --results-md")
+    p.add_argument("--results-md", default=None, metavar="FILE.md",
+                   help="with --report-only and --profile core: where the report goes (figures beside it, "
+                        "in figures/); e.g. docs/results.md")
     p.add_argument("--out", required=True, help="benchmark directory")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     p.set_defaults(func=_run)
@@ -83,6 +89,28 @@ def _run(args: argparse.Namespace) -> int:
     if args.history is not None:
         kw["history"] = args.history
     jobs = build_grid(P[args.profile], args.out, **kw)
+    if args.report_only:
+        from pathlib import Path
+
+        from torchrl_mgspa.bench import results
+
+        out = Path(args.out)
+        if not (out / "jobs").is_dir():
+            raise ValueError(f"--out {out} holds no benchmark store (no jobs/ directory)")
+        rows, failures = results.collect_rows(out)
+        paths = results.write_rows(out, rows, failures)
+        print(f"{len(rows)} rows: {paths['jsonl']}, {paths['csv']}")
+        if args.results_md:
+            if args.profile != "core":
+                raise ValueError("--results-md writes the core profile's report; use it with --profile core")
+            from torchrl_mgspa.bench.core_report import write_core_report
+
+            md = Path(args.results_md)
+            command = "mgspa " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else \
+                f"mgspa bench --profile core --out {args.out} --report-only --results-md {args.results_md}"
+            write_core_report(out, md, fig_dir=md.parent / "figures", command=command, grid_jobs=jobs)
+            print(f"report: {md}")
+        return 0
     if args.dry_run:
         for j in jobs:
             print(j.id)

@@ -1,0 +1,111 @@
+"""The core report's statistics: intervals over seeds, paired differences, the derived rows, the verdicts,
+and a report written from a synthetic store alone."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from torchrl_mgspa.bench.core_report import (
+    AGENTS,
+    derived_rows,
+    interval,
+    paired_difference,
+    verdict,
+    write_core_report,
+)
+
+
+def test_interval_is_the_student_t_half_width():
+    from scipy import stats
+
+    vals = [1.0, 2.5, 2.0, 4.0]
+    mean, half = interval(vals)
+    lo, hi = stats.t.interval(0.95, len(vals) - 1, loc=sum(vals) / 4, scale=stats.sem(vals))
+    assert math.isclose(mean, 2.375) and math.isclose(half, (hi - lo) / 2, rel_tol=1e-9)
+    assert interval([3.0]) == (3.0, None)
+
+
+def _row(scen, method, seed, cond, team, mean, var=1.0):
+    return {"scenario": scen, "method": method, "seed": seed, "condition": cond, "team": team,
+            "mean_reward": mean, "var_reward": var}
+
+
+def test_all_agents_are_weighted_by_team_size_and_worst_case_is_the_lowest_attack():
+    rows = [_row("pd", "maddpg", 0, "clean", "adversary", -6.0), _row("pd", "maddpg", 0, "clean", "agent", 3.0)]
+    rows += [_row("cn", "maddpg", 0, c, "agent", v) for c, v in (("best-response", -30.0), ("critic", -28.0),
+                                                                   ("mad", -31.0))]
+    out = derived_rows(rows)
+    all_pd = [r for r in out if r["scenario"] == "pd" and r["team"] == "all"]
+    assert len(all_pd) == 1 and all_pd[0]["mean_reward"] == pytest.approx((1 * -6.0 + 2 * 3.0) / 3)
+    worst = [r for r in out if r["condition"] == "worst-case" and r["team"] == "agent"]
+    assert len(worst) == 1 and worst[0]["mean_reward"] == -31.0 and worst[0]["worst_attack"] == "mad"
+    # Without all three attacks there is no worst case (a missing attack could be the worst).
+    assert not [r for r in derived_rows(rows[:-1]) if r["condition"] == "worst-case"]
+
+
+def test_paired_difference_and_verdicts():
+    rows = []
+    for s in range(3):
+        rows += [_row("cn", "rmaac-linear", s, "trained", "all", -20.0 + 0.1 * s),
+                 _row("cn", "maddpg", s, "trained", "all", -22.0 - 0.2 * s),
+                 _row("cn", "m3ddpg", s, "trained", "all", -20.0 + 0.1 * s + (0.5 if s else -0.5))]
+    from torchrl_mgspa.bench.core_report import _index, _sign
+
+    idx = _index(rows)
+    d = paired_difference(idx, "cn", "rmaac-linear", "maddpg", "trained")
+    diffs = [2.0 + 0.3 * s for s in range(3)]
+    assert d["n"] == 3 and d["mean"] == pytest.approx(sum(diffs) / 3)
+    assert d["ci95"] == pytest.approx(interval(diffs)[1])
+    assert _sign(d) == 1
+    m3 = paired_difference(idx, "cn", "rmaac-linear", "m3ddpg", "trained")
+    assert _sign(m3) == 0  # the interval includes 0
+    assert verdict({"cn": [1, 1]}, ["cn"]) == "reproduced"
+    assert verdict({"cn": [1, 0]}, ["cn"]) == "not reproduced"
+    assert verdict({"cn": [1, -1], "pd": [1, 1]}, ["cn", "pd"]) == "refuted"
+    assert verdict({"cn": [1, None]}, ["cn"]).startswith("undecided")
+    # Only the claimed scenarios decide: a contradiction elsewhere is reported, not a refutation.
+    assert verdict({"cn": [1, 1], "ka": [-1, -1]}, ["cn"]) == "reproduced"
+
+
+def test_agent_counts_match_the_environments():
+    from torchrl_mgspa.envs import make_env
+    from torchrl_mgspa.modules.actors import group_specs
+
+    for scen, teams in AGENTS.items():
+        env = make_env(scen, seed=0)
+        try:
+            assert {g: s.n_agents for g, s in group_specs(env).items()} == teams
+        finally:
+            env.close()
+
+
+def test_report_from_a_synthetic_store(tmp_path):
+    store = tmp_path / "store"
+    (store / "jobs").mkdir(parents=True)
+
+    def write(jid, kind, variant, seed, cond, teams, **extra):
+        job = {"id": jid, "kind": kind, "scenario": "cn", "variant": variant, "seed": seed,
+               "run_dir": f"runs/cn/{variant}-s{seed}", "condition": {"name": cond, "attack": "none"},
+               "train": {"algo": "maddpg"}}
+        result = {"teams": {"agent": {"mean_reward": teams, "var_reward": 2.0}}, "episodes": 400, "attack": "none",
+                  **extra}
+        rec = {"id": jid, "status": "ok", "job": job, "result": result, "commit": {"sha": "abc123"}, "wall_s": 5.0}
+        (store / "jobs" / f"{jid}.json").write_text(json.dumps(rec))
+
+    for s in range(3):
+        write(f"ref__cn__untrained__s{s}", "ref", "untrained", s, "clean", -24.0 - 0.1 * s)
+        for m, base in (("rmaac-linear", -18.0), ("rmaac-gaussian", -18.5), ("maddpg", -19.0), ("m3ddpg", -19.2)):
+            for cond, shift in (("clean", 0.0), ("trained", -2.0 if m.startswith("rmaac") else -4.0)):
+                write(f"eval__cn__{m}__s{s}__{cond}", "eval", m, s, cond, base + shift + 0.05 * s)
+    text = write_core_report(store, tmp_path / "docs" / "results.md", fig_dir=tmp_path / "docs" / "figures",
+                             command="mgspa bench --report-only")
+    assert (tmp_path / "docs" / "results.md").read_text() == text
+    assert "+100" in text and "mgspa bench --report-only" in text and "`abc123" in text
+    # RM1 is above both baselines under its own attack in cn (the only scenario run): not every claimed
+    # scenario has run, so the f1 claim stays undecided and says which are missing.
+    assert "**Verdict: undecided (scenarios not run yet: cc, pd, pp)" in text
+    assert "| cn | -17.95 ± 0.12 (n=3; Δ untrained 6.15 ± 0.37)" in text
+    assert "Findings" not in text  # every method beats the untrained networks here

@@ -1,0 +1,520 @@
+"""docs/results.md from the ``core`` store alone: tables with 95 % confidence intervals over seeds,
+a verdict per claim of the paper, learning curves, state-adversary diagnostics and the best
+response's plateau.
+
+Conventions (said again in the report):
+
+- A reward is a raw episode reward: Σ over the 25 steps of the mean reward of a team's agents. The
+  paper adds +100 to its figures; nothing here does. ``all`` is the mean over every agent of the
+  scenario (teams weighted by their agent counts), the paper's "mean episode reward of the agents".
+- A cell is the mean over seeds of each seed's 400-episode test mean, ± the half-width of the 95 %
+  Student-t interval over seeds. A comparison of two methods is paired by seed (the same seed's
+  state adversaries attack both) and is called a difference only when the 95 % interval of the
+  paired difference excludes 0.
+- ``worst-case`` is, per seed and team, the lowest of the best-response, critic and MAD attacks.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from torchrl_mgspa.bench.results import LABELS, _t975, collect_rows
+
+__all__ = ["AGENTS", "CLAIMS", "derived_rows", "interval", "paired_difference", "verdict", "write_core_report"]
+
+#: Agents per team of the core scenarios (REFERENCE.md §4; tests/test_core_report.py checks it against the envs).
+AGENTS: dict[str, dict[str, int]] = {
+    "cc": {"agent": 2}, "cn": {"agent": 3}, "pd": {"adversary": 1, "agent": 2}, "ka": {"adversary": 1, "agent": 1},
+    "pp": {"adversary": 3, "agent": 1},
+}
+WORST = ("best-response", "critic", "mad")
+BASELINES = ("maddpg", "m3ddpg")
+CORE_SCENARIOS = ("cc", "cn", "pd", "ka", "pp")
+
+#: The paper's claims checked here: (id, what the paper says, RMAAC variant, condition, the scenarios it claims).
+CLAIMS: tuple[tuple[str, str, str, str, tuple[str, ...]], ...] = (
+    ("fig_test_mean (f1)", "Under the optimally perturbed environment (RM1's state adversaries, f1) RM1 gets the "
+     "highest mean reward in every scenario but keep-away.", "rmaac-linear", "trained", ("cc", "cn", "pd", "pp")),
+    ("fig_test_mean (f2)", "Under the optimally perturbed environment (RM2's state adversaries, f2) RM2 gets the "
+     "highest mean reward in every scenario.", "rmaac-gaussian", "trained-f2", CORE_SCENARIOS),
+    ("fig_test_mean_no", "In a clean environment RMAAC beats both baselines only in predator-prey.",
+     "rmaac-linear", "clean", ("pp",)),
+    ("fig_test_mean_random", "Under random N(0, I) noise RMAAC beats both baselines in CC, KA and PP.",
+     "rmaac-linear", "random", ("cc", "ka", "pp")),
+)
+
+
+def interval(values: Sequence[float]) -> tuple[float, float | None]:
+    """``(mean, 95 % Student-t half-width)``; the half-width is None for fewer than two values."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, None
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return mean, _t975(n - 1) * sd / math.sqrt(n)
+
+
+def derived_rows(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The rows plus, per (scenario, method, seed, condition), the ``all`` team (mean over every agent,
+    when every team is there), and per seed and team the ``worst-case`` condition (all three attacks there)."""
+    rows = [dict(r) for r in rows]
+    out = list(rows)
+    by_cell: dict[tuple, dict[str, Mapping]] = defaultdict(dict)
+    for r in rows:
+        by_cell[(r["scenario"], r["method"], r["seed"], r["condition"])][r["team"]] = r
+    for (scen, method, seed, cond), teams in by_cell.items():
+        counts = AGENTS.get(scen)
+        if counts and set(teams) == set(counts) and len(counts) > 1:
+            n = sum(counts.values())
+            out.append({**next(iter(teams.values())), "team": "all", "var_reward": None,
+                        "mean_reward": sum(counts[t] * float(teams[t]["mean_reward"]) for t in counts) / n})
+        elif counts and set(teams) == set(counts):
+            out.append({**teams[next(iter(counts))], "team": "all"})
+    by_team: dict[tuple, dict[str, Mapping]] = defaultdict(dict)
+    for r in out:
+        if r["condition"] in WORST:
+            by_team[(r["scenario"], r["method"], r["seed"], r["team"])][r["condition"]] = r
+    for key, conds in by_team.items():
+        if set(conds) == set(WORST):
+            low = min(conds.values(), key=lambda r: float(r["mean_reward"]))
+            out.append({**low, "condition": "worst-case", "worst_attack": low["condition"]})
+    return out
+
+
+def _index(rows: Iterable[Mapping[str, Any]]) -> dict[tuple, dict[int, Mapping]]:
+    idx: dict[tuple, dict[int, Mapping]] = defaultdict(dict)
+    for r in rows:
+        idx[(r["scenario"], r["method"], r["condition"], r["team"])][int(r["seed"])] = r
+    return idx
+
+
+def paired_difference(idx, scen: str, a: str, b: str, cond: str, team: str = "all", *, what: str = "mean_reward",
+                      cond_b: str | None = None) -> dict[str, Any] | None:
+    """Mean and 95 % half-width over seeds of ``a − b`` (seeds where both exist); None without a common seed."""
+    ra, rb = idx.get((scen, a, cond, team), {}), idx.get((scen, b, cond_b or cond, team), {})
+    seeds = sorted(set(ra) & set(rb))
+    if not seeds:
+        return None
+    diffs = [float(ra[s][what]) - float(rb[s][what]) for s in seeds]
+    mean, half = interval(diffs)
+    return {"n": len(seeds), "mean": mean, "ci95": half, "seeds": seeds}
+
+
+def _sign(d: Mapping[str, Any] | None) -> int | None:
+    """+1 / −1 when the 95 % interval excludes 0, 0 when it does not, None when it cannot be said."""
+    if d is None or d["ci95"] is None:
+        return None
+    if d["mean"] - d["ci95"] > 0:
+        return 1
+    if d["mean"] + d["ci95"] < 0:
+        return -1
+    return 0
+
+
+def verdict(signs_claimed: Mapping[str, Sequence[int | None]], claimed: Iterable[str]) -> str:
+    """Turns, per scenario, the signs of RMAAC − each baseline into the claim's verdict.
+
+    ``signs_claimed``: scenario -> signs of the paired differences (one per baseline). A scenario
+    supports the claim when every sign is +1 (RMAAC above both baselines with 95 % confidence) and
+    contradicts it when some sign is −1. The claim is *reproduced* when every claimed scenario
+    supports it, *refuted* when some claimed scenario contradicts it, *not reproduced* otherwise
+    (the intervals include 0 somewhere), and *undecided* while some scenario has fewer than two seeds.
+    """
+    claimed = list(claimed)
+    if any(any(x is None for x in signs_claimed.get(s, [None])) for s in claimed):
+        return "undecided (fewer than two seeds in some claimed scenario)"
+    if any(-1 in signs_claimed[s] for s in claimed):
+        return "refuted"
+    if all(all(x == 1 for x in signs_claimed[s]) for s in claimed):
+        return "reproduced"
+    return "not reproduced"
+
+
+def _fmt(mean: float | None, half: float | None, digits: int = 2) -> str:
+    if mean is None:
+        return "–"
+    return f"{mean:.{digits}f}" + (f" ± {half:.{digits}f}" if half is not None else "")
+
+
+def _cell(idx, scen, method, cond, team="all", what="mean_reward") -> tuple[float | None, float | None, int]:
+    seeds = idx.get((scen, method, cond, team), {})
+    vals = [float(r[what]) for r in seeds.values() if r.get(what) is not None]
+    if not vals:
+        return None, None, 0
+    m, h = interval(vals)
+    return m, h, len(vals)
+
+
+def _table(idx, scenarios, methods, conds, team="all", what="mean_reward") -> list[str]:
+    head = "| scenario | condition | " + " | ".join(LABELS.get(m, m) for m in methods) + " |"
+    lines = [head, "|" + "---|" * (2 + len(methods))]
+    for scen in scenarios:
+        for cond in conds:
+            cells = [_cell(idx, scen, m, cond, team, what) for m in methods]
+            if all(c[0] is None for c in cells):
+                continue
+            txt = [f"{_fmt(c[0], c[1])} (n={c[2]})" if c[0] is not None else "–" for c in cells]
+            lines.append(f"| {scen} | {cond} | " + " | ".join(txt) + " |")
+    return lines
+
+
+# ------------------------------------------------------------------------------------------------ figures
+def _training_records(out: Path) -> list[dict[str, Any]]:
+    recs = []
+    for p in sorted((out / "jobs").glob("train__*.json")):
+        try:
+            rec = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if rec.get("status") == "ok" and rec.get("result", {}).get("curve"):
+            recs.append(rec)
+    return recs
+
+
+def _all_agents_curve(scen: str, curve: Mapping[str, Any]) -> list[float]:
+    teams = curve["team_reward"]
+    counts = AGENTS.get(scen, {t: 1 for t in teams})
+    n = sum(counts.get(t, 0) for t in teams) or 1
+    length = min(len(v) for v in teams.values())
+    return [sum(counts.get(t, 0) * teams[t][i] for t in teams) / n for i in range(length)]
+
+
+def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    figs: dict[str, str] = {}
+    trains = _training_records(out)
+    scen = [s for s in CORE_SCENARIOS if any(r["job"]["scenario"] == s for r in trains)]
+    if scen:
+        fig, axes = plt.subplots(1, len(scen), figsize=(3.4 * len(scen), 3.0), squeeze=False)
+        for ax, s in zip(axes[0], scen):
+            by_m: dict[str, list[list[float]]] = defaultdict(list)
+            per = 100
+            for r in trains:
+                if r["job"]["scenario"] == s:
+                    by_m[r["job"]["variant"]].append(_all_agents_curve(s, r["result"]["curve"]))
+                    per = r["result"]["curve"]["episodes_per_point"]
+            for m, curves in by_m.items():
+                k = min(len(c) for c in curves)
+                xs = [(i + 0.5) * per for i in range(k)]
+                stats = [interval([c[i] for c in curves]) for i in range(k)]
+                mean = [x[0] for x in stats]
+                ax.plot(xs, mean, label=f"{LABELS.get(m, m)} (n={len(curves)})", lw=1)
+                if len(curves) > 1:
+                    ax.fill_between(xs, [a - (h or 0) for a, h in stats], [a + (h or 0) for a, h in stats], alpha=0.2)
+            ax.set_title(f"{s} (all agents)", fontsize=8)
+            ax.set_xlabel("training episode", fontsize=7)
+            ax.tick_params(labelsize=7)
+        axes[0][0].set_ylabel("episode reward (raw), mean ± 95% CI", fontsize=7)
+        axes[0][-1].legend(fontsize=6)
+        fig.tight_layout()
+        path = fig_dir / "core_learning_curves.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        figs["learning curves"] = str(path)
+        # State-adversary probes: mean |b|/ε and the share of signs flipped between probes.
+        fig, axes = plt.subplots(2, len(scen), figsize=(3.4 * len(scen), 4.6), squeeze=False)
+        for j, s in enumerate(scen):
+            for r in trains:
+                if r["job"]["scenario"] != s or not r["result"]["curve"].get("state_adversary"):
+                    continue
+                probes = r["result"]["curve"]["state_adversary"]
+                xs = [p["episode"] for p in probes]
+                ratio = [sum(g["mean_ratio"] for g in p["groups"].values()) / len(p["groups"]) for p in probes]
+                flips = [(p["episode"], sum(g["sign_flip_share"] for g in p["groups"].values()) / len(p["groups"]))
+                         for p in probes if all(g["sign_flip_share"] is not None for g in p["groups"].values())]
+                color = {"rmaac-linear": "C0", "rmaac-gaussian": "C1"}.get(r["job"]["variant"].split("@")[0], "C2")
+                axes[0][j].plot(xs, ratio, color=color, lw=0.8, alpha=0.7)
+                axes[1][j].plot([f[0] for f in flips], [f[1] for f in flips], color=color, lw=0.8, alpha=0.7)
+            axes[0][j].set_title(s, fontsize=8)
+            axes[0][j].set_ylim(0, 1.02)
+            axes[1][j].set_xlabel("training episode", fontsize=7)
+            for a in axes[:, j]:
+                a.tick_params(labelsize=7)
+        axes[0][0].set_ylabel("mean |b| / ε", fontsize=7)
+        axes[1][0].set_ylabel("share of b's signs flipped", fontsize=7)
+        fig.suptitle("state adversaries on a fixed probe set (one line per run; blue RM1, orange RM2, green other)",
+                     fontsize=8)
+        fig.tight_layout()
+        path = fig_dir / "core_state_adversaries.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        figs["state adversaries"] = str(path)
+    # The best response's training: each run's adversary return per round, relative to its last round.
+    brs = [r for r in rows if r["condition"] == "best-response" and r.get("br_returns")]
+    if brs:
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        seen = set()
+        for r in brs:
+            key = (r["scenario"], r["method"], r["seed"])
+            if key in seen:
+                continue
+            seen.add(key)
+            ret = r["br_returns"]
+            per = r.get("br_episodes_per_round") or 10
+            last = sum(ret[-5:]) / len(ret[-5:])
+            ax.plot([(i + 1) * per for i in range(len(ret))], [x - last for x in ret], lw=0.6, alpha=0.6)
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_xlabel("best-response training episodes", fontsize=8)
+        ax.set_ylabel("adversary return − its last 5 rounds' mean", fontsize=8)
+        ax.set_title(f"best-response training curves ({len(seen)} runs)", fontsize=8)
+        ax.tick_params(labelsize=7)
+        fig.tight_layout()
+        path = fig_dir / "core_best_response.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        figs["best response"] = str(path)
+    return figs
+
+
+# ------------------------------------------------------------------------------------------------ report
+def _costs(out: Path) -> dict[str, list[float]]:
+    costs: dict[str, list[float]] = defaultdict(list)
+    for p in (out / "jobs").glob("*.json"):
+        try:
+            rec = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if rec.get("status") != "ok":
+            continue
+        job = rec["job"]
+        kind = job["kind"] if job["kind"] != "eval" else f"eval {job['condition']['name']}"
+        if job["kind"] == "train":
+            kind = f"train {job['variant'].split('@')[0]}" + ("@h" if "@" in job["variant"] else "")
+        costs[kind].append(float(rec.get("wall_s") or 0))
+    return costs
+
+
+def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str | Path, command: str,
+                      grid_jobs: Sequence[Any] | None = None) -> str:
+    """Writes the report of a ``core`` store to ``md_path`` (figures to ``fig_dir``); returns the Markdown."""
+    out, md_path, fig_dir = Path(out_dir), Path(md_path), Path(fig_dir)
+    base_rows, failures = collect_rows(out)
+    # Best-response curves for the plateau figure, from the records (not kept in the flat rows).
+    for r in base_rows:
+        if r["condition"] == "best-response":
+            rec = json.loads((out / "jobs" / f"eval__{r['scenario']}__{r['method']}__s{r['seed']}__best-response.json")
+                             .read_text())
+            br = rec["result"].get("best_response") or {}
+            r["br_returns"] = br.get("adversary_returns")
+            r["br_episodes_per_round"] = (br.get("options") or {}).get("episodes_per_round")
+    rows = derived_rows(base_rows)
+    idx = _index(rows)
+    commits = sorted({r["commit"] for r in base_rows if r.get("commit")})
+    seeds_by_cell = {k: sorted(v) for k, v in idx.items()}
+    scen = [s for s in CORE_SCENARIOS if any(k[0] == s for k in idx)]
+    methods = [m for m in ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg") if any(k[1] == m for k in idx)]
+    figs = _figures(out, rows, fig_dir)
+    rel = {k: os.path.relpath(Path(v).resolve(), md_path.parent.resolve()) for k, v in figs.items()}
+    L: list[str] = ["# Results: the paper's RMAAC experiments at the paper's scale", ""]
+    L += ["Generated from the committed store `benchmarks/results/core/` alone by", "", f"```bash\n{command}\n```", ""]
+    n_train = sum(1 for p in (out / "jobs").glob("train__*.json") if json.loads(p.read_text()).get("status") == "ok")
+    done = {k for k in seeds_by_cell}
+    L += [f"State of the grid: {n_train} training runs finished; {len(base_rows)} test rows; "
+          f"{len(failures)} failed or skipped jobs. Package commit(s) of the results: "
+          + ", ".join(f"`{c[:10]}`" for c in commits) + ".", ""]
+    if grid_jobs is not None:
+        total = len(grid_jobs)
+        finished = sum(1 for j in grid_jobs if (out / "jobs" / f"{j.id}.json").is_file()
+                       and json.loads((out / "jobs" / f"{j.id}.json").read_text()).get("status") == "ok")
+        L += [f"Jobs of the core grid finished: {finished} of {total}.", ""]
+    L += ["Protocol (Table tab_para): 10,000 training episodes of 25 steps, Adam lr 0.01 (state adversaries 0.005), "
+          "γ 0.95, batch 1024, τ 0.01, 20 iteration steps per round, ε 0.5 (L∞), buffer 1e6, openai/maddpg's schedule "
+          "(first round when the 25,600-frame warm-up ends, then one every 100 frames: 2,245 rounds). Every trained "
+          "policy is tested for 400 episodes (the paper's 10,000 steps), 50 side by side, test seed 10,000 + the "
+          "training seed, under: `clean`; `random` s + N(0, I); `trained` = the same seed's RM1 state adversaries "
+          "(f1, s + b); `trained-f2` = the same seed's RM2 state adversaries (f2, s + N(b, I)); and `worst-case` = the "
+          "lowest of a fresh best-response state adversary (trained against the frozen policy until its return "
+          "plateaus, at most 2,000 episodes), the critic attack and the MAD attack (10 PGD steps of 0.25 ε), all within "
+          "the same ε = 0.5 box.", ""]
+    L += ["**Offset convention.** Rewards are raw: Σ over the 25 steps of the team's mean agent reward. The paper adds "
+          "+100 to every figure; add 100 to compare with its plots. `all` = the mean over every agent of the "
+          "scenario (teams weighted by agent count). A cell is mean ± 95 % Student-t half-width over seeds (n = "
+          "seeds); comparisons are paired by seed and count as a difference only when the paired 95 % interval "
+          "excludes 0.", ""]
+
+    # ---- learning: each method against the references
+    L += ["## Do the methods learn? Clean test reward beside the references", "",
+          "References, tested clean on the same test seeds: `untrained` (the networks a run of that seed starts from), "
+          "`random-actions` (uniform in the action box) and, on cn, `go-to-landmark` (a hand-written controller, "
+          "agent i to landmark i). Δ untrained = paired difference to the untrained networks of the same seed.", ""]
+    L += ["| scenario | " + " | ".join(LABELS.get(m, m) for m in methods) + " | untrained | random-actions | go-to-landmark |",
+          "|" + "---|" * (4 + len(methods))]
+    flags = []
+    for s in scen:
+        cells = []
+        for m in methods:
+            mean, half, n = _cell(idx, s, m, "clean")
+            d = paired_difference(idx, s, m, "untrained", "clean")
+            tag = "" if d is None else f"; Δ untrained {_fmt(d['mean'], d['ci95'])}"
+            cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
+            if d is not None and _sign(d) != 1:
+                flags.append(f"{s}/{LABELS.get(m, m)}: clean − untrained = {_fmt(d['mean'], d['ci95'])} over "
+                             f"{d['n']} seed(s): " + ("fewer than two seeds, no interval" if d["ci95"] is None else
+                                                       "not above the untrained networks with 95 % confidence"))
+        refs = [_cell(idx, s, r, "clean") for r in ("untrained", "random-actions", "go-to-landmark")]
+        cells += [_fmt(c[0], c[1]) + (f" (n={c[2]})" if c[0] is not None else "") if c[0] is not None else "–" for c in refs]
+        L.append(f"| {s} | " + " | ".join(cells) + " |")
+    L += [""]
+    if flags:
+        L += ["Findings (a method whose clean reward does not beat the untrained networks with 95 % confidence):", ""]
+        L += [f"- {f}" for f in flags] + [""]
+    if "learning curves" in rel:
+        L += [f"![learning curves]({rel['learning curves']})", ""]
+
+    # ---- the paper's claims
+    L += ["## The paper's claims, one verdict each", ""]
+    for cid, text, rm, cond, claimed in CLAIMS:
+        L += [f"### {cid}", "", f"Paper: {text}", ""]
+        L += _table(idx, scen, methods, [cond])
+        L += [""]
+        signs: dict[str, list[int | None]] = {}
+        ev = []
+        for s in scen:
+            ds = [paired_difference(idx, s, rm, b, cond) for b in BASELINES]
+            signs[s] = [_sign(d) for d in ds]
+            ev.append(f"{s}: {LABELS[rm]} − MA {_fmt(ds[0]['mean'], ds[0]['ci95']) if ds[0] else '–'}, "
+                      f"{LABELS[rm]} − M3 {_fmt(ds[1]['mean'], ds[1]['ci95']) if ds[1] else '–'}")
+        missing = [s for s in claimed if s not in signs]
+        v = "undecided (scenarios not run yet: " + ", ".join(missing) + ")" if missing else verdict(signs, claimed)
+        L += [f"**Verdict: {v}.** Paired differences (all agents): " + "; ".join(ev) + ".", ""]
+    # variance
+    L += ["### tab_test_var", "", "Paper: RMAAC's test rewards have the lowest variance under the optimal perturbation "
+          "in most scenarios. Cells: mean over seeds of the variance of the 400 test episodes (per team; `all` has no "
+          "episode-level variance here).", ""]
+    teams = sorted({k[3] for k in idx if k[3] != "all"})
+    for team in teams:
+        L += [f"Team `{team}`:", ""] + _table(idx, scen, methods, ["trained", "trained-f2"], team, "var_reward") + [""]
+    low = []
+    for s in scen:
+        for team in [t for t in teams if (s, "rmaac-linear", "trained", t) in idx]:
+            ds = [paired_difference(idx, s, b, "rmaac-linear", "trained", team, what="var_reward") for b in BASELINES]
+            sg = [_sign(d) for d in ds]
+            low.append((s, team, sg))
+    sup = sum(1 for _, _, sg in low if all(x == 1 for x in sg))
+    con = sum(1 for _, _, sg in low if -1 in sg)
+    und = sum(1 for _, _, sg in low if None in sg)
+    L += [f"**Verdict:** RM1's variance under `trained` is below both baselines' with 95 % confidence in {sup} of "
+          f"{len(low)} scenario-teams, above some baseline's in {con}, undecided (one seed) in {und}.", ""]
+    # history
+    L += ["### tab_hisotry", "", "Paper: history-dependent RM1 (h = 4) beats Markov RM1 in all five scenarios "
+          "(each under its own state adversaries).", ""]
+    hist = [m for m in sorted({k[1] for k in idx}) if "@h" in m]
+    if hist:
+        L += _table(idx, scen, ["rmaac-linear", *hist], ["clean", "trained"]) + [""]
+        signs = {s: [_sign(paired_difference(idx, s, hist[0], "rmaac-linear", "trained"))] for s in scen
+                 if (s, hist[0], "trained", "all") in idx}
+        L += [f"**Verdict: {verdict(signs, CORE_SCENARIOS) if len(signs) == 5 else 'undecided (not run yet in every scenario)'}.**", ""]
+    else:
+        L += ["**Verdict: undecided** — the h = 4 runs come after seeds 0-2 of every core cell and have not run yet.", ""]
+
+    # ---- worst case
+    L += ["## Worst case: the lowest of best response, critic and MAD attacks", ""]
+    L += _table(idx, scen, methods + [m for m in ("rmaac-linear-qsa",) if any(k[1] == m for k in idx)],
+                ["trained", "worst-case"]) + [""]
+    L += ["Ranking by mean worst-case reward (all agents), beside the paper's ranking under its optimal perturbation "
+          "(RMAAC first in every scenario but keep-away under f1):", ""]
+    for s in scen:
+        ranked = sorted(((_cell(idx, s, m, "worst-case")[0], m) for m in methods
+                         if _cell(idx, s, m, "worst-case")[0] is not None), reverse=True)
+        if ranked:
+            L.append(f"- {s}: " + " > ".join(f"{LABELS.get(m, m)} ({v:.2f})" for v, m in ranked))
+    attacks = defaultdict(int)
+    for r in rows:
+        if r["condition"] == "worst-case" and r["team"] == "all":
+            attacks[r.get("worst_attack")] += 1
+    if attacks:
+        L += ["", "Which attack was the worst (all agents, per run): " + ", ".join(f"{k} {v}" for k, v in attacks.items())]
+    brs = [r for r in base_rows if r["condition"] == "best-response"]
+    stops = defaultdict(int)
+    for r in {(r["scenario"], r["method"], r["seed"]): r for r in brs}.values():
+        stops[r.get("br_stopped")] += 1
+    if stops:
+        L += ["", "Best response's budget: " + ", ".join(f"stopped by {k}: {v}" for k, v in stops.items())
+              + " (plateau rule: the mean adversary return of the last 5 rounds of 10 episodes improved by less than "
+                "2 % on the 5 before, after at least 10 rounds; budget 2,000 episodes)."]
+        if "best response" in rel:
+            L += ["", f"![best response]({rel['best response']})"]
+    L += [""]
+    # ---- q(s, a) ablation
+    L += ["## Ablation: RM1-qsa (RMAAC whose critic is q(s, a), no b input)", ""]
+    if any(k[1] == "rmaac-linear-qsa" for k in idx):
+        for s in ("cn", "pd"):
+            d = paired_difference(idx, s, "rmaac-linear-qsa", "rmaac-linear", "worst-case")
+            if d:
+                L.append(f"- {s}: RM1-qsa − RM1 under the worst case = {_fmt(d['mean'], d['ci95'])} (n={d['n']})")
+        L += [""]
+    else:
+        L += ["Not run yet: its jobs follow seeds 0-2 of every core cell.", ""]
+    # ---- state adversaries
+    L += ["## State-adversary diagnostics", ""]
+    probes = []
+    for rec in _training_records(out):
+        pr = rec["result"]["curve"].get("state_adversary") or []
+        if pr:
+            first, last = pr[0], pr[-1]
+            flips = [sum(g["sign_flip_share"] for g in p["groups"].values()) / len(p["groups"]) for p in pr[1:]]
+            probes.append((rec["job"]["scenario"], rec["job"]["variant"], rec["job"]["seed"],
+                           sum(g["mean_ratio"] for g in first["groups"].values()) / len(first["groups"]),
+                           sum(g["mean_ratio"] for g in last["groups"].values()) / len(last["groups"]),
+                           sum(g["saturated_share"] for g in last["groups"].values()) / len(last["groups"]),
+                           sum(flips[-10:]) / max(1, len(flips[-10:]))))
+    if probes:
+        L += ["On a fixed probe set of 1,024 true observations per group (the first a run collects), about 100 probes "
+              "per run: mean |b|/ε at the first probe (before the first update round) and at the end, the share of "
+              "features with |b|/ε > 0.95 at the end, and the mean share of b's signs flipped between consecutive "
+              "probes over the last ten probes.", "",
+              "| scenario | run | seed | |b|/ε first | |b|/ε last | saturated last | sign flips (last 10) |",
+              "|---|---|---|---|---|---|---|"]
+        for p in sorted(probes):
+            L.append(f"| {p[0]} | {LABELS.get(p[1], p[1])} | {p[2]} | {p[3]:.3f} | {p[4]:.3f} | {p[5]:.3f} | {p[6]:.3f} |")
+        L += [""]
+        if "state adversaries" in rel:
+            L += [f"![state adversaries]({rel['state adversaries']})", ""]
+    # ---- costs
+    L += ["## Measured cost of each job kind", "", "Wall time of the finished jobs (one torch thread each, two workers "
+          "side by side on this workplace's 2-core x86-64 CPU, beside other work):", "",
+          "| job kind | jobs | mean s | total s |", "|---|---|---|---|"]
+    costs = _costs(out)
+    for k in sorted(costs):
+        v = costs[k]
+        L.append(f"| {k} | {len(v)} | {sum(v) / len(v):.0f} | {sum(v):.0f} |")
+    L += [""]
+    if grid_jobs is not None:
+        def kind_of(j) -> str:
+            if j.kind == "train":
+                return f"train {j.variant.split('@')[0]}" + ("@h" if "@" in j.variant else "")
+            return "ref" if j.kind == "ref" else f"eval {j.condition['name']}"
+
+        mean_cost = {k: sum(v) / len(v) for k, v in costs.items()}
+        fallback = {k: v for k, v in mean_cost.items()}
+        est, unknown = 0.0, 0
+        for j in grid_jobs:
+            k = kind_of(j)
+            c = fallback.get(k)
+            if c is None and k.startswith("train "):  # an ablation not run yet: priced as its base method
+                c = fallback.get("train rmaac-linear")
+            if c is None:
+                unknown += 1
+                continue
+            est += c
+        L += [f"The whole core grid ({len(grid_jobs)} jobs), priced at these means: **{est / 3600:.1f} core-hours** "
+              f"({unknown} jobs of kinds not measured yet left out): {est / 3600 / 2:.1f} h on this 2-core machine, "
+              f"{est / 3600 / 16:.1f} h on 16 Ray workers, {est / 3600 / 64:.1f} h on 64 (each job is one core; "
+              "no job is longer than a training run, about 10 min alone).", ""]
+    if failures:
+        L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]
+    text = "\n".join(L)
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    md_path.write_text(text)
+    return text
