@@ -259,6 +259,11 @@ def test_rmaac_diagnostics_off_changes_only_the_metadata():
     td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(5))
     loss, _ = _build("rmaac", False)
     params = [p for p in loss.parameters() if p.requires_grad]
+    # The first call on a minibatch takes the plain path and fills the critics' first-layer cache; later
+    # calls read the cache, which rounds differently on some CPUs (AMD EPYC). One call first, so both
+    # calls compared below take the same path and the comparison is of the same computation.
+    loss.loss_actor_and_adversary(td, diagnostics=False)
+    loss.loss_adversary(td, diagnostics=False)
     results = {}
     for diagnostics in (True, False):
         joint, adv_logged, meta = loss.loss_actor_and_adversary(td, diagnostics=diagnostics)

@@ -24,6 +24,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from torchrl_mgspa.bench.grid import PROFILES
 from torchrl_mgspa.bench.results import LABELS, _t975, collect_rows
 
 __all__ = ["AGENTS", "CLAIMS", "derived_rows", "interval", "paired_difference", "verdict", "write_core_report"]
@@ -481,6 +482,21 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += [""]
         if "state adversaries" in rel:
             L += [f"![state adversaries]({rel['state adversaries']})", ""]
+    # ---- reproduce
+    clean = sorted((r for r in base_rows if r["kind"] == "eval" and r["condition"] == "clean"),
+                   key=lambda r: (r["scenario"], r["method"], r["seed"], r["team"]))
+    if clean:
+        r = clean[0]
+        L += ["## Reproducing a row from the committed weights", "",
+              "Every evaluation reads only `weights/<scenario>/<method>-s<seed>/` (`config.json` + `weights.pt`, "
+              "loaded with `torch.load(weights_only=True)`). The clean row of "
+              f"{r['scenario']}/{LABELS.get(r['method'], r['method'])}/seed {r['seed']} (team `{r['team']}`: "
+              f"{float(r['mean_reward']):.4f}) is replayed by", "",
+              f"```bash
+mgspa eval benchmarks/results/core/weights/{r['scenario']}/{r['method']}-s{r['seed']} "
+              f"--episodes {r['episodes']} --seed {10_000 + int(r['seed'])} --num-envs {PROFILES['core'].eval_envs}
+```", "",
+              "(the same computation: tests/test_store.py checks that it gives the row's number).", ""]
     # ---- costs
     L += ["## Measured cost of each job kind", "", "Wall time of the finished jobs (one torch thread each, two workers "
           "side by side on this workplace's 2-core x86-64 CPU, beside other work):", "",
