@@ -91,6 +91,10 @@ def register(subparsers, name: str) -> None:
                    help="MADDPG's actor loss: the other agents' actions from the replay sample (Lowe et al.) "
                         "or from their current policies (torchrl's DDPG, BenchMARL)")
     p.add_argument("--no-reg", action="store_true", help="RMAAC without the regulariser through π (the public code)")
+    p.add_argument("--no-critic-perturbation", action="store_true",
+                   help="RMAAC ablation (method RM1-qsa): critics q(s, a) that do not read the state adversaries' "
+                        "b; their gradient is then only the path through the agents' policies (needs the "
+                        "regulariser, so not with --no-reg)")
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="episodes; 0 = only at exit")
     p.add_argument("--no-save-buffer", action="store_true", help="do not checkpoint the replay buffer")
     p.add_argument("--out", default=None, help="run directory (default runs/ALGO-SCENARIO-sSEED)")
@@ -106,7 +110,8 @@ def register(subparsers, name: str) -> None:
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The TrainConfig of parsed ``mgspa train`` arguments (validation happens in TrainConfig)."""
     kw = {field: getattr(args, flag) for flag, field in _FIELDS.items()}
-    return TrainConfig(reg=not args.no_reg, save_buffer=not args.no_save_buffer, share_params=args.share_params, **kw)
+    return TrainConfig(reg=not args.no_reg, critic_perturbation=not args.no_critic_perturbation,
+                       save_buffer=not args.no_save_buffer, share_params=args.share_params, **kw)
 
 
 def _run(args: argparse.Namespace) -> int:

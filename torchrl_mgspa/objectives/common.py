@@ -221,14 +221,15 @@ class MultiGroupLoss(LossModule):
                     f"critic of group {g!r} must write {self._gk(g, k.state_action_value)}, its out_keys are {critic.out_keys}"
                 )
             critic_in = {unravel_key(i) for i in critic.in_keys}
-            for key in self._required_critic_inputs():
+            for key in self._required_critic_inputs(g):
                 if key not in critic_in:
                     raise ValueError(
                         f"critic of group {g!r} must be centralised over all groups and read {key}; "
                         f"its in_keys are {critic.in_keys} (use torchrl_mgspa.modules.critics.make_critics)"
                     )
 
-    def _required_critic_inputs(self) -> list[NestedKey]:
+    def _required_critic_inputs(self, g: str) -> list[NestedKey]:
+        """The joint inputs critic ``g`` must read (every group's action; RMAAC: and b, if it reads any)."""
         return [self._gk(h, self.tensor_keys.action) for h in self.groups]
 
     def _action_key_groups(self) -> dict[NestedKey, str]:

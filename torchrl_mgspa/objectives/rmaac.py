@@ -83,6 +83,17 @@ class RMAACLoss(MultiGroupLoss):
       b into q directly and through a = π(f(s, b)) (the "reg" term). ``reg=False`` cuts the path
       through π (the public code's behaviour, for ablation): the gradient is then ∇_b q · ∇_ω ρ.
 
+    **Critics without b (the q(s, a) ablation, benchmark method ``RM1-qsa``).** A critic built with
+    ``make_critics(..., with_perturbation=False)`` reads no b; the loss sees that from its in_keys
+    (per critic) and then feeds no b into it anywhere: the critic loss is Σ_i mean (q_i(s, a) − y_i)²
+    with y_i = r_i + γ (1 − terminated_i) q'_i(s', a'), a' = π'(f(s', ρ'(s'))), and the actor and
+    state-adversary losses evaluate q_i(s, ..., π_i(f(s_i, ρ_i(s_i))), ..., a_N). In MPE the true q
+    does not depend on b once a is given; without the learned ∂q/∂b (which drives the state
+    adversaries to ±ε within a few rounds) their gradient is the reg path alone,
+    ∇_a q · ∇_s̃ π · ∇_b f · ∇_ω ρ, still a descent on q_i. ``reg=False`` would leave them no gradient
+    and is refused (ValueError on the first call). b is then not among the loss's in_keys, so a replay
+    buffer need not store it.
+
     As in MADDPG, only agent i's own a_i and b_i come from the current policies in q_i; the other
     agents' a_j, b_j are the buffer's. The actor and adversary losses use detached critic
     parameters, the adversary loss detached actor parameters: each loss trains only its own part.
@@ -92,7 +103,8 @@ class RMAACLoss(MultiGroupLoss):
         actors: ``dict[group, module]`` reading ``(g, "observation")`` and writing ``(g, "action")``
             (e.g. :func:`~torchrl_mgspa.modules.actors.make_actors`).
         critics: ``dict[group, module]`` reading every group's true observation, ``action`` AND
-            ``perturbation`` (``make_critics(..., with_perturbation=True)``).
+            ``perturbation`` (``make_critics(..., with_perturbation=True)``, the paper's q(s, a, b)),
+            or, for the ablation, no ``perturbation`` at all (``with_perturbation=False``, q(s, a)).
         adversaries: ``dict[group, module]``, any tensordict module reading ``(g, "true_observation")``
             and writing ``(g, "perturbation")`` b ∈ B(ε), differentiable in its parameters (e.g.
             :class:`~torchrl_mgspa.modules.adversary.StateAdversary`). If it has a ``pset``
@@ -193,14 +205,36 @@ class RMAACLoss(MultiGroupLoss):
         )
 
     # ------------------------------------------------------------------ layout
-    def _required_critic_inputs(self) -> list[NestedKey]:
+    def critic_reads_perturbation(self) -> dict[str, bool]:
+        """``{group: whether its critic reads b}``, from the critics' in_keys: q_i(s, a, b) (the paper,
+        ``make_critics(..., with_perturbation=True)``) or q_i(s, a) (the ablation). A critic reading
+        any group's b must read every group's (checked on the first call)."""
+        key = self.tensor_keys.perturbation
+        cached = self.__dict__.get("_critic_reads_b")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        b_keys = {self._gk(h, key) for h in self.groups}
+        reads = {g: any(unravel_key(i) in b_keys for i in self.value_network[g].in_keys) for g in self.groups}
+        self.__dict__["_critic_reads_b"] = (key, reads)
+        return reads
+
+    def _required_critic_inputs(self, g: str) -> list[NestedKey]:
         k = self.tensor_keys
-        return [self._gk(h, k.action) for h in self.groups] + [self._gk(h, k.perturbation) for h in self.groups]
+        actions = [self._gk(h, k.action) for h in self.groups]
+        if not self.critic_reads_perturbation()[g]:
+            return actions
+        return actions + [self._gk(h, k.perturbation) for h in self.groups]
 
     def _validate_layout(self) -> None:
         super()._validate_layout()
         k = self.tensor_keys
         for g in self.groups:
+            if not self.reg and not self.critic_reads_perturbation()[g]:
+                raise ValueError(
+                    f"reg=False with a critic of group {g!r} that does not read b ({self._gk(g, k.perturbation)}): "
+                    f"the state adversaries of {g!r} would get no gradient at all (with a q(s, a) critic their "
+                    f"only gradient is the path through the agent's policy, which reg=False cuts)"
+                )
             adv, actor = self.adversary_network[g], self.actor_network[g]
             if self._gk(g, k.perturbation) not in [unravel_key(o) for o in adv.out_keys]:
                 raise ValueError(
@@ -227,7 +261,8 @@ class RMAACLoss(MultiGroupLoss):
         # them; mpe2 CN: 648 of 1384 B per transition): the perceived observation s̃ = f(s, ρ(s))
         # at s and s' (the stored one was made by an older ρ; the actors get it recomputed,
         # _actor_inputs), and every group's b and actions at s' (the target takes ρ'(s') and
-        # π'(s̃'), _next_joint_inputs). An observation a critic reads itself is kept.
+        # π'(s̃'), _next_joint_inputs). An observation a critic reads itself is kept. b at s is
+        # kept only because (and where) a critic reads it: with q(s, a) critics it is not stored.
         critic_reads = {unravel_key(key) for g in self.groups for key in self.value_network[g].in_keys}
         for g in self.groups:
             if unravel_key((g, k.observation)) not in critic_reads:
@@ -296,16 +331,22 @@ class RMAACLoss(MultiGroupLoss):
         b_next = self._perturbations(self.target_adversary_network_params, nxt)
         a_next = self._actions(self.target_actor_network_params, nxt, self._actor_inputs(nxt, self._perceived(nxt, b_next)))
         joint = {self._gk(h, k.action): a for h, a in a_next.items()}
-        joint.update({self._gk(h, k.perturbation): b for h, b in b_next.items()})
+        if any(self.critic_reads_perturbation().values()):
+            # (q(s, a) critics: b' only made s̃' for the target actors; a critic reads what it reads)
+            joint.update({self._gk(h, k.perturbation): b for h, b in b_next.items()})
         return joint
 
     def _own_inputs(
         self, g: str, tensordict: TensorDictBase, a_own: torch.Tensor, b_own: torch.Tensor
     ) -> dict[NestedKey, torch.Tensor]:
-        """Critic-g inputs where row i has agent i's current a_i and b_i, the others' from the buffer."""
+        """Critic-g inputs where row i has agent i's current a_i and b_i, the others' from the buffer.
+
+        A q(s, a) critic gets a_i only: b then reaches q_i through a_i = π_i(f(s_i, b_i)) alone (and
+        the sample need not hold b)."""
         k = self.tensor_keys
         out = {}
-        for leaf, own in ((k.action, a_own), (k.perturbation, b_own)):
+        owns = ((k.action, a_own), (k.perturbation, b_own)) if self.critic_reads_perturbation()[g] else ((k.action, a_own),)
+        for leaf, own in owns:
             key = self._gk(g, leaf)
             out[key] = OwnSlot(tensordict.get(key), own)
         return out
@@ -338,8 +379,9 @@ class RMAACLoss(MultiGroupLoss):
     def loss_adversary(self, tensordict: TensorDictBase, *, diagnostics: bool = True) -> tuple[torch.Tensor, dict]:
         """State adversaries' loss Σ_i mean +q_i(s, π_i(f(s_i, ρ_i(s_i))), ρ_i(s_i)) (descent on the agents' value).
 
-        Gradients reach ω through b directly and, unless ``reg=False``, through a = π(f(s, b)).
-        Neither the critics nor the actors are trained by it.
+        Gradients reach ω through b directly (critics that read b) and, unless ``reg=False``, through
+        a = π(f(s, b)); a q(s, a) critic gives it the second path only. Neither the critics nor the
+        actors are trained by it.
 
         Args:
             tensordict: a replay-buffer sample with the layout of docs/design.md.
@@ -401,9 +443,10 @@ class RMAACLoss(MultiGroupLoss):
         b_i = ρ_i(s_i)); :meth:`loss_actor` and :meth:`loss_adversary` evaluate that point twice (b,
         π and q forward, then again with the roles swapped). Here b flows into q through a gradient
         reversal, so ``loss_actor.backward()`` alone gives θ the gradient of ``loss_actor`` AND ω the
-        gradient of ``loss_adversary`` (+q): every path from ω to q passes through b. One forward
-        and one backward instead of two of each. The critic is not trained by it; with
-        ``reg=False`` the path b → s̃ → π is cut as in :meth:`loss_adversary`.
+        gradient of ``loss_adversary`` (+q): every path from ω to q passes through b (into q itself
+        and through s̃ → π → a; a q(s, a) critic has the second only). One forward and one backward
+        instead of two of each. The critic is not trained by it; with ``reg=False`` the path
+        b → s̃ → π is cut as in :meth:`loss_adversary`.
 
         Args:
             tensordict: a replay-buffer sample with the layout of docs/design.md.

@@ -174,9 +174,10 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
                          device=config.device)
     exploration = make_exploration(actor_specs, sigma_init=config.action_noise, device=config.device)
     policy = make_collector_policy(actors, exploration)
-    critics = make_critics(base_specs, with_perturbation=config.algo == "rmaac", num_cells=cells,
-                           share_params=config.share_params,
-                           device=config.device)
+    # RMAAC's critics read every state adversary's b (the paper's q(s, a, b)) unless the run is the
+    # q(s, a) ablation; TrainConfig refuses critic_perturbation=False for the baselines.
+    critics = make_critics(base_specs, with_perturbation=config.algo == "rmaac" and config.critic_perturbation,
+                           num_cells=cells, share_params=config.share_params, device=config.device)
     loss = _make_loss(config, actors, critics, adversaries, psets)
     loss.make_value_estimator(gamma=config.gamma)
     # fused=True: one kernel for all parameters instead of a Python loop over them (the same Adam

@@ -86,6 +86,11 @@ class TrainConfig:
         max_grad_norm: gradient-norm clip per optimiser step (``0`` disables it).
         eps_opp / eps_team: M3DDPG's step sizes for opponents' and teammates' actions.
         reg: RMAAC's regulariser path through the agent's policy (``False`` = the public code).
+        critic_perturbation: the RMAAC critic reads every state adversary's b, q_i(s, a, b), as in
+            the paper (default). ``False`` = q_i(s, a), the ablation (benchmark method ``RM1-qsa``):
+            in MPE the true value does not depend on b once a is given, and the learned ∂q/∂b drives
+            the state adversaries to ±ε; without it their gradient is only the path through the
+            agent's policy, ∇_a q · ∇_s̃ π · ∇_b f · ∇_ω ρ (so it needs ``reg=True``). RMAAC only.
         actor_reg: weight of openai/maddpg's penalty on the actors' pre-squash outputs (keeps the
             deterministic actors out of tanh saturation; 0 disables it).
         adversary_update: RMAAC's actor and state-adversary steps, ``"simultaneous"`` (default: both
@@ -132,6 +137,7 @@ class TrainConfig:
     eps_opp: float = 1e-3
     eps_team: float = 1e-5
     reg: bool = True
+    critic_perturbation: bool = True
     actor_reg: float = 1e-3
     adversary_update: str = "simultaneous"
     other_actions: str = "buffer"
@@ -177,9 +183,18 @@ class TrainConfig:
         _finite("actor_reg", self.actor_reg, low=0)
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size ({self.batch_size}) must be <= buffer_size ({self.buffer_size})")
-        for name in ("share_params", "reg", "save_buffer", "log_trajectories"):
+        for name in ("share_params", "reg", "critic_perturbation", "save_buffer", "log_trajectories"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False; got {getattr(self, name)!r}")
+        if not self.critic_perturbation:
+            if self.algo != "rmaac":
+                raise ValueError(f"critic_perturbation=False is an RMAAC option (its critic q(s, a) without the "
+                                 f"state adversaries' b); algo {self.algo!r} has no state adversaries and its "
+                                 f"critic never reads b (leave critic_perturbation=True)")
+            if not self.reg:
+                raise ValueError("critic_perturbation=False with reg=False gives the state adversaries no gradient "
+                                 "at all: with a q(s, a) critic their only gradient is the path through the "
+                                 "agent's policy, which reg=False cuts (set reg=True or critic_perturbation=True)")
         if not isinstance(self.scenario_kwargs, dict):
             raise ValueError(f"scenario_kwargs must be a dict; got {type(self.scenario_kwargs).__name__}")
 
