@@ -252,7 +252,9 @@ def test_bad_arguments_are_rejected():
         RMAACLoss(actors, critics, advs, perturbation="gaussian", sigma=-1.0)
     with pytest.raises(ValueError, match="state adversary"):
         RMAACLoss(actors, critics, {})
-    loss = RMAACLoss(actors, make_critics(SMALL), advs)  # critics without b
+    # Critics without b are the q(s, a) ablation (tests/test_rmaac_qsa.py), but not with reg=False:
+    # the state adversaries would get no gradient at all.
+    loss = RMAACLoss(actors, make_critics(SMALL), advs, reg=False)
     with pytest.raises(ValueError, match="perturbation"):
         loss(random_batch(SMALL, 2))
 
