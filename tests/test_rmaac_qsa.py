@@ -264,3 +264,18 @@ def test_trainer_runs_and_the_state_adversaries_learn(tmp_path, adversary_update
     sample = trainer.buffer.sample()
     assert not any("perturbation" in str(k) for k in sample.keys(True, True)), list(sample.keys(True, True))
     assert TrainConfig.from_json(tmp_path / "run" / "config.json").critic_perturbation is False
+
+
+def test_cli_train_then_eval_a_qsa_run(tmp_path, capsys):
+    """A q(s, a) run trained by `mgspa train --no-critic-perturbation` reloads from its config.json
+    (its critics built without b) and evaluates, also under the critic attack."""
+    out = tmp_path / "run"
+    flags = ["--scenario", "cn", "--episodes", "4", "--warmup-frames", "50", "--batch-size", "32", "--iterations", "2",
+             "--hidden", "16", "--buffer-size", "2000", "--frames-per-update", "50", "--no-progress"]
+    assert main(["train", "--algo", "rmaac", "--no-critic-perturbation", *flags, "--out", str(out), "--json"]) == 0
+    capsys.readouterr()
+    assert json.loads((out / "config.json").read_text())["critic_perturbation"] is False
+    for attack in ("trained", "critic"):
+        assert main(["eval", str(out), "--attack", attack, "--episodes", "2", "--json"]) == 0
+        res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert res["attack"] == attack and res["episodes"] == 2
