@@ -220,7 +220,7 @@ class Trainer:
             raise ValueError(f"--resume {self.out_dir}: the run was started with a different config {diff}")
         ckpt = load_checkpoint(self.out_dir / CHECKPOINT_FILE,
                                expected={"algo": self.config.algo, "scenario": self.config.scenario})
-        if ckpt["config"] != self.config.to_dict():
+        if TrainConfig.from_dict(ckpt["config"]) != self.config:  # a field added since: its default
             raise ValueError(f"--resume {self.out_dir}: checkpoint.pt belongs to another run than config.json")
         return ckpt
 
