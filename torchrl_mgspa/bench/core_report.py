@@ -244,7 +244,7 @@ def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
                 a.tick_params(labelsize=7)
         axes[0][0].set_ylabel("mean |b| / ε", fontsize=7)
         axes[1][0].set_ylabel("share of b's signs flipped", fontsize=7)
-        fig.suptitle("state adversaries on a fixed probe set (one line per run; blue RM1, orange RM2, green other)",
+        fig.suptitle("state adversaries on the probe set\n(a line per run: blue RM1, orange RM2, green others)",
                      fontsize=8)
         fig.tight_layout()
         path = fig_dir / "core_state_adversaries.png"
@@ -492,10 +492,10 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               "loaded with `torch.load(weights_only=True)`). The clean row of "
               f"{r['scenario']}/{LABELS.get(r['method'], r['method'])}/seed {r['seed']} (team `{r['team']}`: "
               f"{float(r['mean_reward']):.4f}) is replayed by", "",
-              f"```bash
-mgspa eval benchmarks/results/core/weights/{r['scenario']}/{r['method']}-s{r['seed']} "
-              f"--episodes {r['episodes']} --seed {10_000 + int(r['seed'])} --num-envs {PROFILES['core'].eval_envs}
-```", "",
+              "```bash",
+              f"mgspa eval benchmarks/results/core/weights/{r['scenario']}/{r['method']}-s{r['seed']} "
+              f"--episodes {r['episodes']} --seed {10_000 + int(r['seed'])} --num-envs {PROFILES['core'].eval_envs}",
+              "```", "",
               "(the same computation: tests/test_store.py checks that it gives the row's number).", ""]
     # ---- costs
     L += ["## Measured cost of each job kind", "", "Wall time of the finished jobs (one torch thread each, two workers "
@@ -526,8 +526,10 @@ mgspa eval benchmarks/results/core/weights/{r['scenario']}/{r['method']}-s{r['se
             est += c
         L += [f"The whole core grid ({len(grid_jobs)} jobs), priced at these means: **{est / 3600:.1f} core-hours** "
               f"({unknown} jobs of kinds not measured yet left out): {est / 3600 / 2:.1f} h on this 2-core machine, "
-              f"{est / 3600 / 16:.1f} h on 16 Ray workers, {est / 3600 / 64:.1f} h on 64 (each job is one core; "
-              "no job is longer than a training run, about 10 min alone).", ""]
+              f"{est / 3600 / 16:.1f} h on 16 Ray workers, {est / 3600 / 64:.1f} h on 64 (each job is one core). "
+              "These are wall times of jobs that shared the 2 cores with other work, so they overstate a job alone: "
+              "docs/performance.md measured a 10,000-episode run alone at 6.1 min (MADDPG) and 10.0 min (RMAAC) "
+              "on cn (W3).", ""]
     if failures:
         L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]
     text = "\n".join(L)
