@@ -371,7 +371,9 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += ["Findings (a method whose clean reward does not beat the untrained networks with 95 % confidence):", ""]
         L += [f"- {f}" for f in flags] + [""]
     if "learning curves" in rel:
-        L += [f"![learning curves]({rel['learning curves']})", ""]
+        L += ["Training curves: the mean episode reward of all agents per 100 training episodes, mean ± 95 % interval "
+              "over seeds. RMAAC trains under its own state adversaries (its curve is an attacked reward), MADDPG and "
+              "M3DDPG on clean observations.", "", f"![learning curves]({rel['learning curves']})", ""]
 
     # ---- the paper's claims
     L += ["## The paper's claims, one verdict each", ""]
