@@ -5,16 +5,20 @@
 * :mod:`~torchrl_mgspa.rmaq.matrix_game`: the certified zero-sum matrix-game solver under it;
 * :mod:`~torchrl_mgspa.rmaq.learner`: the RMAQ update (paper eq. ``def_qlearning``) and robust value
   iteration (the model-based fixed point, ṽ*);
-* :mod:`~torchrl_mgspa.rmaq.evaluation`: exact policy evaluation, best responses of agents and state
-  adversaries, exploitability, attacked returns.
+* :mod:`~torchrl_mgspa.rmaq.evaluation`: exact policy evaluation, best responses of agents (stochastic
+  memoryless deviations, certified by branch and bound) and state adversaries, exploitability,
+  attacked returns.
 
 The finite games themselves (:class:`~torchrl_mgspa.envs.tabular.TabularMGSPA`, the paper's
 two-player game, a torchrl env) live in :mod:`torchrl_mgspa.envs.tabular`. See docs/rmaq.md.
 """
 
 from torchrl_mgspa.rmaq.evaluation import (
+    SEARCHED,
+    AgentBestResponse,
     adversary_best_response,
     agent_best_response,
+    certified_agent_best_response,
     attacked_returns,
     evaluate_policy,
     exploitability,
@@ -31,15 +35,18 @@ from torchrl_mgspa.rmaq.stage import (
 )
 
 __all__ = [
+    "AgentBestResponse",
     "FORMULATIONS",
     "MatrixGameSolver",
     "RMAQ",
     "RMAQResult",
+    "SEARCHED",
     "StageGameSolver",
     "StageSolution",
     "adversary_best_response",
     "agent_best_response",
     "attacked_returns",
+    "certified_agent_best_response",
     "evaluate_policy",
     "exploitability",
     "joint_adversary",
