@@ -8,10 +8,12 @@ from scipy.optimize import linprog
 
 from torchrl_mgspa.envs.tabular import TabularMGSPA, two_player_game
 from torchrl_mgspa.rmaq import (
+    PAPER_SETTINGS,
     RMAQ,
     MatrixGameSolver,
     StageGameSolver,
     attacked_returns,
+    certified_agent_best_response,
     evaluate_policy,
     exploitability,
     joint_adversary,
@@ -21,6 +23,7 @@ from torchrl_mgspa.rmaq import (
 )
 
 UNIFORM = [np.full((2, 2), 0.5), np.full((2, 2), 0.5)]
+PAPER = {k: v for k, v in PAPER_SETTINGS.items() if k != "steps"}
 
 
 def _det(actions_by_obs):
@@ -72,8 +75,9 @@ def test_clean_nash_equilibrium_is_100_unperturbed_and_exploited_by_state_advers
     ex = exploitability(g, NE_1, no_attack)
     # adversary 2 flips player 2's observation: the players never get a reward again
     assert ex["per_state"]["adversary_1"] > 99.0
-    # an agent deviation cannot beat 100
-    assert ex["per_state"]["agent_0"] < 1e-9 and ex["per_state"]["agent_1"] < 1e-9
+    # an agent deviation cannot beat 100: none is found, and the certified bound is within its tol
+    for k in ("agent_0", "agent_1"):
+        assert ex["per_state_lower"][k] < 1e-9 and ex["per_state"][k] <= ex["tol"]
 
 
 def test_agent_best_response_finds_a_profitable_deviation():
@@ -83,7 +87,8 @@ def test_agent_best_response_finds_a_profitable_deviation():
     no_attack = [np.array([[1.0, 0.0], [1.0, 0.0]])] * 2
     ex = exploitability(g, const, no_attack)
     assert ex["value"][0, 1] == pytest.approx(0.0, abs=1e-9)
-    assert ex["per_state"]["agent_1"] == pytest.approx(100.0, abs=1e-6)  # switch to pi*_1's reaction
+    assert ex["per_state_lower"]["agent_1"] == pytest.approx(100.0, abs=1e-6)  # switch to pi*_1's reaction
+    assert 0 <= ex["per_state"]["agent_1"] - ex["per_state_lower"]["agent_1"] <= ex["tol"]
 
 
 def test_attacked_returns_re_flat_ne_falls():
@@ -171,7 +176,9 @@ def test_robust_value_is_50_and_a_state_aware_solver_would_find_100():
     v, sol, _ = robust_value_iteration(g, tol=1e-7)
     assert np.abs(v - 50.0).max() < 1e-3
     ex = exploitability(g, sol.agent_policies, sol.adversary_policies)
-    assert max(ex["per_state"].values()) < 1e-6  # an exact robust equilibrium of the real game
+    # a robust equilibrium of the real game up to a stochastic agent deviation worth ~1.3e-3 of 50
+    # (test_uniform_re_is_certified_by_one_box_and_the_fixed_point_has_a_small_stochastic_gain)
+    assert max(ex["per_state"].values()) < 2e-3
     assert np.abs(ex["value"] - 50.0).max() < 1e-6
     # the paper's per-state EFG on its own lets the team strategy depend on the true state: 100
     v_trap, trap, _ = robust_value_iteration(g, formulation="per_state", tol=1e-7)
@@ -186,7 +193,7 @@ def test_no_adversary_power_recovers_the_unperturbed_value():
     for rho in sol.adversary_policies:
         assert np.allclose(rho[:, 0], 1.0)  # only b = 0 is allowed
     ex = exploitability(g, sol.agent_policies, sol.adversary_policies)
-    assert max(ex["per_state"].values()) < 1e-6
+    assert max(ex["per_state_lower"].values()) < 1e-6 and max(ex["per_state"].values()) <= ex["tol"] + 1e-6
 
 
 def test_weighted_formulation_trades_states():
@@ -205,27 +212,57 @@ def test_weighted_formulation_trades_states():
 def test_rmaq_short_run_is_seeded_certified_and_logs():
     g = two_player_game()
     records = []
-    a = RMAQ(g, seed=3, log_fn=records.append).run(300)
-    b = RMAQ(g, seed=3).run(300)
+    a = RMAQ(g, seed=3, log_fn=records.append, **PAPER).run(300)
+    b = RMAQ(g, seed=3, **PAPER).run(300)
     assert np.array_equal(a.q, b.q)
     assert a.max_stage_gap < 1e-8
     assert len(records) == 12 and records[-1]["step"] == 300
     assert {"episode", "q_value", "episode_reward", "max_stage_gap"} <= set(records[0])
     # Q-derived values and the exact value of the learned policy are different numbers
     assert a.q_value.max() < 10.0 < a.policy_value.min()
-    # every (s, a, b) gets visited (exploration)
-    learner = RMAQ(g, seed=0)
+    # every (s, a, b) gets visited (exploration), uniform and balanced
+    learner = RMAQ(g, seed=0, **PAPER)
     learner.run(1500)
     assert learner.visits.min() >= 1 and learner.visits.sum() == 1500
+    balanced = RMAQ(g, seed=0)
+    balanced.run(1500)
+    assert balanced.visits.sum() == 1500
+    for s in range(2):  # least-visited first: a state's entries stay within one visit of each other
+        assert np.ptp(balanced.visits[s]) <= 1
 
 
 def test_rmaq_bad_arguments():
     g = two_player_game()
-    for kw, match in [(dict(lr=0.0), "lr"), (dict(explore=1.5), "explore"), (dict(episode_length=0), "episode_length")]:
+    for kw, match in [(dict(lr=0.0), "lr"), (dict(explore=1.5), "explore"), (dict(episode_length=0), "episode_length"),
+                      (dict(step_size="adam"), "step_size"), (dict(exploration="greedy"), "exploration"),
+                      (dict(step_size="polynomial", omega=0.5), "omega"), (dict(omega=0.0), "omega")]:
         with pytest.raises(ValueError, match=match):
             RMAQ(g, **kw)
     with pytest.raises(ValueError, match="steps"):
         RMAQ(g).run(0)
+    with pytest.raises(ValueError, match="check_every"):
+        RMAQ(g).run(10, target_exploitability=0.1, check_every=0)
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="target_exploitability"):
+            RMAQ(g).run(10, target_exploitability=bad)
+    with pytest.raises(ValueError, match="per_state"):
+        RMAQ(g, formulation="per_state").run(10, target_exploitability=0.1)
+
+
+def test_step_sizes_follow_their_schedules():
+    g = two_player_game(gamma=0.9)
+    resc = RMAQ(g)
+    assert resc._alpha(1) == 1.0  # the first visit takes the target as it is
+    assert resc._alpha(11) == pytest.approx(1 / (1 + 0.1 * 10))
+    poly = RMAQ(g, step_size="polynomial", omega=0.8)
+    assert poly._alpha(32) == pytest.approx(32**-0.8)
+    assert RMAQ(g, **PAPER)._alpha(1000) == 0.1
+    assert RMAQ(g, **PAPER).schedule()["paper_settings"] and not resc.schedule()["paper_settings"]
+    # an update with n visits moves the entry by exactly alpha(n) of the way to the target
+    learner = RMAQ(two_player_game(), seed=5)
+    learner.run(1)
+    (s, a, b), = np.argwhere(learner.visits == 1)
+    assert learner.q[0, s, a, b] == pytest.approx(two_player_game().reward[0, s, a, b])  # q was 0, target r + γ·0
 
 
 @pytest.mark.slow
@@ -233,7 +270,7 @@ def test_rmaq_paper_settings_policy_value_is_50():
     # the paper's Table: total discounted reward of the learned policies vs ṽ* = 50 (7500 steps)
     g = two_player_game()
     for seed in (0, 1, 2):
-        res = RMAQ(g, seed=seed).run(7500)
+        res = RMAQ(g, seed=seed, **PAPER).run(7500)
         assert np.abs(res.policy_value - 50.0).max() < 0.5, (seed, res.policy_value)
         assert res.max_stage_gap < 1e-8
         assert res.q_value.max() < 30.0  # the Q-values are still far from 50 (docs/rmaq.md)
@@ -267,6 +304,190 @@ def test_cli_epsilon_zero_and_errors(capsys):
         for probs in out["policies"][k].values():
             assert probs == [1.0, 0.0]
     for argv, match in [(["--lr", "0"], "--lr"), (["--gamma", "1"], "--gamma"), (["--steps", "0"], "--steps"),
-                        (["--epsilon", "-1"], "--epsilon")]:
-        assert main(["rmaq", *argv]) == 2
-        assert match in capsys.readouterr().err
+                        (["--epsilon", "-1"], "--epsilon"), (["--gamma", "abc"], "--gamma must be a number in [0, 1)"),
+                        (["--steps", "1.5"], "--steps must be an integer in [1, 1000000]"),
+                        (["--seed", "-1"], "--seed must be an integer in [0, 4294967295]"),
+                        (["--steps", "100000000000000000000"], "--steps must be an integer in [1, 1000000]"),
+                        (["--target-exploitability", "-0.5"], "--target-exploitability"),
+                        (["--omega", "0.5", "--step-size", "polynomial"], "--omega"),
+                        (["--step-size", "adam"], "--step-size must be one of"),
+                        (["--formulation", "nash"], "--formulation must be one of"),
+                        (["--paper", "--steps", "100"], "--paper fixes --steps"),
+                        (["--formulation", "per_state"], "--target-exploitability none")]:
+        assert main(["rmaq", *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert match in err and len(err.strip().splitlines()) == 1, (argv, err)
+    # what argparse refuses itself (a flag without its value) is one line too
+    with pytest.raises(SystemExit) as exc:
+        main(["rmaq", "--steps"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--steps" in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_stopping_rule(capsys):
+    from torchrl_mgspa.cli import main
+
+    assert main(["rmaq", "--gamma", "0.9", "--json", "--check-every", "500"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["settings"] == "default" and out["target_reached"] and out["steps"] % 500 == 0
+    assert out["max_exploitability"] <= out["target_exploitability"] == 0.1
+    assert "stochastic" in out["exploitability_searched"]["agents"]
+    assert set(out["exploitability_lower"]) == set(out["exploitability"])
+
+
+@pytest.mark.slow
+def test_cli_paper_flag(capsys):
+    from torchrl_mgspa.cli import main
+
+    assert main(["rmaq", "--paper", "--gamma", "0.9", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["settings"] == "paper" and out["steps"] == 7500 and out["lr"] == 0.1
+    assert out["schedule"]["paper_settings"] and out["target_exploitability"] is None
+
+
+# ---- certified stochastic best responses -------------------------------------------------------
+def _aliased_pomdp(gamma=0.9):
+    """One agent, two states its adversary makes look alike; the best memoryless policy is stochastic.
+
+    s0: action 0 moves to s1, action 1 stays (no reward); s1: action 1 earns 1 and moves to s0,
+    action 0 stays. Always 0 is stuck in s1, always 1 is stuck in s0 after one reward.
+    """
+    r = np.zeros((1, 2, 2, 2))
+    p = np.zeros((2, 2, 2, 2))
+    r[0, 1, 1, :] = 1.0
+    p[0, 0, :, 1] = p[0, 1, :, 0] = 1.0
+    p[1, 1, :, 0] = p[1, 0, :, 1] = 1.0
+    flip = np.array([[0, 1], [1, 0]])
+    g = TabularMGSPA(reward=r, transition=p, perturbation=(flip,), action_sizes=(2,), perturbation_sizes=(2,), gamma=gamma)
+    alias = [np.array([[0.0, 1.0], [1.0, 0.0]])]  # s0 shown as s1, s1 shown as s1: the agent always sees s1
+    return g, alias
+
+
+def _aliased_value(gamma, q):
+    """Closed form of the aliased POMDP's values when the agent plays action 1 with probability q."""
+    # v0 = γ((1 − q) v1 + q v0); v1 = q (1 + γ v0) + (1 − q) γ v1
+    a = gamma * (1 - q) / (1 - gamma * q)  # v0 = a v1
+    v1 = q / (1 - gamma * (1 - q) - q * gamma * a)
+    return np.array([a * v1, v1])
+
+
+def test_certified_best_response_finds_the_stochastic_optimum_of_an_aliased_pomdp():
+    from scipy.optimize import minimize_scalar
+
+    gamma = 0.9
+    g, alias = _aliased_pomdp(gamma)
+    stuck = [np.array([[1.0, 0.0], [1.0, 0.0]])]  # always action 0: value 0 in both states
+    v = evaluate_policy(g, product_team_table(g, stuck), joint_adversary(g, alias))[0]
+    assert np.abs(v).max() < 1e-12
+    # independent optimum of max_s v_q(s): the closed form, maximised by a dense grid then polished
+    grid = np.linspace(0, 1, 20001)
+    vals = np.array([_aliased_value(gamma, q) for q in grid]).max(1)
+    q0 = grid[vals.argmax()]
+    opt = minimize_scalar(lambda q: -_aliased_value(gamma, q).max(), bounds=(max(0, q0 - 1e-3), min(1, q0 + 1e-3)),
+                          method="bounded", options={"xatol": 1e-12})
+    best = -opt.fun
+    assert 0.05 < opt.x < 0.95  # the optimum is stochastic ...
+    det = exploitability(g, stuck, alias, agent_deviations="deterministic")["per_state"]["agent_0"]
+    assert det < best - 0.1  # ... and strictly better than every deterministic policy
+    br = certified_agent_best_response(g, stuck, alias, 0, baseline=v, tol=1e-7)
+    assert br.complete
+    assert best - 1e-7 - 1e-9 <= br.lower <= best + 1e-9  # attains the optimum (to tol) ...
+    assert br.upper >= best - 1e-12 and br.upper - br.lower <= 1e-7  # ... and certifies it
+    # the returned policy attains the reported lower value (evaluated exactly, another code path)
+    dev = evaluate_policy(g, product_team_table(g, [br.policy]), joint_adversary(g, alias))[0]
+    assert (dev - v).max() == pytest.approx(br.lower, abs=1e-12)
+    assert br.policy[1, 1] == pytest.approx(opt.x, abs=1e-3)  # only the observation it sees matters
+    ex = exploitability(g, stuck, alias)
+    assert best - ex["tol"] - 1e-9 <= ex["per_state_lower"]["agent_0"] <= ex["per_state"]["agent_0"] <= best + ex["tol"] + 1e-9
+    assert "stochastic" in ex["searched"]["agents"]
+
+
+def test_certified_best_response_bounds_every_policy_on_the_two_player_game():
+    # learned-like, slightly biased policies (as after the paper's 7500 steps): the best deviation of
+    # agent 0 is stochastic; a brute-force grid over its policy never beats the certified bound
+    g = two_player_game()
+    pis = [np.array([[0.5164, 0.4836], [0.5294, 0.4706]]), np.array([[1.0, 0.0], [1.0, 0.0]])]
+    rhos = [np.array([[0.0, 1.0], [1.0, 0.0]]), np.array([[1.0, 0.0], [0.0, 1.0]])]
+    rho = joint_adversary(g, rhos)
+    v = evaluate_policy(g, product_team_table(g, pis), rho)[0]
+    br = certified_agent_best_response(g, pis, rhos, 0, baseline=v, tol=1e-5)
+    xs = np.linspace(0, 1, 201)
+    tables = []
+    for x0 in xs:
+        for x1 in xs:
+            tables.append(product_team_table(g, [np.array([[1 - x0, x0], [1 - x1, x1]]), pis[1]]))
+    grid = (evaluate_policy(g, np.stack(tables), rho)[:, 0] - v[None]).max(1)
+    assert grid.max() <= br.upper + 1e-9
+    assert br.lower >= grid.max() - 1e-5
+    det = exploitability(g, pis, rhos, agent_deviations="deterministic")["per_state"]["agent_0"]
+    assert br.lower > det + 0.05  # the deterministic search under-reports (issue 20: 0 vs ~0.2)
+
+
+def test_certified_best_response_three_actions_against_sampled_policies():
+    rng = np.random.default_rng(7)
+    g = _random_game(rng, 1, 3, na=3, nb=2, gamma=0.8)
+    adv = [rng.dirichlet(np.ones(2), size=3)]
+    pol = [rng.dirichlet(np.ones(3), size=3)]
+    rho = joint_adversary(g, adv)
+    v = evaluate_policy(g, product_team_table(g, pol), rho)[0]
+    br = certified_agent_best_response(g, pol, adv, 0, baseline=v, tol=1e-6)
+    assert br.complete and br.upper - br.lower <= 1e-6
+    samples = rng.dirichlet(np.full(3, 0.3), size=(4000, 3))
+    vals = evaluate_policy(g, np.stack([product_team_table(g, [x]) for x in samples]), rho)[:, 0]
+    assert (vals - v[None]).max(1).max() <= br.upper + 1e-9
+    assert np.allclose(br.policy.sum(1), 1.0) and br.policy.min() >= 0
+
+
+def test_uniform_re_is_certified_by_one_box_and_the_fixed_point_has_a_small_stochastic_gain():
+    g = two_player_game()
+    v = evaluate_policy(g, product_team_table(g, UNIFORM), joint_adversary(g, UNIFORM))[0]
+    br = certified_agent_best_response(g, UNIFORM, UNIFORM, 0, baseline=v)
+    assert br.boxes == 1 and br.upper < 1e-9  # the value is flat in agent 0's policy
+    # robust value iteration's stage equilibrium (one agent reacts, the other is uniform) is
+    # unexploitable by deterministic deviations, but a stochastic one gains ~1.3e-3 (docs/rmaq.md)
+    _, sol, _ = robust_value_iteration(g, tol=1e-7)
+    det = exploitability(g, sol.agent_policies, sol.adversary_policies, agent_deviations="deterministic")
+    sto = exploitability(g, sol.agent_policies, sol.adversary_policies)
+    assert max(det["per_state"].values()) < 1e-9
+    assert 1e-3 < max(sto["per_state_lower"].values()) <= max(sto["per_state"].values()) < 2e-3
+
+
+# ---- the stopping rule -------------------------------------------------------------------------
+def test_stopping_rule_stops_at_the_first_check_that_meets_the_target():
+    g = two_player_game(gamma=0.9)
+    res = RMAQ(g, seed=0).run(20000, target_exploitability=0.05, check_every=500)
+    assert res.target_reached and res.steps < 20000 and res.steps % 500 == 0
+    assert [c["step"] for c in res.checks] == list(range(500, res.steps + 1, 500))
+    assert all(c["max_exploitability"] > 0.05 for c in res.checks[:-1])
+    # what is returned is exactly the policy that met the target: re-measured independently
+    ex = exploitability(g, res.stage.agent_policies, res.stage.adversary_policies)
+    assert max(ex["per_state"].values()) <= 0.05
+    assert max(ex["per_state"].values()) == pytest.approx(res.checks[-1]["max_exploitability"], abs=1e-9)
+    assert np.allclose(ex["value"], res.policy_value)
+    # seeded: the same run again gives the same Q-table and stop
+    again = RMAQ(g, seed=0).run(20000, target_exploitability=0.05, check_every=500)
+    assert again.steps == res.steps and np.array_equal(again.q, res.q)
+
+
+def test_stopping_rule_runs_the_whole_budget_when_the_target_is_not_met():
+    g = two_player_game(gamma=0.9)
+    res = RMAQ(g, seed=1).run(600, target_exploitability=0.0, check_every=200)
+    assert not res.target_reached and res.steps == 600
+    assert [c["step"] for c in res.checks] == [200, 400, 600]  # the last one is the final evaluation
+    d = res.to_dict(g)
+    assert d["target_exploitability"] == 0.0 and d["target_reached"] is False
+    assert d["max_exploitability"] == pytest.approx(max(d["exploitability"].values()))
+    no_rule = RMAQ(g, seed=1).run(600)
+    assert no_rule.checks == [] and not no_rule.target_reached
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("gamma,epsilon,value", [(0.99, 1.0, 50.0), (0.9, 1.0, 5.0), (0.99, 0.0, 100.0)])
+def test_default_schedule_returns_a_robust_equilibrium(gamma, epsilon, value):
+    # issue 20's done-when, for one seed per setting (docs/rmaq.md has seeds 0-4)
+    g = two_player_game(gamma=gamma, epsilon=epsilon)
+    res = RMAQ(g, seed=0).run(200_000, target_exploitability=0.1)
+    assert res.target_reached
+    assert np.abs(res.policy_value - value).max() <= 0.005 * value
+    assert max(res.exploitability["per_state"].values()) <= 0.1

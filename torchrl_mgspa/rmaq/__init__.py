@@ -23,7 +23,7 @@ from torchrl_mgspa.rmaq.evaluation import (
     evaluate_policy,
     exploitability,
 )
-from torchrl_mgspa.rmaq.learner import RMAQ, RMAQResult, robust_value_iteration
+from torchrl_mgspa.rmaq.learner import EXPLORATIONS, PAPER_SETTINGS, RMAQ, STEP_SIZES, RMAQResult, robust_value_iteration
 from torchrl_mgspa.rmaq.matrix_game import MatrixGameSolver, solve_matrix_game
 from torchrl_mgspa.rmaq.stage import (
     FORMULATIONS,
@@ -36,11 +36,14 @@ from torchrl_mgspa.rmaq.stage import (
 
 __all__ = [
     "AgentBestResponse",
+    "EXPLORATIONS",
     "FORMULATIONS",
     "MatrixGameSolver",
+    "PAPER_SETTINGS",
     "RMAQ",
     "RMAQResult",
     "SEARCHED",
+    "STEP_SIZES",
     "StageGameSolver",
     "StageSolution",
     "adversary_best_response",
