@@ -1,25 +1,33 @@
 """Reproduce the paper's two-player RMAQ results: Table "Convergence Values", the attack figure, and more.
 
-Parts (``--part``, default ``all`` = table, formulations, figure):
+Parts (``--part``, default ``all`` = converged, table, figure):
 
-* ``table``: RMAQ with the paper's settings (7500 steps, lr 0.1, γ 0.99, 25-step episodes) for
-  ``--seeds`` seeds: exact value of the learned joint policy (the Table's "total discounted reward"),
-  the Q-derived value, every player's best-response gain, wall time per run (stage solves included).
-* ``formulations``: the same runs with the other stage-game formulations (evidence for docs/rmaq.md).
-* ``convergence``: one long run per seed, evaluated every ``--chunk`` steps up to ``--long-steps``:
-  when do the Q-values come within 1% of ṽ* = 50, and how does exploitability evolve.
-* ``figure``: RE (learned), NE of the unperturbed game and a deterministic baseline played for 1000
+* ``converged``: RMAQ with OUR default schedule (rescaled-linear visit-count step sizes, balanced
+  exploration, stopping rule at ``--target`` exploitability, checked every ``--check-every`` steps,
+  budget ``--max-steps``) for ``--seeds`` seeds at γ 0.99 / ε 1 (ṽ* = 50), γ 0.9 / ε 1 (5) and
+  γ 0.99 / ε 0 (100): steps and wall/CPU time to the stop, exact value of the returned policy,
+  every player's certified best-response gain (stochastic memoryless agent deviations included).
+* ``table``: RMAQ with the paper's settings (7500 steps, lr 0.1, γ 0.99, 25-step episodes, uniform
+  exploration) for ``--seeds`` seeds: exact value of the learned joint policy (the Table's "total
+  discounted reward"), the Q-derived value, every player's best-response gain (certified, and the
+  deterministic-only search for comparison), wall time per run.
+* ``formulations``: the paper-setting runs with the other stage-game formulations.
+* ``convergence``: seed 0 with the default schedule and with the paper's, evaluated every
+  ``--chunk`` steps up to ``--long-steps``: Q-derived value, exact value, largest certified gain.
+* ``figure``: the converged RE (default schedule, seed 0), the paper-setting 7500-step policy, the
+  exact RE (uniform), the NE of the unperturbed game and a deterministic baseline played for 1000
   steps against state adversaries that flip the observation with probability p (both adversaries
   share that policy); accumulated and discounted reward against p, exact expectations plus the mean
   of ``--episodes`` sampled runs through :class:`~torchrl_mgspa.envs.tabular.TabularMGSPAEnv`.
 
-Writes ``rmaq_<part>.json`` to ``--out`` and the figure to ``docs/figures/rmaq_attack.png``.
+Writes ``rmaq_<part>.json`` to ``--out`` and the figures to ``docs/figures/rmaq_*.png``.
 
 Usage::
 
+    python benchmarks/rmaq_two_player.py --part converged --seeds 5
     python benchmarks/rmaq_two_player.py --part table --seeds 5
-    python benchmarks/rmaq_two_player.py --part convergence --long-steps 400000
-    python benchmarks/rmaq_two_player.py --part figure
+    python benchmarks/rmaq_two_player.py --part convergence --long-steps 40000 --chunk 2500
+    python benchmarks/rmaq_two_player.py --part figure --episodes 2
 """
 
 from __future__ import annotations
@@ -34,15 +42,26 @@ from pathlib import Path
 import numpy as np
 
 from torchrl_mgspa.envs.tabular import TabularMGSPAEnv, two_player_game
-from torchrl_mgspa.rmaq import RMAQ, attacked_returns, exploitability, joint_adversary, product_team_table, robust_value_iteration
+from torchrl_mgspa.rmaq import (
+    PAPER_SETTINGS,
+    RMAQ,
+    attacked_returns,
+    exploitability,
+    joint_adversary,
+    product_team_table,
+    robust_value_iteration,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
+PAPER = {k: v for k, v in PAPER_SETTINGS.items() if k != "steps"}
+#: (gamma, epsilon, ṽ*, tolerance on the policy value) of issue 20's done-when
+SETTINGS = [(0.99, 1.0, 50.0, 0.25), (0.9, 1.0, 5.0, 0.05), (0.99, 0.0, 100.0, 0.5)]
 
 
 def _machine() -> str:
     import os
 
-    return f"{os.cpu_count()}-core CPU, Python {platform.python_version()}, numpy {np.__version__}"
+    return f"{os.cpu_count()}-core {platform.machine()} CPU, Python {platform.python_version()}, numpy {np.__version__}"
 
 
 def part_table(args, formulation: str = "regret") -> dict:
@@ -50,11 +69,17 @@ def part_table(args, formulation: str = "regret") -> dict:
     v_star, _, _ = robust_value_iteration(game, formulation=formulation, tol=1e-9)
     runs = []
     for seed in range(args.seeds):
-        res = RMAQ(game, seed=seed, formulation=formulation, reference_value=v_star, explore=args.explore).run(args.steps)
+        res = RMAQ(game, seed=seed, formulation=formulation, reference_value=v_star, **PAPER).run(PAPER_SETTINGS["steps"])
         d = res.to_dict(game)
+        det = None
+        if formulation != "per_state":  # the old, deterministic-only search: what issue 20 says under-reports
+            det = exploitability(game, res.stage.agent_policies, res.stage.adversary_policies,
+                                 agent_deviations="deterministic")["per_state"]
         runs.append(
             {
                 "seed": seed,
+                "exploitability_deterministic_search": det,
+                "exploitability_lower": d["exploitability_lower"],
                 "policy_value": d["policy_value"],
                 "q_value": d["q_value"],
                 "exploitability": d["exploitability"],
@@ -74,15 +99,55 @@ def part_table(args, formulation: str = "regret") -> dict:
         print(f"[{formulation}] seed {seed}: policy value {res.policy_value[0].round(3).tolist()} "
               f"Q value {res.q_value[0].round(3).tolist()} max gain {max(d['exploitability'].values(), default=float('nan')):.3f} "
               f"wall {res.wall_seconds:.1f}s cpu {res.cpu_seconds:.1f}s", flush=True)
-    return {"formulation": formulation, "steps": args.steps, "v_star": v_star.tolist(), "runs": runs}
+    return {"formulation": formulation, "settings": "paper", "steps": PAPER_SETTINGS["steps"], "v_star": v_star.tolist(),
+            "searched": SEARCHED_NOTE, "runs": runs}
+
+
+SEARCHED_NOTE = ("exploitability: per player, max over states of the best-response gain; agents: certified upper bound "
+                 "over every stochastic memoryless observation-based policy; adversaries: exact MDP best response")
+
+
+def part_converged(args) -> dict:
+    out = []
+    for gamma, epsilon, value, tol in SETTINGS:
+        game = two_player_game(gamma=gamma, epsilon=epsilon)
+        v_star, _, _ = robust_value_iteration(game, tol=1e-9)
+        for seed in range(args.seeds):
+            res = RMAQ(game, seed=seed, reference_value=v_star).run(
+                args.max_steps, target_exploitability=args.target, check_every=args.check_every
+            )
+            d = res.to_dict(game)
+            gap = float(np.abs(res.policy_value - value).max())
+            row = {
+                "gamma": gamma, "epsilon": epsilon, "v_star": value, "seed": seed,
+                "steps": res.steps, "target_reached": res.target_reached,
+                "wall_seconds": res.wall_seconds, "cpu_seconds": res.cpu_seconds,
+                "policy_value": res.policy_value[0].tolist(), "q_value": res.q_value[0].tolist(),
+                "max_value_error": gap, "value_tol": tol, "value_ok": gap <= tol,
+                "exploitability": d["exploitability"], "exploitability_lower": d["exploitability_lower"],
+                "max_exploitability": d["max_exploitability"], "exploitability_ok": d["max_exploitability"] <= 0.5,
+                "exploitability_tol": d["exploitability_tol"], "checks": d["checks"], "policies": d["policies"],
+                "max_stage_gap": d["max_stage_gap"], "product_loss": d["product_loss"],
+                "team_policy_is_product": d["team_policy_is_product"],
+                "adversary_policy_is_product": d["adversary_policy_is_product"],
+            }
+            out.append(row)
+            print(f"γ {gamma} ε {epsilon} seed {seed}: {res.steps} steps, {res.wall_seconds:.1f} s wall, "
+                  f"{res.cpu_seconds:.1f} s CPU, value {np.round(res.policy_value[0], 4).tolist()} (err {gap:.4f}), "
+                  f"Q {np.round(res.q_value[0], 2).tolist()}, max gain {d['max_exploitability']:.4f} "
+                  f"{'reached' if res.target_reached else 'NOT reached'}", flush=True)
+    return {"settings": "default (rescaled step sizes, balanced exploration, stopping rule)",
+            "target_exploitability": args.target, "check_every": args.check_every, "max_steps": args.max_steps,
+            "searched": SEARCHED_NOTE, "runs": out,
+            "all_ok": all(r["value_ok"] and r["exploitability_ok"] and r["target_reached"] for r in out)}
 
 
 def part_convergence(args) -> dict:
     game = two_player_game()
     v_star, _, _ = robust_value_iteration(game, tol=1e-9)
     out = []
-    for seed in range(args.long_seeds):
-        learner = RMAQ(game, seed=seed, reference_value=v_star, explore=args.explore)
+    for label, kw in (("default schedule", {}), ("paper's setting", PAPER)):
+        learner = RMAQ(game, seed=0, reference_value=v_star, **kw)
         t0 = time.perf_counter()
         checkpoints, q_hist = [], []
         done = 0
@@ -91,29 +156,14 @@ def part_convergence(args) -> dict:
             done += args.chunk
             q_hist.append(res.history["q_value"])
             ex = res.exploitability["per_state"]
-            checkpoints.append(
-                {
-                    "step": done,
-                    "policy_value": res.policy_value[0].tolist(),
-                    "q_value": res.q_value[0].tolist(),
-                    "max_gain": max(ex.values()),
-                    "gains": ex,
-                    "wall_seconds": time.perf_counter() - t0,
-                }
-            )
-            if args.partial is not None:  # a long run: keep what is done if it dies
-                Path(args.partial).write_text(json.dumps({"seed": seed, "checkpoints": checkpoints}))
-            print(f"seed {seed} step {done}: policy {res.policy_value[0].round(3).tolist()} Q {res.q_value[0].round(2).tolist()} "
+            checkpoints.append({"step": done, "policy_value": res.policy_value[0].tolist(), "q_value": res.q_value[0].tolist(),
+                                "max_gain": max(ex.values()), "gains": ex, "wall_seconds": time.perf_counter() - t0})
+            print(f"{label} step {done}: policy {res.policy_value[0].round(3).tolist()} Q {res.q_value[0].round(2).tolist()} "
                   f"max gain {max(ex.values()):.4f} ({time.perf_counter() - t0:.0f}s)", flush=True)
-        qh = np.concatenate(q_hist)  # (episodes, N, S)
-        ok = np.all(np.abs(qh - v_star[None]) <= 0.01 * np.abs(v_star[None]), axis=(1, 2))
-        # first episode end from which the Q-derived values stay within 1%
-        bad = np.flatnonzero(~ok)
-        first = None if ok.size == 0 or not ok[-1] else int((bad[-1] + 2 if bad.size else 1) * learner.episode_length)
-        out.append({"seed": seed, "steps_to_within_1pct": first, "checkpoints": checkpoints,
-                    "q_value_per_episode": qh[:, 0].tolist()})
-    _plot_convergence(out, v_star, learner.episode_length)
-    return {"v_star": v_star.tolist(), "chunk": args.chunk, "runs": out}
+        qh = np.concatenate(q_hist)
+        out.append({"label": label, "schedule": res.schedule, "checkpoints": checkpoints, "q_value_per_episode": qh[:, 0].tolist()})
+    _plot_convergence(out, v_star, 25)
+    return {"v_star": v_star.tolist(), "chunk": args.chunk, "searched": SEARCHED_NOTE, "runs": out}
 
 
 def _plot_convergence(runs, v_star, episode_length) -> None:
@@ -125,21 +175,19 @@ def _plot_convergence(runs, v_star, episode_length) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for run in runs:
         cps = run["checkpoints"]
-        if "q_value_per_episode" in run:
-            qh = np.asarray(run["q_value_per_episode"])  # (episodes, S)
-            steps = (np.arange(len(qh)) + 1) * episode_length
-            axes[0].plot(steps, qh[:, 0], lw=1, label=f"Q-derived value, s0 (seed {run['seed']})")
-        else:
-            axes[0].plot([c["step"] for c in cps], [c["q_value"][0] for c in cps], "s-", label=f"Q-derived value, s0 (seed {run['seed']})")
-        axes[0].plot([c["step"] for c in cps], [c["policy_value"][0] for c in cps], "o-", label=f"exact value of the learned policy, s0 (seed {run['seed']})")
-        axes[1].semilogy([c["step"] for c in cps], [max(c["max_gain"], 1e-6) for c in cps], "o-", label=f"seed {run['seed']}")
-    axes[0].axhline(v_star[0, 0], color="k", ls="--", lw=0.8, label="ṽ* = 50")
-    axes[0].axhline(0.99 * v_star[0, 0], color="gray", ls=":", lw=0.8, label="ṽ* − 1%")
+        qh = np.asarray(run["q_value_per_episode"])
+        steps = (np.arange(len(qh)) + 1) * episode_length
+        line, = axes[0].plot(steps, qh[:, 0], lw=1, label=f"Q-derived value, s0 ({run['label']})")
+        axes[0].plot([c["step"] for c in cps], [c["policy_value"][0] for c in cps], "o", ms=3, color=line.get_color(),
+                     label=f"exact value of the learned policy, s0 ({run['label']})")
+        axes[1].semilogy([c["step"] for c in cps], [max(c["max_gain"], 1e-6) for c in cps], "o-", label=run["label"])
+    axes[0].axhline(v_star[0, 0], color="k", ls="--", lw=0.8, label="ṽ*")
     axes[0].set_xlabel("RMAQ steps")
     axes[0].legend(fontsize=7)
-    axes[0].set_title("values (γ = 0.99, lr 0.1)")
+    axes[0].set_title("values (γ = 0.99, ε = 1, seed 0)")
+    axes[1].axhline(0.5, color="gray", ls=":", lw=0.8)
     axes[1].set_xlabel("RMAQ steps")
-    axes[1].set_title("largest best-response gain of any player (real game)")
+    axes[1].set_title("largest best-response gain of any player (certified)")
     axes[1].legend(fontsize=7)
     for ax in axes:
         ax.grid(alpha=0.3)
@@ -166,20 +214,19 @@ def part_figure(args) -> dict:
     import matplotlib.pyplot as plt
 
     game = two_player_game()
-    res = RMAQ(game, seed=0, explore=args.explore).run(args.steps)
-    policies = {f"RE (RMAQ, {args.steps} steps)": res.stage.agent_policies}
-    long_res = None
-    if args.figure_long_steps:
-        long_res = RMAQ(game, seed=0, explore=args.explore).run(args.figure_long_steps)
-        policies[f"RE (RMAQ, {args.figure_long_steps} steps)"] = long_res.stage.agent_policies
-    policies.update({
+    res = RMAQ(game, seed=0).run(args.max_steps, target_exploitability=args.target, check_every=args.check_every)
+    paper = RMAQ(game, seed=0, **PAPER).run(PAPER_SETTINGS["steps"])
+    policies = {
+        f"RE (RMAQ default, seed 0, stopped at {res.steps} steps)": res.stage.agent_policies,
+        f"RMAQ, paper's setting ({PAPER_SETTINGS['steps']} steps)": paper.stage.agent_policies,
         "RE (exact: uniform)": [np.full((2, 2), 0.5), np.full((2, 2), 0.5)],
         # the paper's NE pi*_1: player 1 always 1; player 2: 1 in s0, 0 in s1
-        "NE of the unperturbed game": [_det({0: 1, 1: 1}), _det({0: 1, 1: 0})],
-        # the paper does not define its deterministic baseline; this one ignores the observation
-        # (every optimal deterministic pair has exactly one reacting player, i.e. is an NE like pi*_1)
-        "deterministic baseline (both always 0)": [_det({0: 0, 1: 0}), _det({0: 0, 1: 0})],
-    })
+        "NE of the unperturbed game (π*₁)": [_det({0: 1, 1: 1}), _det({0: 1, 1: 0})],
+        # the paper's "baseline (two players use deterministic policies)" is not specified; of the 16
+        # deterministic pairs only the clean-game NEs fall with p (docs/rmaq.md), so: the main text's
+        # pi*_2 (player 1 plays 0 under s0 and 1 under s1, player 2 always 0)
+        "deterministic baseline (π*₂)": [_det({0: 0, 1: 1}), _det({0: 0, 1: 0})],
+    }
     # the sampled runs start in s0 like the exact ones
     env_game = dataclasses.replace(game, initial=np.array([1.0, 0.0]))
     ps = np.linspace(0, 1, 11)
@@ -206,10 +253,11 @@ def part_figure(args) -> dict:
                 }
             )
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for name in policies:
+    styles = ["o-", "s-", "--", "^-", "x:"]
+    for name, style in zip(policies, styles):
         sel = [r for r in rows if r["policy"] == name]
-        axes[0].plot(ps, [r["accumulated"] for r in sel], marker="o", label=name)
-        axes[1].plot(ps, [r["discounted"] for r in sel], marker="o", label=name)
+        axes[0].plot(ps, [r["accumulated"] for r in sel], style, label=name)
+        axes[1].plot(ps, [r["discounted"] for r in sel], style, label=name)
     axes[0].set_title("accumulated reward, 1000 steps (from s0)")
     axes[1].set_title("discounted reward (γ = 0.99), 1000 steps")
     for ax in axes:
@@ -220,12 +268,11 @@ def part_figure(args) -> dict:
     fig_path = ROOT / "docs" / "figures" / "rmaq_attack.png"
     fig_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(fig_path, dpi=120)
-    out = {"rows": rows, "figure": str(fig_path.relative_to(ROOT)), "re_policies": [p.tolist() for p in res.stage.agent_policies]}
-    if long_res is not None:
-        out["re_long_policies"] = [p.tolist() for p in long_res.stage.agent_policies]
-        out["re_long_exploitability"] = long_res.exploitability["per_state"]
-    out["re_exploitability"] = res.exploitability["per_state"]
-    return out
+    return {"rows": rows, "figure": str(fig_path.relative_to(ROOT)),
+            "re_policies": [p.tolist() for p in res.stage.agent_policies], "re_steps": res.steps,
+            "re_exploitability": res.exploitability["per_state"], "re_wall_seconds": res.wall_seconds,
+            "paper_policies": [p.tolist() for p in paper.stage.agent_policies],
+            "paper_exploitability": paper.exploitability["per_state"], "searched": SEARCHED_NOTE}
 
 
 def _play(env: TabularMGSPAEnv, pis, rng) -> tuple[float, float]:
@@ -250,39 +297,35 @@ def _play(env: TabularMGSPAEnv, pis, rng) -> tuple[float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", choices=("all", "table", "formulations", "convergence", "figure", "plot-convergence"), default="all")
+    ap.add_argument("--part", choices=("all", "converged", "table", "formulations", "convergence", "figure"), default="all")
     ap.add_argument("--seeds", type=int, default=5)
-    ap.add_argument("--steps", type=int, default=7500)
-    ap.add_argument("--long-seeds", type=int, default=1)
-    ap.add_argument("--long-steps", type=int, default=300000)
-    ap.add_argument("--chunk", type=int, default=25000)
-    ap.add_argument("--figure-long-steps", type=int, default=0, help="figure part: also a longer-trained RE")
-    ap.add_argument("--partial", default=None, help="convergence part: file rewritten after every chunk")
-    ap.add_argument("--explore", type=float, default=1.0)
-    ap.add_argument("--episodes", type=int, default=3, help="sampled 1000-step runs per (policy, p) in the figure part")
+    ap.add_argument("--max-steps", type=int, default=200000, help="budget of the default-schedule runs")
+    ap.add_argument("--target", type=float, default=0.1, help="stopping rule: target exploitability")
+    ap.add_argument("--check-every", type=int, default=1000)
+    ap.add_argument("--long-steps", type=int, default=40000)
+    ap.add_argument("--chunk", type=int, default=2500)
+    ap.add_argument("--episodes", type=int, default=2, help="sampled 1000-step runs per (policy, p) in the figure part")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    parts = ["table", "formulations", "figure"] if args.part == "all" else [args.part]
+    parts = ["converged", "table", "figure"] if args.part == "all" else [args.part]
     for part in parts:
         t0 = time.perf_counter()
-        if part == "table":
+        if part == "converged":
+            result = part_converged(args)
+        elif part == "table":
             result = part_table(args)
         elif part == "formulations":
             result = {f: part_table(args, formulation=f) for f in ("worst_state", "weighted", "per_state")}
         elif part == "convergence":
             result = part_convergence(args)
-        elif part == "plot-convergence":  # re-plot from a --partial file (a run that did not finish)
-            run = json.loads(Path(args.partial).read_text())
-            _plot_convergence([run], np.full((2, 2), 50.0), 25)
-            continue
         else:
             result = part_figure(args)
         result["wall_seconds_total"] = time.perf_counter() - t0
         result["machine"] = _machine()
         result["command"] = f"python benchmarks/rmaq_two_player.py --part {part} " + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k not in ("part", "out", "partial")
+            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k not in ("part", "out")
         )
         (out / f"rmaq_{part}.json").write_text(json.dumps(result, indent=1))
         print(f"{part}: {result['wall_seconds_total']:.1f} s -> {out / f'rmaq_{part}.json'}", flush=True)
