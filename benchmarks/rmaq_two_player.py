@@ -295,9 +295,73 @@ def _play(env: TabularMGSPAEnv, pis, rng) -> tuple[float, float]:
     return acc, disc
 
 
+def part_markdown(args) -> None:
+    """Print docs/rmaq.md's tables from the JSON records in ``--out`` (what the other parts wrote)."""
+    out = Path(args.out)
+
+    def load(name):
+        f = out / f"rmaq_{name}.json"
+        return json.loads(f.read_text()) if f.exists() else None
+
+    conv = load("converged")
+    if conv:
+        print("| γ, ε (ṽ*) | seed | steps | wall s | CPU s | exact value (s0, s1) | Q-derived (s0, s1) | "
+              "gains: agent_0, agent_1, adversary_0, adversary_1 | max gain | value within tol, gain <= 0.5 |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for r in conv["runs"]:
+            g = r["exploitability"]
+            print(f"| {r['gamma']}, {r['epsilon']:g} ({r['v_star']:g}) | {r['seed']} | {r['steps']} | {r['wall_seconds']:.1f} | "
+                  f"{r['cpu_seconds']:.1f} | {r['policy_value'][0]:.4f}, {r['policy_value'][1]:.4f} | "
+                  f"{r['q_value'][0]:.2f}, {r['q_value'][1]:.2f} | "
+                  + ", ".join(f"{g[k]:.4f}" for k in ("agent_0", "agent_1", "adversary_0", "adversary_1"))
+                  + f" | {r['max_exploitability']:.4f} | {'yes' if r['value_ok'] else 'NO'}, {'yes' if r['exploitability_ok'] else 'NO'} |")
+        print(f"\nall met: {conv['all_ok']}; {conv['machine']}; {conv['wall_seconds_total']:.0f} s in total\n")
+    tab = load("table")
+    if tab:
+        print("| seed | v(s0) | v(s1) | Q-derived (s0, s1) | certified gains: agent_0, agent_1, adversary_0, adversary_1 | "
+              "agents, deterministic search only | product, product_loss | CPU s | wall s |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for r in tab["runs"]:
+            g, d = r["exploitability"], r["exploitability_deterministic_search"]
+            pv = r["policy_value"]["agent_0"]
+            qv = r["q_value"]["agent_0"]
+            print(f"| {r['seed']} | {pv['s0']:.3f} | {pv['s1']:.3f} | {qv['s0']:.2f}, {qv['s1']:.2f} | "
+                  + ", ".join(f"{g[k]:.3f}" for k in ("agent_0", "agent_1", "adversary_0", "adversary_1"))
+                  + f" | {d['agent_0']:.3f}, {d['agent_1']:.3f} | {'yes' if r['team_policy_is_product'] else 'no'}, "
+                  f"{r['product_loss']:.3g} | {r['cpu_seconds']:.1f} | {r['wall_seconds']:.1f} |")
+        print(f"\n{tab['machine']}; {tab['wall_seconds_total']:.0f} s in total\n")
+    fig = load("figure")
+    if fig:
+        names = list(dict.fromkeys(r["policy"] for r in fig["rows"]))
+        print("| p | " + " | ".join(names) + " |")
+        print("|---" * (len(names) + 1) + "|")
+        for p in sorted({r["p"] for r in fig["rows"]}):
+            cells = []
+            for n in names:
+                r = next(x for x in fig["rows"] if x["policy"] == n and x["p"] == p)
+                sm = "" if r["sampled_accumulated_mean"] is None else f" ({r['sampled_accumulated_mean']:.0f})"
+                cells.append(f"{r['accumulated']:.1f} / {r['discounted']:.2f}{sm}")
+            print(f"| {p:.1f} | " + " | ".join(cells) + " |")
+        print(f"\nRE stopped at {fig['re_steps']} steps, max gain {max(fig['re_exploitability'].values()):.4f}; "
+              f"paper-setting max gain {max(fig['paper_exploitability'].values()):.4f}; {fig['machine']}; "
+              f"{fig['wall_seconds_total']:.0f} s in total\n")
+    cv = load("convergence")
+    if cv:
+        print("| steps | " + " | ".join(f"{r['label']}: exact value (s0, s1), Q-derived (s0, s1), max gain" for r in cv["runs"]) + " |")
+        print("|---" * (len(cv["runs"]) + 1) + "|")
+        for k, c0 in enumerate(cv["runs"][0]["checkpoints"]):
+            cells = []
+            for r in cv["runs"]:
+                c = r["checkpoints"][k]
+                cells.append(f"{c['policy_value'][0]:.3f}, {c['policy_value'][1]:.3f}; {c['q_value'][0]:.2f}, {c['q_value'][1]:.2f}; {c['max_gain']:.4f}")
+            print(f"| {c0['step']} | " + " | ".join(cells) + " |")
+        print(f"\n{cv['machine']}; {cv['wall_seconds_total']:.0f} s in total\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", choices=("all", "converged", "table", "formulations", "convergence", "figure"), default="all")
+    ap.add_argument("--part", choices=("all", "converged", "table", "formulations", "convergence", "figure", "markdown"),
+                    default="all", help="markdown: print docs/rmaq.md's tables from the JSON records in --out")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--max-steps", type=int, default=200000, help="budget of the default-schedule runs")
     ap.add_argument("--target", type=float, default=0.1, help="stopping rule: target exploitability")
@@ -308,6 +372,9 @@ def main() -> None:
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
     out = Path(args.out)
+    if args.part == "markdown":
+        part_markdown(args)
+        return
     out.mkdir(parents=True, exist_ok=True)
     parts = ["converged", "table", "figure"] if args.part == "all" else [args.part]
     for part in parts:
