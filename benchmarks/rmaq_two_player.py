@@ -295,6 +295,40 @@ def _play(env: TabularMGSPAEnv, pis, rng) -> tuple[float, float]:
     return acc, disc
 
 
+def part_plot_checks(args) -> None:
+    """docs/figures/rmaq_convergence.png from the records: the stopping rule's checks (largest certified gain
+    every ``check_every`` steps) of the converged part at γ 0.99 / ε 1, and the paper-setting runs' gains."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(args.out)
+    conv = json.loads((out / "rmaq_converged.json").read_text())
+    tab_path = out / "rmaq_table.json"
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for r in conv["runs"]:
+        if (r["gamma"], r["epsilon"]) != (0.99, 1.0):
+            continue
+        ax.semilogy([c["step"] for c in r["checks"]], [max(c["max_exploitability"], 1e-4) for c in r["checks"]], "o-", ms=3,
+                    label=f"default schedule, seed {r['seed']} (stopped at {r['steps']})")
+    if tab_path.exists():
+        tab = json.loads(tab_path.read_text())
+        gains = [max(r["exploitability"].values()) for r in tab["runs"]]
+        ax.semilogy([tab["steps"]] * len(gains), gains, "kx", ms=8, label="paper's setting, seeds 0-4, at 7500 steps")
+    ax.axhline(conv["target_exploitability"], color="gray", ls="--", lw=0.8, label=f"target {conv['target_exploitability']:g}")
+    ax.axhline(0.5, color="gray", ls=":", lw=0.8, label="issue 20's bound 0.5")
+    ax.set_xlabel("RMAQ steps")
+    ax.set_ylabel("largest best-response gain of any player")
+    ax.set_title("γ = 0.99, ε = 1 (ṽ* = 50): certified exploitability at each check")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = ROOT / "docs" / "figures" / "rmaq_convergence.png"
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path.relative_to(ROOT)}")
+
+
 def part_markdown(args) -> None:
     """Print docs/rmaq.md's tables from the JSON records in ``--out`` (what the other parts wrote)."""
     out = Path(args.out)
@@ -360,8 +394,10 @@ def part_markdown(args) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", choices=("all", "converged", "table", "formulations", "convergence", "figure", "markdown"),
-                    default="all", help="markdown: print docs/rmaq.md's tables from the JSON records in --out")
+    ap.add_argument("--part", choices=("all", "converged", "table", "formulations", "convergence", "figure", "markdown",
+                                       "plot-checks"),
+                    default="all", help="markdown: print docs/rmaq.md's tables from the JSON records in --out; "
+                    "plot-checks: docs/figures/rmaq_convergence.png from the records")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--max-steps", type=int, default=200000, help="budget of the default-schedule runs")
     ap.add_argument("--target", type=float, default=0.1, help="stopping rule: target exploitability")
@@ -372,8 +408,8 @@ def main() -> None:
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
     out = Path(args.out)
-    if args.part == "markdown":
-        part_markdown(args)
+    if args.part in ("markdown", "plot-checks"):
+        (part_markdown if args.part == "markdown" else part_plot_checks)(args)
         return
     out.mkdir(parents=True, exist_ok=True)
     parts = ["converged", "table", "figure"] if args.part == "all" else [args.part]
