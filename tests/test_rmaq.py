@@ -266,6 +266,7 @@ def test_step_sizes_follow_their_schedules():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # ~90 s of CPU; the 300 s default is exceeded on a shared 2-core machine
 def test_rmaq_paper_settings_policy_value_is_50():
     # the paper's Table: total discounted reward of the learned policies vs ṽ* = 50 (7500 steps)
     g = two_player_game()
@@ -337,6 +338,7 @@ def test_cli_stopping_rule(capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # ~25 s of CPU, several times that in wall time on a loaded machine
 def test_cli_paper_flag(capsys):
     from torchrl_mgspa.cli import main
 
@@ -483,6 +485,7 @@ def test_stopping_rule_runs_the_whole_budget_when_the_target_is_not_met():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # seed 0 at γ 0.99 stops at 16k steps, ~60 s of CPU
 @pytest.mark.parametrize("gamma,epsilon,value", [(0.99, 1.0, 50.0), (0.9, 1.0, 5.0), (0.99, 0.0, 100.0)])
 def test_default_schedule_returns_a_robust_equilibrium(gamma, epsilon, value):
     # issue 20's done-when, for one seed per setting (docs/rmaq.md has seeds 0-4)
