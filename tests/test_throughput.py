@@ -105,9 +105,9 @@ def test_w3_toy_run_rmaac_simultaneous(tmp_path):
                       "--frames", "400", "--warmup-frames", "200", "--batch-size", "32", "--buffer-size", "1000",
                       "--alone-fraction", "0", tmp_path=tmp_path)
     assert rc == 0, err[-3000:]
-    # The rounds due during the warm-up are run when it ends (the Trainer's schedule): 400 / 100.
-    assert (r["frames"], r["episodes"], r["update_rounds"]) == (400, 16, 4)
-    assert r["optimizer_steps"] == 4 * (1 + 2 * 20)
+    # openai/maddpg's schedule (the Trainer's): rounds at frames 200, 300 and 400, none made up for the warm-up.
+    assert (r["frames"], r["episodes"], r["update_rounds"]) == (400, 16, 3)
+    assert r["optimizer_steps"] == 3 * (1 + 2 * 20)
     assert r["adversary_update"] == "simultaneous" and r["parts_alone"] is None
     _check_split(r)
 
