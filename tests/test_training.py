@@ -17,7 +17,7 @@ import torch
 from torchrl_mgspa.cli import main
 from torchrl_mgspa.loggers import read_mcap
 from torchrl_mgspa.training import TrainConfig
-from torchrl_mgspa.training.checkpoint import atomic_torch_save, load_checkpoint
+from torchrl_mgspa.training.checkpoint import load_checkpoint, write_checkpoint
 from torchrl_mgspa.training.trainer import Trainer, TrainingStopped
 
 ALGOS = ["maddpg", "m3ddpg", "rmaac"]
@@ -121,7 +121,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path, algo):
 
 def test_kill_during_checkpoint_write_keeps_previous(tmp_path):
     target = tmp_path / "checkpoint.pt"
-    atomic_torch_save({"format": 1, "config": {"algo": "maddpg"}, "value": 1}, target)
+    write_checkpoint({"format": 2, "config": {"algo": "maddpg"}, "value": 1}, target)
     script = f"""
 import os, signal, torch
 import torchrl_mgspa.training.checkpoint as ck
@@ -136,7 +136,7 @@ def dying_fdopen(fd, mode):
         def __exit__(self, *a): f.close()
     return Half()
 ck.os.fdopen = dying_fdopen
-ck.atomic_torch_save({{"format": 1, "config": {{"algo": "maddpg"}}, "value": 2, "big": torch.zeros(100000)}}, {str(target)!r})
+ck.write_checkpoint({{"format": 2, "config": {{"algo": "maddpg"}}, "value": 2, "big": torch.zeros(100000)}}, {str(target)!r})
 """
     r = subprocess.run([sys.executable, "-c", script], capture_output=True)
     assert r.returncode == -signal.SIGKILL
@@ -171,17 +171,17 @@ def test_disk_full_mid_run_stops_cleanly_with_last_checkpoint(tmp_path, monkeypa
     import torchrl_mgspa.training.trainer as trainer_mod
 
     tr = Trainer(toy("maddpg", episodes=12, checkpoint_every=4), tmp_path / "run")
-    real = trainer_mod.atomic_torch_save
+    real = trainer_mod.write_checkpoint
     calls = {"n": 0}
 
     def full(obj, path):
         calls["n"] += 1
-        if calls["n"] >= 2:
+        if calls["n"] >= 3:  # 1: the run's start, 2: episode 4, 3: episode 8
             raise OSError(errno.ENOSPC, "No space left on device")
         real(obj, path)
 
-    monkeypatch.setattr(trainer_mod, "atomic_torch_save", full)
-    with pytest.raises(TrainingStopped, match="No space left on device.*last checkpoint .* is intact"):
+    monkeypatch.setattr(trainer_mod, "write_checkpoint", full)
+    with pytest.raises(TrainingStopped, match=r"No space left on device.*last checkpoint .* \(episode 4\) is intact"):
         tr.run()
     ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert ckpt["counters"]["episodes"] == 4

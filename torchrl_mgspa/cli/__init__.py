@@ -40,7 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args._argv = list(sys.argv[1:] if argv is None else argv)  # which flags were given (train --resume)
     try:
+        if args.command != "train":  # train checks its ranges after TrainConfig's own checks
+            from torchrl_mgspa.cli.limits import check
+
+            check(args.command, args)
         rc = args.func(args)
     except (CLIError, ValueError) as err:
         # ValueError is what the Python API raises for bad input; the CLI shows the same message.

@@ -21,6 +21,8 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--csv", metavar="OUT", help="export one channel (--topic) as a CSV table, nested fields flattened")
     p.add_argument("--topic", default="/train/episode", help="channel for --csv (default: /train/episode)")
     p.add_argument("--plot", metavar="OUT.png", help="learning curves: team reward against frames, perturbation size below")
+    p.add_argument("--compare", action="store_true",
+                   help="several paths are different runs: summarise each (without it they must be one run's segments)")
     p.set_defaults(func=_run)
 
 
@@ -220,9 +222,49 @@ def _plot(run, out: str) -> None:
     plt.close(fig)
 
 
+def _one_run(paths: list[str], compare: bool) -> None:
+    """Refuses a log given twice, and logs of different runs unless ``compare`` (one line each)."""
+    from pathlib import Path
+
+    from torchrl_mgspa.loggers.reader import find_segments, read_mcap
+
+    seen: dict[Path, str] = {}
+    for x in paths:
+        p = Path(x)
+        for f in (find_segments(p) if p.is_dir() else [p] if p.exists() else []):
+            r = f.resolve()
+            if r in seen:
+                raise ValueError(f"{f} is given twice ({seen[r]} and {x}); each log is read once")
+            seen[r] = x
+    if len(paths) < 2 or compare:
+        return
+    first = None
+    for x in paths:
+        cfg, where = read_mcap(x).config, Path(x) if Path(x).is_dir() else Path(x).parent
+        if first is None:
+            first = (x, cfg, where.resolve())
+            continue
+        if cfg != first[1] or where.resolve() != first[2]:
+            diff = sorted(k for k in set(cfg or {}) | set(first[1] or {}) if (cfg or {}).get(k) != (first[1] or {}).get(k))
+            why = f"their configs differ in {', '.join(diff[:4])}" if diff else "they are in different run directories"
+            raise ValueError(f"{first[0]} and {x} are logs of different runs ({why}); give --compare to summarise each")
+
+
 def _run(args: argparse.Namespace) -> int:
     from torchrl_mgspa.loggers.reader import read_mcap
 
+    _one_run(args.paths, getattr(args, "compare", False))
+    if getattr(args, "compare", False) and len(args.paths) > 1:
+        if args.csv or args.plot:
+            raise ValueError("--compare summarises each run; --csv and --plot take one run")
+        summaries = [summarize(read_mcap(x)) for x in args.paths]
+        if args.json:
+            print(json.dumps(summaries, indent=2, default=str))
+        else:
+            for x, s in zip(args.paths, summaries):
+                print(f"== {x}")
+                _print_text(s)
+        return 0
     run = read_mcap(args.paths[0] if len(args.paths) == 1 else args.paths)
     s = summarize(run)
     if args.csv:

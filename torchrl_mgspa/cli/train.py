@@ -18,7 +18,7 @@ from torchrl_mgspa.training.config import (
     TrainConfig,
 )
 
-__all__ = ["config_from_args", "register"]
+__all__ = ["config_from_args", "register", "resumed_config"]
 
 # flag -> TrainConfig field, for the hyper-parameters that map one to one
 _FIELDS = {
@@ -109,12 +109,59 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(reg=not args.no_reg, save_buffer=not args.no_save_buffer, share_params=args.share_params, **kw)
 
 
+#: flags of store_true switches -> (TrainConfig field, the field's value when the flag is given)
+_SWITCHES = {"no_reg": ("reg", False), "no_save_buffer": ("save_buffer", False), "share_params": ("share_params", True)}
+#: flags that may go with --resume: they change how the run is driven, not what it trains
+_RUNTIME_FLAGS = {"resume", "json", "threads", "no_progress", "func", "episodes"}
+
+
+def _given_flags(args: argparse.Namespace) -> set[str]:
+    """The destinations of the flags given on the command line (not their defaults)."""
+    argv = getattr(args, "_argv", None)
+    if argv is not None and "train" in argv:
+        sub = argparse.ArgumentParser(add_help=False).add_subparsers()
+        register(sub, "train")
+        parser = sub.choices["train"]
+        for action in parser._actions:
+            action.default = argparse.SUPPRESS
+        ns, _ = parser.parse_known_args(argv[argv.index("train") + 1:])
+        return set(vars(ns)) - {"func"}
+    # Called without the command line: a value other than the parser's default counts as given.
+    d = _Defaults()
+    given = {flag for flag, field in _FIELDS.items() if getattr(args, flag) != getattr(d, field)}
+    given |= {flag for flag in _SWITCHES if getattr(args, flag)}
+    return given | ({"out"} if args.out is not None else set())
+
+
+def resumed_config(args: argparse.Namespace, run_dir: Path) -> TrainConfig:
+    """The config of ``--resume RUN_DIR``: the run's own, with ``--episodes N`` extending it.
+
+    Any other flag that would change the run is refused in one line naming it (giving the run's own
+    value is accepted).
+    """
+    saved = TrainConfig.from_json(run_dir / "config.json")
+    for flag in sorted(_given_flags(args) - _RUNTIME_FLAGS):
+        name = "--" + flag.replace("_", "-")
+        if flag == "out":
+            if Path(args.out).resolve() != run_dir.resolve():
+                raise ValueError(f"--out cannot go with --resume: the run's directory is {run_dir}")
+            continue
+        field, value = _SWITCHES[flag] if flag in _SWITCHES else (_FIELDS.get(flag, flag), getattr(args, flag))
+        if not hasattr(saved, field) or getattr(saved, field) != value:
+            have = getattr(saved, field, None)
+            raise ValueError(f"--resume {run_dir}: {name} cannot change a run (the run's {field} is {have!r}); "
+                             "only --episodes may be given, to extend it")
+    if "episodes" in _given_flags(args):
+        return saved.replace(episodes=args.episodes)
+    return saved
+
+
 def _run(args: argparse.Namespace) -> int:
     if args.resume is not None:
         run_dir = Path(args.resume)
         if not (run_dir / "config.json").is_file():
             raise ValueError(f"--resume {run_dir} is not a training run (no config.json)")
-        config = TrainConfig.from_json(run_dir / "config.json")
+        config = resumed_config(args, run_dir)
         resume = True
     else:
         config = config_from_args(args)
@@ -122,6 +169,9 @@ def _run(args: argparse.Namespace) -> int:
         resume = False
     if args.threads < 1:
         raise ValueError(f"--threads must be an integer >= 1; got {args.threads}")
+    from torchrl_mgspa.cli.limits import check
+
+    check("train", args)  # the upper bounds (TrainConfig checked the rest), before any allocation
     # Everything above is cheap and validated; only now pay for importing the training stack.
     import torch
 
@@ -129,12 +179,27 @@ def _run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
 
-    trainer = Trainer(config, run_dir, progress=not (args.no_progress or args.json), resume=resume)
+    trainer = None
     try:
+        trainer = Trainer(config, run_dir, progress=not (args.no_progress or args.json), resume=resume)
+        if trainer.restarted:
+            print(f"mgspa: note: {run_dir} has no checkpoint (it was stopped before its first one): "
+                  "training it from its start", file=sys.stderr)
         summary = trainer.run()
     except TrainingStopped as err:
         print(f"mgspa: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        left = trainer._last_checkpoint_text() if trainer is not None else "nothing was trained"
+        print(f"mgspa: interrupted; {left}", file=sys.stderr)
+        return 130
+    if summary.get("status") == "interrupted":
+        if args.json:
+            print(json.dumps(summary))
+        print(f"mgspa: stopped by {summary['signal']} after {summary['episodes']} episodes ({summary['frames']} frames, "
+              f"{summary['update_rounds']} update rounds); checkpoint {summary['checkpoint']} saved; continue with: "
+              f"mgspa train --resume {summary['out_dir']}", file=sys.stderr)
+        return 130 if summary["signal"] == "SIGINT" else 143
     if args.json:
         print(json.dumps(summary))
     else:

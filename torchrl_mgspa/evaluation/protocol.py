@@ -33,7 +33,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_mgspa.training.build import build_components, build_env, build_psets
-from torchrl_mgspa.training.checkpoint import WEIGHTS_FILE, load_checkpoint, load_weights
+from torchrl_mgspa.training.checkpoint import WEIGHTS_FILE, check_finite, load_checkpoint, load_weights, safe_torch_load
 from torchrl_mgspa.training.config import TrainConfig
 
 __all__ = ["ATTACK_CHOICES", "LoadedRun", "PAPER_ATTACKS", "WORST_CASE_ATTACKS", "evaluate", "load_run"]
@@ -60,11 +60,13 @@ class LoadedRun:
         if has_ckpt:
             ckpt = load_checkpoint(self.run_dir / "checkpoint.pt",
                                    expected={"algo": self.config.algo, "scenario": self.config.scenario})
+            check_finite(ckpt["loss"], f"checkpoint {self.run_dir / 'checkpoint.pt'}")
             self.parts.loss.load_state_dict(ckpt["loss"])
             self.episodes_trained = ckpt["counters"]["episodes"]
         else:
             # A weights directory (save_weights: the benchmark store) holds the online networks only.
             data = load_weights(self.run_dir / WEIGHTS_FILE)
+            check_finite(data["loss"], f"weights file {self.run_dir / WEIGHTS_FILE}")
             missing, unexpected = self.parts.loss.load_state_dict(data["loss"], strict=False)
             wrong = [k for k in missing if not k.startswith("target_")] + list(unexpected)
             if wrong:
@@ -84,13 +86,21 @@ class LoadedRun:
             raise ValueError(f"{self.run_dir} has no adversary snapshots (only RMAAC runs save them)")
         target = self.episodes_trained / 2
         path = min(snaps, key=lambda p: abs(int(p.stem[2:]) - target)) if which == "middle" else snaps[0]
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = safe_torch_load(path, "adversary snapshot")
+        if not isinstance(state, dict) or set(state) != set(self.parts.adversaries):
+            raise ValueError(f"adversary snapshot {path} does not hold this run's state adversaries")
         advs = {}
         import copy
 
         for g, adv in self.parts.adversaries.items():
             snap = copy.deepcopy(adv)
-            snap.load_state_dict(state[g])
+            if isinstance(state[g], dict):
+                check_finite(state[g], f"adversary snapshot {path}")
+            try:
+                snap.load_state_dict(state[g])
+            except (RuntimeError, TypeError, KeyError, AttributeError) as err:
+                raise ValueError(f"adversary snapshot {path} does not fit the run's state adversaries "
+                                 f"({type(err).__name__})") from None
             advs[g] = snap
         return advs
 

@@ -44,6 +44,7 @@ def write_go_to_landmark_run(run_dir: str | Path, *, epsilon: float = 0.5) -> Pa
     """A one-episode MADDPG run on cn (no update) whose checkpointed actors are :func:`craft_go_to_landmark`."""
     from torchrl_mgspa.evaluation.protocol import load_run
     from torchrl_mgspa.training import TrainConfig
+    from torchrl_mgspa.training.checkpoint import load_checkpoint, write_checkpoint
     from torchrl_mgspa.training.trainer import Trainer
 
     run_dir = Path(run_dir)
@@ -52,7 +53,7 @@ def write_go_to_landmark_run(run_dir: str | Path, *, epsilon: float = 0.5) -> Pa
     Trainer(cfg, run_dir).run()
     run = load_run(run_dir)
     craft_go_to_landmark(run.parts.actors["agent"])
-    ckpt = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(run_dir / "checkpoint.pt")
     ckpt["loss"] = run.parts.loss.state_dict()
-    torch.save(ckpt, run_dir / "checkpoint.pt")
+    write_checkpoint(ckpt, run_dir / "checkpoint.pt")
     return run_dir

@@ -1,16 +1,29 @@
-"""Atomic checkpoints: a crash while writing never corrupts the latest good checkpoint.
+"""Atomic, checksummed checkpoints that cannot run code: a crash while writing never corrupts the
+latest good checkpoint, a corrupted file is refused, and loading never unpickles anything but plain data.
 
 A checkpoint is one ``torch.save`` file written to a temporary name in the same directory, fsynced,
-then ``os.replace``d over the target (atomic on POSIX). The replay buffer, when saved, goes to its own
-directory with the same write-then-rename discipline, and the checkpoint names the buffer directory it
-belongs to, so a kill between the two writes leaves the previous pair intact.
+then ``os.replace``d over the target (atomic on POSIX). It holds only tensors and plain Python data
+(dicts, lists, tuples, strings, numbers: the RNG states are stored as lists), so it is read with
+``torch.load(weights_only=True)`` and a file that needs anything more is refused. Its ``"sha256"``
+entry is a digest of its content (:func:`content_digest`), checked at every load.
+
+The replay buffer, when saved, goes to its own directory ``buffer-G`` (a new generation G at every
+checkpoint, with the same write-then-rename discipline, ``meta.json`` giving its length, cursor and
+digest). The checkpoint names the generation it belongs to with that length, cursor and digest, and
+older generations are removed only after the checkpoint that replaces them is written, so a kill
+between the two writes leaves the previous pair intact and loadable.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
+import math
 import os
+import pickle
 import random
+import struct
 import shutil
 import tempfile
 from pathlib import Path
@@ -20,12 +33,76 @@ import numpy as np
 import torch
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "atomic_replace_dir", "atomic_torch_save", "capture_rng", "dump_buffer", "load_buffer",
-    "load_checkpoint", "load_weights", "restore_rng", "save_weights", "WEIGHTS_FILE",
+    "CHECKPOINT_FORMAT", "atomic_replace_dir", "atomic_torch_save", "capture_rng", "check_finite", "content_digest", "dump_buffer",
+    "load_buffer", "load_checkpoint", "load_weights", "restore_rng", "safe_torch_load", "save_weights",
+    "write_checkpoint", "WEIGHTS_FILE",
 ]
 
 #: bumped whenever the checkpoint layout changes; older files are refused with a clear message.
-CHECKPOINT_FORMAT = 1
+#: 2: plain-data RNG states (weights_only), a content digest, buffer generations.
+CHECKPOINT_FORMAT = 2
+
+
+def _digest_into(h, obj: Any) -> None:
+    """Feeds a canonical encoding of ``obj`` (tensors and plain data) to the hash ``h``."""
+    if torch.is_tensor(obj):
+        t = obj.detach().cpu().contiguous().reshape(-1)
+        h.update(b"T" + str(t.dtype).encode() + b":" + repr(tuple(obj.shape)).encode() + b":")
+        if t.numel():
+            h.update(t.view(torch.uint8).numpy().tobytes())
+    elif isinstance(obj, dict):
+        items = sorted(obj.items(), key=lambda kv: (type(kv[0]).__name__, repr(kv[0])))
+        h.update(b"D" + str(len(items)).encode() + b":")
+        for k, v in items:
+            _digest_into(h, k)
+            _digest_into(h, v)
+    elif isinstance(obj, (list, tuple)):
+        h.update((b"L" if isinstance(obj, list) else b"U") + str(len(obj)).encode() + b":")
+        for v in obj:
+            _digest_into(h, v)
+    elif isinstance(obj, bool) or obj is None:
+        h.update(b"B" + repr(obj).encode() + b";")
+    elif isinstance(obj, int):
+        h.update(b"I" + str(obj).encode() + b";")
+    elif isinstance(obj, float):
+        h.update(b"F" + struct.pack("<d", obj))
+    elif isinstance(obj, str):
+        b = obj.encode("utf-8", "surrogatepass")
+        h.update(b"S" + str(len(b)).encode() + b":" + b)
+    elif isinstance(obj, (bytes, bytearray)):
+        h.update(b"Y" + str(len(obj)).encode() + b":" + bytes(obj))
+    elif isinstance(obj, torch.dtype):
+        h.update(b"P" + str(obj).encode() + b";")
+    else:
+        raise TypeError(f"cannot digest a value of type {type(obj).__name__}")
+
+
+def content_digest(obj: Any) -> str:
+    """sha256 of a canonical encoding of nested tensors and plain data (independent of the file format:
+    the same values give the same digest whether they come from memory, a torch file or a memmap)."""
+    h = hashlib.sha256()
+    _digest_into(h, obj)
+    return h.hexdigest()
+
+
+def safe_torch_load(path: str | Path, what: str) -> Any:
+    """``torch.load(path, weights_only=True)``; a ValueError in one line names a file it refuses.
+
+    A file holding objects other than tensors and plain data (a crafted pickle, or a checkpoint of an
+    older format that pickled numpy objects) is refused without running any of it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{what} {path} does not exist")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        if "weights only" in str(err).lower() or "weights_only" in str(err).lower():
+            raise ValueError(f"{what} {path} is not a torchrl_mgspa {what}: it holds objects other than tensors "
+                             "and plain data, refused (loading them could run code)") from None
+        raise ValueError(f"{what} {path} is truncated or not a torchrl_mgspa {what} (UnpicklingError)") from None
+    except Exception as err:  # torch raises several types for truncated or foreign files
+        raise ValueError(f"{what} {path} is truncated or not a torchrl_mgspa {what} ({type(err).__name__})") from None
 
 
 def _fsync_dir(path: Path) -> None:
@@ -73,8 +150,28 @@ def atomic_replace_dir(tmp_dir: Path, final_dir: Path) -> None:
         shutil.rmtree(old)
 
 
+def check_finite(state: dict[str, Any], what: str) -> None:
+    """Refuses a state dict holding NaN or infinite floating-point entries (one line naming one)."""
+    bad = [k for k, v in state.items()
+           if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"{what} holds non-finite weights ({len(bad)} entries, e.g. {bad[0]}); refused")
+
+
+def write_checkpoint(state: dict[str, Any], path: str | Path) -> None:
+    """Writes a checkpoint dict atomically with its content digest (``state["sha256"]``)."""
+    state = dict(state)
+    state.pop("sha256", None)
+    state["sha256"] = content_digest(state)
+    atomic_torch_save(state, path)
+
+
 def load_checkpoint(path: str | Path, *, expected: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Loads a checkpoint written by the trainer, refusing truncated, foreign or mismatched files.
+    """Loads a checkpoint written by the trainer, refusing truncated, corrupted, foreign, unsafe or
+    mismatched files.
+
+    The file is read with ``torch.load(weights_only=True)`` (no code can run from it) and its content
+    is checked against the digest it carries.
 
     Args:
         path: the checkpoint file.
@@ -86,11 +183,19 @@ def load_checkpoint(path: str | Path, *, expected: dict[str, Any] | None = None)
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist")
+    ckpt = safe_torch_load(path, "checkpoint")
+    if not isinstance(ckpt, dict) or "config" not in ckpt or not isinstance(ckpt.get("format"), int):
+        raise ValueError(f"checkpoint {path} is not a torchrl_mgspa checkpoint of format {CHECKPOINT_FORMAT}")
+    if ckpt["format"] != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path} is of format {ckpt['format']}; this version reads format {CHECKPOINT_FORMAT}")
+    digest = ckpt.pop("sha256", None)
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # torch raises several types for truncated or foreign files
-        raise ValueError(f"checkpoint {path} is truncated or not a torchrl_mgspa checkpoint ({type(err).__name__})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "config" not in ckpt:
+        ok = digest == content_digest(ckpt)
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"checkpoint {path} is corrupted (its content does not match its checksum); refused")
+    if not isinstance(ckpt["config"], dict):
         raise ValueError(f"checkpoint {path} is not a torchrl_mgspa checkpoint of format {CHECKPOINT_FORMAT}")
     for key, value in (expected or {}).items():
         have = ckpt["config"].get(key)
@@ -100,54 +205,85 @@ def load_checkpoint(path: str | Path, *, expected: dict[str, Any] | None = None)
 
 
 def capture_rng() -> dict[str, Any]:
-    """The state of every global RNG the training loop draws from."""
+    """The state of every global RNG the training loop draws from, as tensors and plain data."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
     return {
         "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
+        "numpy": [str(name), [int(k) for k in keys], int(pos), int(has_gauss), float(cached)],
+        "python": [int(version), list(internal), gauss_next],
     }
 
 
 def restore_rng(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
+    version, internal, gauss_next = state["python"]
+    random.setstate((version, tuple(internal), gauss_next))
 
 
-def dump_buffer(buffer, directory: Path) -> None:
+def _buffer_digest(data) -> str:
+    """Digest of a tensordict of transitions: its leaves in sorted key order."""
+    leaves = {"/".join(k) if isinstance(k, tuple) else k: v
+              for k, v in data.items(include_nested=True, leaves_only=True)}
+    return content_digest({"shape": list(data.shape), "leaves": leaves})
+
+
+def dump_buffer(buffer, directory: Path) -> dict[str, Any]:
     """Writes the FILLED part of a replay buffer (plus the writer's cursor) to ``directory``.
 
     torchrl's ``ReplayBuffer.dumps`` writes the whole preallocated storage (about 0.8 GB for a 1e6
-    CN buffer holding 300 frames), so the used prefix is memory-mapped instead.
+    CN buffer holding 300 frames), so the used prefix is memory-mapped instead. Returns the metadata
+    (``len``, ``cursor``, ``sha256`` of the content) that is also written to ``meta.json``, for the
+    checkpoint to name.
     """
-    import json
-
     directory = Path(directory)
     directory.mkdir(parents=True)
     n = len(buffer)
+    digest = None
     if n:
-        buffer.storage.get(torch.arange(n)).memmap(directory / "data")
+        data = buffer.storage.get(torch.arange(n))
+        digest = _buffer_digest(data)
+        data.memmap(directory / "data")
     cursor = int(getattr(buffer._writer, "_cursor", n))
-    (directory / "meta.json").write_text(json.dumps({"len": n, "cursor": cursor}))
+    meta = {"len": n, "cursor": cursor, "sha256": digest}
+    (directory / "meta.json").write_text(json.dumps(meta))
+    return meta
 
 
-def load_buffer(buffer, directory: Path) -> None:
-    """Refills an EMPTY buffer from :func:`dump_buffer`'s directory, cursor included."""
-    import json
+def load_buffer(buffer, directory: Path, *, expected: dict[str, Any] | None = None) -> None:
+    """Refills an EMPTY buffer from :func:`dump_buffer`'s directory, cursor included.
 
+    ``expected`` (the checkpoint's record of the buffer: ``len``, ``cursor``, ``sha256``) must match
+    the directory's metadata and content; a truncated, corrupted or foreign buffer is refused.
+    """
     from tensordict import TensorDict
 
     directory = Path(directory)
     try:
         meta = json.loads((directory / "meta.json").read_text())
-    except (OSError, ValueError) as err:
+        n, cursor = int(meta["len"]), int(meta["cursor"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
         raise ValueError(f"replay buffer {directory} is missing or truncated ({err})") from None
-    if meta["len"]:
-        data = TensorDict.load_memmap(directory / "data")
-        if data.shape[0] != meta["len"]:
-            raise ValueError(f"replay buffer {directory} holds {data.shape[0]} transitions, its metadata says {meta['len']}")
+    if expected is not None:
+        for key in ("len", "cursor", "sha256"):
+            if meta.get(key) != expected.get(key):
+                raise ValueError(f"replay buffer {directory} does not belong to its checkpoint ({key} "
+                                 f"{meta.get(key)!r}, the checkpoint says {expected.get(key)!r}); refused")
+    if n:
+        try:
+            data = TensorDict.load_memmap(directory / "data")
+            shape_ok = data.shape[0] == n
+            digest = _buffer_digest(data) if shape_ok else None
+        except Exception as err:  # a truncated memmap or a damaged meta file of tensordict's
+            raise ValueError(f"replay buffer {directory} is truncated or corrupted ({type(err).__name__})") from None
+        if not shape_ok:
+            raise ValueError(f"replay buffer {directory} holds {data.shape[0]} transitions, its metadata says {n}")
+        if digest != meta.get("sha256"):
+            raise ValueError(f"replay buffer {directory} is corrupted (its content does not match its checksum); refused")
         buffer.extend(data.clone())
-    buffer._writer._cursor = meta["cursor"]
+    buffer._writer._cursor = cursor
 
 
 #: the file of :func:`save_weights` in a weights directory (beside the run's ``config.json``)
@@ -179,10 +315,7 @@ def save_weights(loss: torch.nn.Module, directory: str | Path, *, config: Any, e
 def load_weights(path: str | Path) -> dict[str, Any]:
     """Reads :func:`save_weights`' file with ``weights_only=True``; a ValueError names a bad file."""
     path = Path(path)
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated, foreign, or holding objects weights_only refuses
-        raise ValueError(f"weights file {path} is truncated or not a torchrl_mgspa weights file ({type(err).__name__})") from None
+    data = safe_torch_load(path, "weights file")
     if not isinstance(data, dict) or data.get("format") != WEIGHTS_FORMAT or not isinstance(data.get("loss"), dict):
         raise ValueError(f"weights file {path} is not a torchrl_mgspa weights file of format {WEIGHTS_FORMAT}")
     return data

@@ -45,11 +45,13 @@ def trim_log_to(path: Path, counts: dict[str, int]) -> None:
     index = _segment_index(path)
     if index is None:
         raise ValueError(f"{path} is not a run log segment (log.mcap or log-NNN.mcap)")
-    for other in path.parent.glob("log*.mcap"):
-        k = _segment_index(other)
-        if k is not None and k > index:
-            other.unlink()
+    later = [o for o in path.parent.glob("log*.mcap") if (_segment_index(o) or 0) > index]
     if not path.exists():
+        if any(counts.values()):
+            raise ValueError(f"log segment {path} that the checkpoint continues is missing; refused (the "
+                             "resumed log would lack the episodes it held)")
+        for other in later:
+            other.unlink()
         return
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -86,6 +88,8 @@ def trim_log_to(path: Path, counts: dict[str, int]) -> None:
                 raise ValueError(f"log segment {path} holds fewer messages than its checkpoint recorded: {missing}")
             writer.finish()
         os.replace(tmp, path)
+        for other in later:  # removed only once the trimmed segment is in place
+            other.unlink()
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -22,6 +22,8 @@ import json
 import math
 import os
 import shutil
+import signal
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -33,13 +35,15 @@ from tensordict import TensorDictBase
 from torchrl_mgspa.training.build import Components, build_components, make_buffer, make_collector, stored_aliases
 from torchrl_mgspa.training.checkpoint import (
     CHECKPOINT_FORMAT,
-    atomic_replace_dir,
+    _fsync_dir,
     atomic_torch_save,
     capture_rng,
+    check_finite,
     dump_buffer,
     load_buffer,
     load_checkpoint,
     restore_rng,
+    write_checkpoint,
 )
 from torchrl_mgspa.training.config import TrainConfig
 from torchrl_mgspa.training.diagnostics import probe_state_adversaries
@@ -50,8 +54,14 @@ __all__ = ["NonFiniteError", "Trainer", "TrainingStopped", "train"]
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"
+#: replay-buffer generations are ``buffer-G`` directories; the checkpoint names the one it belongs to
 BUFFER_DIR = "buffer"
+BUFFER_PREFIX = "buffer-"
 SUMMARY_FILE = "summary.json"
+#: held (fcntl.flock) by the process training in the run directory, for the run's life
+LOCK_FILE = ".lock"
+#: config fields that ``--resume`` may change: a larger ``episodes`` extends the run
+RESUMABLE_CHANGES = ("episodes",)
 #: true observations per group in the state-adversary probe set
 PROBE_ROWS = 1024
 #: the topic of the state-adversary probes
@@ -64,6 +74,16 @@ class NonFiniteError(RuntimeError):
 
 class TrainingStopped(RuntimeError):
     """Training stopped early for a reason the user must see (non-finite loss, disk full, ...)."""
+
+
+def run_contents(directory: Path) -> list[str]:
+    """What in ``directory`` belongs to a run or a log (a run's files, buffers, MCAP logs, evals)."""
+    try:
+        entries = sorted(e.name for e in Path(directory).iterdir())
+    except OSError:
+        return []
+    keep = (CONFIG_FILE, CHECKPOINT_FILE, SUMMARY_FILE, BUFFER_DIR, "adversary_snapshots", "eval")
+    return [n for n in entries if n in keep or n.endswith(".mcap") or n.startswith(BUFFER_PREFIX)]
 
 
 def _env_rngs(env) -> list[Any]:
@@ -131,32 +151,119 @@ class Trainer:
         self.recent: deque[float] = deque(maxlen=100)
         self.best_reward = -math.inf
         self._t0 = time.monotonic()
+        #: the buffer generation of the last checkpoint, and that checkpoint's episode count
+        self._buffer_gen = 0
+        self._last_checkpoint: int | None = None
+        #: a resumed run without a checkpoint (killed before its first one) starts again from its start
+        self.restarted = False
+        self._lock_fd: int | None = None
         self._prepare_out_dir()
-        # A resumed run's config and checkpoint are checked before anything is built.
-        ckpt = self._read_checkpoint() if resume else None
-        self.parts: Components = build_components(config)
-        # Without state perturbation the true observations are copies: stored once (stored_aliases).
-        self.buffer = make_buffer(config, aliases=stored_aliases(self.parts.env, self._stored_key_list()))
-        if ckpt is not None:
-            self._load(ckpt)
-        else:
-            config.to_json(self.out_dir / CONFIG_FILE)
-        self.logger = self._open_logger()
+        try:
+            # A resumed run's config and checkpoint are checked before anything is built.
+            ckpt = self._read_checkpoint() if resume else None
+            self.parts: Components = build_components(config)
+            # Without state perturbation the true observations are copies: stored once (stored_aliases).
+            self.buffer = make_buffer(config, aliases=stored_aliases(self.parts.env, self._stored_key_list()))
+            if ckpt is not None:
+                self._load(ckpt)
+                if ckpt["config"] != config.to_dict():  # an extended run (--resume RUN --episodes N)
+                    self._write_config()
+            else:
+                if resume:
+                    self._clear_unsaved_run()
+                self._write_config()
+            self.logger = self._open_logger()
+        except OSError as err:
+            self._release_lock()
+            raise ValueError(f"cannot write to {self.out_dir} ({err.strerror or err}); "
+                             f"{self._last_checkpoint_text()}") from None
+        except BaseException:
+            self._release_lock()
+            raise
 
     # ------------------------------------------------------------------ set-up
     def _prepare_out_dir(self) -> None:
+        flag = "--resume" if self.resume else "--out"
+        if self.resume and not (self.out_dir / CONFIG_FILE).is_file():
+            raise ValueError(f"--resume {self.out_dir} is not a training run (no {CONFIG_FILE})")
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             probe = self.out_dir / ".write_test"
             probe.write_text("ok")
             probe.unlink()
         except OSError as err:
-            raise ValueError(f"--out {self.out_dir} is not writable: {err.strerror or err}") from None
-        if self.resume:
-            if not (self.out_dir / CONFIG_FILE).is_file() or not (self.out_dir / CHECKPOINT_FILE).is_file():
-                raise ValueError(f"--resume {self.out_dir} is not a training run (no {CONFIG_FILE} and {CHECKPOINT_FILE})")
-        elif (self.out_dir / CHECKPOINT_FILE).exists():
-            raise ValueError(f"--out {self.out_dir} already holds a run; use --resume {self.out_dir} or another --out")
+            raise ValueError(f"{flag} {self.out_dir} is not writable: {err.strerror or err}") from None
+        self._acquire_lock(flag)
+        if not self.resume:
+            held = run_contents(self.out_dir)
+            if held:
+                self._release_lock()
+                raise ValueError(f"--out {self.out_dir} already holds a run; use --resume {self.out_dir} to "
+                                 f"continue it, or another --out (it holds {', '.join(held[:4])})")
+
+    def _acquire_lock(self, flag: str) -> None:
+        """One training process per run directory: an exclusive ``flock`` on ``RUN/.lock`` until the
+        run ends (the kernel drops it when the process dies, so a killed run leaves no stale lock)."""
+        import fcntl
+
+        path = self.out_dir / LOCK_FILE
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise ValueError(f"{flag} {self.out_dir} is not writable: {err.strerror or err}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            try:
+                pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            finally:
+                os.close(fd)
+            raise ValueError(f"{flag} {self.out_dir} is in use by another training process (pid {pid}); "
+                             "one run per directory") from None
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+        except OSError:
+            pass  # the lock is what matters; the pid is only for the message
+        self._lock_fd = fd
+
+    def _release_lock(self) -> None:
+        fd, self._lock_fd = getattr(self, "_lock_fd", None), None
+        if fd is not None:
+            try:
+                os.close(fd)  # closing the descriptor releases the flock
+            except OSError:
+                pass
+
+    def __del__(self) -> None:
+        self._release_lock()
+
+    def _write_config(self) -> None:
+        tmp = self.out_dir / f".{CONFIG_FILE}.tmp"
+        self.config.to_json(tmp)
+        os.replace(tmp, self.out_dir / CONFIG_FILE)
+
+    def _clear_unsaved_run(self) -> None:
+        """A run killed before its first checkpoint: what it wrote holds nothing a resume can use
+        (its episodes will be played again from the start), so it is removed."""
+        for name in run_contents(self.out_dir):
+            if name == CONFIG_FILE:
+                continue
+            path = self.out_dir / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+        self.restarted = True
+
+    def _last_checkpoint_text(self) -> str:
+        """Which checkpoint a stopped run leaves, for its one-line message."""
+        path = self.out_dir / CHECKPOINT_FILE
+        if self._last_checkpoint is None:
+            if path.exists():
+                return f"{path} is left as it was"
+            return "no checkpoint was written"
+        return f"the last checkpoint {path} (episode {self._last_checkpoint}) is intact"
 
     def _open_logger(self):
         from torchrl_mgspa.loggers import MCAPLogger
@@ -164,8 +271,9 @@ class Trainer:
 
         if self.resume and self._log_state is not None:
             # Episodes logged after the checkpoint will be played again: drop them so every episode is
-            # in the log exactly once (the reader joins the segments into one run).
-            trim_log_to(Path(self._log_state["path"]), self._log_state["counts"])
+            # in the log exactly once (the reader joins the segments into one run). The checkpoint
+            # names its segment relative to the run directory, so a copied run touches only itself.
+            trim_log_to(self.out_dir / Path(self._log_state["path"]).name, self._log_state["counts"])
         logger = MCAPLogger(self.out_dir.name, self.out_dir.parent)
         logger.log_config(self.config.to_dict())
         return logger
@@ -185,9 +293,16 @@ class Trainer:
             "rng": capture_rng(),
             "env_rng": [g.bit_generator.state for g in _env_rngs(p.env)],
             "transform_rng": self._transform_rng_state(),
-            "log": self.logger._checkpoint_state() if getattr(self, "logger", None) else None,
-            "buffer": BUFFER_DIR if self.config.save_buffer else None,
+            "log": self._log_checkpoint_state(),
+            "buffer": None,  # save_checkpoint names the buffer generation written with it
         }
+
+    def _log_checkpoint_state(self) -> dict[str, Any] | None:
+        if getattr(self, "logger", None) is None:
+            return None
+        state = dict(self.logger._checkpoint_state())
+        state["path"] = Path(state["path"]).name  # relative to the run directory
+        return state
 
     def _transforms(self):
         from torchrl_mgspa.transforms import StatePerturbation
@@ -201,31 +316,75 @@ class Trainer:
                 for t in self._transforms()]
 
     def save_checkpoint(self) -> None:
-        """Writes buffer then checkpoint, each atomically; the previous pair survives any crash."""
+        """Writes a new buffer generation, then the checkpoint naming it, each atomically; older
+        generations are removed only once the checkpoint is written, so the previous pair survives
+        any crash in between."""
         self.logger.flush()
         state = self.state_dict()
+        new_dir = None
+        gen = self._buffer_gen
         if self.config.save_buffer:
-            tmp = self.out_dir / f".{BUFFER_DIR}.tmp"
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            dump_buffer(self.buffer, tmp)
-            atomic_replace_dir(tmp, self.out_dir / BUFFER_DIR)
-        atomic_torch_save(state, self.out_dir / CHECKPOINT_FILE)
+            gen += 1
+            name = f"{BUFFER_PREFIX}{gen}"
+            tmp, new_dir = self.out_dir / f".{name}.tmp", self.out_dir / name
+            for stale in (tmp, new_dir):  # left by a save that was killed before its checkpoint
+                if stale.exists():
+                    shutil.rmtree(stale)
+            meta = dump_buffer(self.buffer, tmp)
+            os.replace(tmp, new_dir)
+            _fsync_dir(self.out_dir)
+            state["buffer"] = {"dir": name, "generation": gen, **meta}
+        try:
+            write_checkpoint(state, self.out_dir / CHECKPOINT_FILE)
+        except BaseException:
+            if new_dir is not None:
+                shutil.rmtree(new_dir, ignore_errors=True)  # named by no checkpoint
+            raise
+        self._buffer_gen = gen
+        self._last_checkpoint = self.episodes
+        self._remove_stale_buffers(keep=new_dir.name if new_dir is not None else None)
 
-    def _read_checkpoint(self) -> dict[str, Any]:
+    def _remove_stale_buffers(self, keep: str | None) -> None:
+        for path in self.out_dir.iterdir():
+            n = path.name
+            stale = n == BUFFER_DIR or n.startswith(BUFFER_PREFIX) or (n.startswith(f".{BUFFER_PREFIX}") and n.endswith(".tmp"))
+            if stale and n != keep and path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+
+    def _read_checkpoint(self) -> dict[str, Any] | None:
+        """The checkpoint to resume from (None: the run was killed before its first checkpoint).
+
+        ``self.config`` may differ from the run's only in :data:`RESUMABLE_CHANGES`: a larger
+        ``episodes`` extends the run.
+        """
         saved = TrainConfig.from_json(self.out_dir / CONFIG_FILE)
-        if saved != self.config:
-            diff = {k: (v, getattr(self.config, k)) for k, v in saved.to_dict().items()
-                    if getattr(self.config, k) != v}
+        mine = self.config.to_dict()
+        diff = {k: (v, mine.get(k)) for k, v in saved.to_dict().items()
+                if mine.get(k) != v and k not in RESUMABLE_CHANGES}
+        if diff:
             raise ValueError(f"--resume {self.out_dir}: the run was started with a different config {diff}")
+        if not (self.out_dir / CHECKPOINT_FILE).exists():
+            if self.config.episodes != saved.episodes:
+                raise ValueError(f"--resume {self.out_dir}: the run has no checkpoint yet, so it cannot be "
+                                 "extended; resume it without --episodes")
+            return None
         ckpt = load_checkpoint(self.out_dir / CHECKPOINT_FILE,
                                expected={"algo": self.config.algo, "scenario": self.config.scenario})
-        if ckpt["config"] != self.config.to_dict():
+        other = {k: v for k, v in ckpt["config"].items() if k not in RESUMABLE_CHANGES}
+        if other != {k: v for k, v in mine.items() if k not in RESUMABLE_CHANGES}:
             raise ValueError(f"--resume {self.out_dir}: checkpoint.pt belongs to another run than config.json")
+        done = ckpt["counters"]["episodes"]
+        if done >= self.config.episodes:
+            if self.config.episodes == saved.episodes:
+                raise ValueError(f"--resume {self.out_dir}: the run is finished ({done} episodes); give "
+                                 f"--episodes N with N > {done} to extend it")
+            raise ValueError(f"--resume {self.out_dir}: --episodes {self.config.episodes} is not more than the "
+                             f"{done} episodes the run has trained; give a larger --episodes to extend it")
         return ckpt
 
     def _load(self, ckpt: dict[str, Any]) -> None:
         p = self.parts
+        check_finite(ckpt["loss"], f"checkpoint {self.out_dir / CHECKPOINT_FILE}")
         p.loss.load_state_dict(ckpt["loss"])
         for g, sd in ckpt["exploration"].items():
             p.exploration[g].load_state_dict(sd)
@@ -239,10 +398,20 @@ class Trainer:
         self._probe_states = dict(probe.get("states") or {})
         self._probe_signs = probe.get("signs")
         if ckpt["buffer"] is not None:
-            bdir = self.out_dir / ckpt["buffer"]
+            record = ckpt["buffer"]
+            bdir = self.out_dir / Path(record["dir"]).name
             if not bdir.is_dir():
                 raise ValueError(f"--resume {self.out_dir}: the checkpoint's replay buffer {bdir} is missing")
-            load_buffer(self.buffer, bdir)
+            should_hold = min(self.frames, self.config.buffer_size)
+            if record["len"] != should_hold:
+                raise ValueError(f"--resume {self.out_dir}: the checkpoint's replay buffer holds {record['len']} "
+                                 f"transitions, its counters ({self.frames} frames) say {should_hold}; refused")
+            load_buffer(self.buffer, bdir, expected=record)
+            self._buffer_gen = int(record["generation"])
+            self._remove_stale_buffers(keep=bdir.name)  # left by a save killed before its checkpoint
+        elif self.config.save_buffer and self.frames:
+            raise ValueError(f"--resume {self.out_dir}: the checkpoint names no replay buffer; refused")
+        self._last_checkpoint = self.episodes
         self._rng_state = ckpt["rng"]
         self._env_rng_state = ckpt["env_rng"]
         self._transform_rng = ckpt["transform_rng"]
@@ -273,22 +442,37 @@ class Trainer:
         Raises glibc's malloc thresholds for the process first (:func:`~torchrl_mgspa.training.malloc.tune_malloc`;
         set ``TORCHRL_MGSPA_NO_MALLOC_TUNING=1`` to leave malloc alone): it changes no result, only
         how fast freed activation memory is reused.
+
+        A fresh run checkpoints its start, so a run killed before its first periodic checkpoint
+        resumes from there. SIGINT (Ctrl-C) or SIGTERM ends training after the episodes being played:
+        the run is checkpointed, ``summary.json`` written (``"status": "interrupted"``, ``"signal"``)
+        and the summary returned; a second signal interrupts at once (the last checkpoint stays).
         """
+        try:
+            return self._run()
+        finally:
+            self._release_lock()
+
+    def _run(self) -> dict[str, Any]:
         tune_malloc()
         cfg, p = self.config, self.parts
         frames_per_batch = cfg.max_steps * cfg.num_envs
-        collector = make_collector(p.env, p.policy, frames_per_batch=frames_per_batch, device=cfg.device)
-        self._restore_collection_rng()
-        bar = None
-        if self.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=cfg.episodes, initial=self.episodes, unit="ep", dynamic_ncols=True)
         status = "finished"
+        self._stop_signal: int | None = None
+        handlers = self._install_stop_handlers()
+        collector = bar = None
         try:
+            collector = make_collector(p.env, p.policy, frames_per_batch=frames_per_batch, device=cfg.device)
+            self._restore_collection_rng()
+            if self._last_checkpoint is None:
+                self.save_checkpoint()  # the run's start: what a resume of a run killed before episode 1 needs
+            if self.progress:
+                from tqdm import tqdm
+
+                bar = tqdm(total=cfg.episodes, initial=self.episodes, unit="ep", dynamic_ncols=True)
             every = cfg.checkpoint_every
             for batch in collector:
-                if self.episodes >= cfg.episodes:
+                if self.episodes >= cfg.episodes or self._stop_signal is not None:
                     break
                 self._on_batch(batch)
                 self._maybe_snapshot_adversaries()
@@ -298,30 +482,69 @@ class Trainer:
                         bar.set_postfix(reward=f"{sum(self.recent) / len(self.recent):.2f}")
                 if every and self.episodes % every < cfg.num_envs and self.episodes < cfg.episodes:
                     self.save_checkpoint()
-                if self.episodes >= cfg.episodes:
+                if self.episodes >= cfg.episodes or self._stop_signal is not None:
                     break
+            if self._stop_signal is not None and self.episodes < cfg.episodes:
+                status = "interrupted"
+            collector.shutdown()
+            collector = None
+            if bar is not None:
+                bar.close()
+                bar = None
+            self.save_checkpoint()
+            summary = self.summary()
+            summary["status"] = status
+            if status == "interrupted":
+                summary["signal"] = signal.Signals(self._stop_signal).name
+            (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+            self._restore_stop_handlers(handlers)
+            self.logger.finish(status if status == "finished" else f"signal {summary['signal']}")
+            return summary
         except NonFiniteError as err:
             status = "non-finite"
             self._stop_with_checkpoint(str(err))
         except OSError as err:
             status = "io-error"
-            raise TrainingStopped(
-                f"stopped: cannot write to {self.out_dir} ({err.strerror or err}); the last checkpoint "
-                f"{self.out_dir / CHECKPOINT_FILE} is intact") from None
+            raise TrainingStopped(f"stopped: cannot write to {self.out_dir} ({err.strerror or err}); "
+                                  f"{self._last_checkpoint_text()}") from None
         finally:
-            collector.shutdown()
+            self._restore_stop_handlers(handlers)
+            if collector is not None:
+                collector.shutdown()
             if bar is not None:
                 bar.close()
-            if status != "finished" and not self.logger.closed:
+            if not self.logger.closed:  # only an abnormal end leaves the log open here
                 try:
-                    self.logger.finish(status=status)
-                except OSError:
+                    self.logger.finish(status=status if status != "finished" else "error")
+                except (OSError, ValueError):
                     pass
-        self.save_checkpoint()
-        summary = self.summary()
-        (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
-        self.logger.finish()
-        return summary
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    # ------------------------------------------------------------------ signals
+    def _install_stop_handlers(self) -> dict[int, Any]:
+        """SIGINT/SIGTERM set a flag the loop reads between batches (on top of the logger's own
+        handlers, which would close the log mid-run); a second signal raises KeyboardInterrupt."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+        prev = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old = signal.getsignal(sig)
+            if old == signal.SIG_IGN:
+                continue  # e.g. SIGINT of a background job stays ignored
+            prev[sig] = old
+            signal.signal(sig, self._on_stop_signal)
+        return prev
+
+    def _restore_stop_handlers(self, prev: dict[int, Any]) -> None:
+        for sig, old in list(prev.items()):
+            if signal.getsignal(sig) == self._on_stop_signal:
+                signal.signal(sig, old if old is not None else signal.SIG_DFL)
+            del prev[sig]
+
+    def _on_stop_signal(self, signum: int, frame: Any) -> None:
+        if self._stop_signal is not None:
+            raise KeyboardInterrupt
+        self._stop_signal = signum
 
     def _maybe_snapshot_adversaries(self) -> None:
         """Saves the state adversaries ten times per run: f3 attacks with a non-optimal (earlier) one."""
@@ -337,7 +560,11 @@ class Trainer:
 
     def _stop_with_checkpoint(self, why: str) -> None:
         # The offending step was never applied, so the current parameters are the last good ones.
-        self.save_checkpoint()
+        try:
+            self.save_checkpoint()
+        except OSError as err:
+            raise TrainingStopped(f"stopped: {why}; the state could not be saved ({err.strerror or err}); "
+                                  f"{self._last_checkpoint_text()}") from None
         raise TrainingStopped(f"stopped: {why}; the last good state is saved in {self.out_dir / CHECKPOINT_FILE}")
 
     def _on_batch(self, batch: TensorDictBase) -> None:
