@@ -236,8 +236,11 @@ def test_ctrl_c_before_the_first_checkpoint_saves_and_resumes(tmp_path):
     Trainer(toy("maddpg", episodes=16, checkpoint_every=500), ref).run()
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and q.poll() is None:
-        if (run / "log.mcap").exists() and len(read_mcap(run).episodes) >= 3:
-            break
+        try:
+            if len(read_mcap(run).episodes) >= 3:
+                break
+        except ValueError:  # not there yet, or its header is being written
+            pass
         time.sleep(0.05)
     assert q.poll() is None, "the run ended before it could be interrupted"
     q.send_signal(signal.SIGINT)
@@ -425,7 +428,7 @@ def test_real_full_disk_on_tmpfs(tmp_path, capsys, size):
     try:
         subprocess.run(["mount", "-o", f"remount,size={size}", str(mnt)], check=True)
         run = mnt / "run"
-        rc = main(["train", "--algo", "maddpg", *TOY_FLAGS, "--episodes", "40", "--buffer-size", "4000",
+        rc = main(["train", "--algo", "maddpg", *TOY_FLAGS, "--episodes", "120", "--buffer-size", "4000",
                    "--checkpoint-every", "2", "--out", str(run)])
         line = one_line_error(capsys, rc, "No space left on device")
         if "no checkpoint was written" not in line:

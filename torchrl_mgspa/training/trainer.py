@@ -472,7 +472,9 @@ class Trainer:
                 bar = tqdm(total=cfg.episodes, initial=self.episodes, unit="ep", dynamic_ncols=True)
             every = cfg.checkpoint_every
             for batch in collector:
-                if self.episodes >= cfg.episodes or self._stop_signal is not None:
+                # A signal that came while this batch was collected stops training after it: the
+                # checkpoint must follow the batch whose random numbers were drawn.
+                if self.episodes >= cfg.episodes:
                     break
                 self._on_batch(batch)
                 self._maybe_snapshot_adversaries()
