@@ -16,13 +16,18 @@ from torchrl_mgspa.cli.limits import LIMITS, check
 
 VALUES = ["0", "-1", "nan", "inf", "1e20", "1e308", "abc", "", "100000000000000000000"]
 #: positional arguments a subcommand needs before its flags are read
-POSITIONAL = {"eval": ["RUN"], "inspect": ["x.mcap"]}
+POSITIONAL = {"eval": ["RUN"], "inspect": ["x.mcap"], "bench": ["--out", "OUT"]}
+
+
+_CACHE: list = []
 
 
 def _subparsers():
-    parser = build_parser()
-    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-    return parser, sub.choices
+    if not _CACHE:  # one parser for the whole table (building it is most of a row's cost)
+        parser = build_parser()
+        (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        _CACHE.append((parser, sub.choices))
+    return _CACHE[0]
 
 
 def _numeric_flags():
@@ -87,9 +92,9 @@ def test_numeric_flag_table(cmd, flag, dest, raw, capsys):
     (["train", "--epsilon", "nan"], "epsilon must be a finite number > 0; got nan"),
     (["eval", "RUN", "--sigma", "1e308"], "--sigma must be a finite number <= 1000"),
     (["eval", "RUN", "--epsilon", "inf"], "--epsilon must be a finite number <= 1000"),
-    (["bench", "--seeds", "100000000000000000000", "--dry-run"], "--seeds must be an integer <= 1000"),
-    (["bench", "--train-episodes", "0"], "--train-episodes must be an integer >= 1"),
-    (["bench", "--train-episodes", "-1"], "--train-episodes must be an integer >= 1"),
+    (["bench", "--out", "OUT", "--seeds", "100000000000000000000", "--dry-run"], "--seeds must be an integer <= 1000"),
+    (["bench", "--out", "OUT", "--train-episodes", "0"], "--train-episodes must be an integer >= 1"),
+    (["bench", "--out", "OUT", "--train-episodes", "-1"], "--train-episodes must be an integer >= 1"),
     (["rmaq", "--steps", "100000000000000000000"], "--steps must be an integer <= 1000000000"),
 ])
 def test_out_of_range_answers_in_one_line_within_2_s(argv, message):

@@ -71,7 +71,7 @@ def check(command: str, args: argparse.Namespace) -> None:
         if not ok:
             # The message names the side that failed (the lower bound for NaN), then the whole range.
             kind = "an integer" if isinstance(value, int) else "a finite number"
-            below = not math.isfinite(value) or (low is not None and (value <= low if low_open else value < low))
+            below = math.isnan(value) or value == -math.inf or (low is not None and (value <= low if low_open else value < low))
             if below and low is not None:
                 side = f"> {_fmt(low)}" if low_open else f">= {_fmt(low)}"
             else:
