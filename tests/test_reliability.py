@@ -436,3 +436,33 @@ def test_real_full_disk_on_tmpfs(tmp_path, capsys, size):
             assert load_checkpoint(run / "checkpoint.pt")["counters"]["episodes"] == ep
     finally:
         subprocess.run(["umount", "-l", str(mnt)])
+
+
+# ----------------------------------------------------------------------------- inspect: one run at a time
+def test_inspect_refuses_a_log_twice_and_logs_of_different_runs(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    Trainer(toy("maddpg", episodes=2, checkpoint_every=0), a).run()
+    Trainer(toy("rmaac", episodes=2, checkpoint_every=0), b).run()
+    for argv in (["inspect", str(a), str(a)], ["inspect", str(a), str(a / "log.mcap")]):
+        one_line_error(capsys, main(argv), "is given twice")
+    line = one_line_error(capsys, main(["inspect", str(a / "log.mcap"), str(b / "log.mcap")]),
+                          "are logs of different runs")
+    assert "algo" in line and "--compare" in line
+    assert main(["inspect", str(a), str(b), "--compare", "--json"]) == 0
+    summaries = json.loads(capsys.readouterr().out)
+    assert [s["config"]["algo"] for s in summaries] == ["maddpg", "rmaac"]
+    assert [s["episode_count"] for s in summaries] == [2, 2]
+
+
+def test_non_finite_weights_are_refused_at_load(tmp_path, capsys):
+    from torchrl_mgspa.training.checkpoint import write_checkpoint
+
+    run = tmp_path / "run"
+    Trainer(toy("maddpg", episodes=2, checkpoint_every=0), run).run()
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    key = next(k for k, v in ckpt["loss"].items() if v.is_floating_point())
+    ckpt["loss"][key] = ckpt["loss"][key].clone().fill_(float("nan"))
+    write_checkpoint(ckpt, run / "checkpoint.pt")  # a consistent checksum: only the values are wrong
+    one_line_error(capsys, main(["eval", str(run), "--episodes", "1"]), "holds non-finite weights")
+    one_line_error(capsys, main(["train", "--resume", str(run), "--episodes", "4", "--no-progress"]),
+                   "holds non-finite weights")
