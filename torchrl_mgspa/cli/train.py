@@ -110,7 +110,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 #: flags of store_true switches -> (TrainConfig field, the field's value when the flag is given)
-_SWITCHES = {"no_reg": ("reg", False), "no_save_buffer": ("save_buffer", False), "share_params": ("share_params", True)}
+_SWITCHES = {"no_reg": ("reg", False), "no_save_buffer": ("save_buffer", False), "share_params": ("share_params", True),
+             "no_critic_perturbation": ("critic_perturbation", False)}
 #: flags that may go with --resume: they change how the run is driven, not what it trains
 _RUNTIME_FLAGS = {"resume", "json", "threads", "no_progress", "func", "episodes"}
 

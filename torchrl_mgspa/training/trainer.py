@@ -166,7 +166,7 @@ class Trainer:
             self.buffer = make_buffer(config, aliases=stored_aliases(self.parts.env, self._stored_key_list()))
             if ckpt is not None:
                 self._load(ckpt)
-                if ckpt["config"] != config.to_dict():  # an extended run (--resume RUN --episodes N)
+                if TrainConfig.from_dict(ckpt["config"]) != config:  # extended: --resume RUN --episodes N
                     self._write_config()
             else:
                 if resume:
@@ -370,8 +370,8 @@ class Trainer:
             return None
         ckpt = load_checkpoint(self.out_dir / CHECKPOINT_FILE,
                                expected={"algo": self.config.algo, "scenario": self.config.scenario})
-        other = {k: v for k, v in ckpt["config"].items() if k not in RESUMABLE_CHANGES}
-        if other != {k: v for k, v in mine.items() if k not in RESUMABLE_CHANGES}:
+        # from_dict: a field added since the checkpoint was written takes its default
+        if TrainConfig.from_dict(ckpt["config"]).replace(episodes=self.config.episodes) != self.config:
             raise ValueError(f"--resume {self.out_dir}: checkpoint.pt belongs to another run than config.json")
         done = ckpt["counters"]["episodes"]
         if done >= self.config.episodes:
