@@ -42,16 +42,16 @@ def flatten(record: Any, prefix: str = "") -> dict[str, Any]:
 
 
 def _reward_stats(records: list[dict]) -> dict[str, Any]:
+    """Per-team statistics, the same function as ``mgspa train``'s summary (loggers/stats.py)."""
+    from torchrl_mgspa.loggers.stats import team_reward_stats
+
     if not records:
-        return {"count": 0, "final_team_reward": None, "best_team_reward": None, "final_frames": None}
-    final = records[-1].get("team_reward", {})
-    best: dict[str, float] = {}
-    for r in records:
-        for g, v in r.get("team_reward", {}).items():
-            if v is not None and (g not in best or v > best[g]):
-                best[g] = v
-    return {"count": len(records), "final_team_reward": final, "best_team_reward": best,
-            "final_frames": records[-1].get("frames")}
+        return {"count": 0, "final_team_reward": None, "best_team_reward": None, "final_frames": None,
+                "last_k": 0, "last_mean_team_reward": None}
+    st = team_reward_stats(r.get("team_reward", {}) for r in records)
+    return {"count": len(records), "final_team_reward": records[-1].get("team_reward", {}),
+            "best_team_reward": st["best"], "final_frames": records[-1].get("frames"),
+            "last_k": st["last_k"], "last_mean_team_reward": st["last_mean"]}
 
 
 def summarize(run) -> dict[str, Any]:
@@ -75,8 +75,13 @@ def summarize(run) -> dict[str, Any]:
         "final_frames": train["final_frames"],
         "final_team_reward": train["final_team_reward"],
         "best_team_reward": train["best_team_reward"],
+        "last_k": train["last_k"],
+        "last_mean_team_reward": train["last_mean_team_reward"],
         "eval_final_team_reward": ev["final_team_reward"],
         "eval_best_team_reward": ev["best_team_reward"],
+        "eval_last_k": ev["last_k"],
+        "eval_last_mean_team_reward": ev["last_mean_team_reward"],
+        "rmaq_episode_count": len(run.records("/rmaq/episode")),
         "config": run.config,
         "versions": run.versions,
         "segments": [asdict(s) for s in run.segments],
@@ -105,12 +110,17 @@ def _print_text(s: dict[str, Any]) -> None:
     width = max((len(t) for t in s["channels"]), default=0)
     for t, n in s["channels"].items():
         print(f"  {t:<{width}}  {n}")
-    print(f"train episodes: {s['episode_count']} (frames {s['final_frames']}), updates: {s['update_count']}")
-    print(f"  final team reward: {_fmt_rewards(s['final_team_reward'])}")
-    print(f"  best team reward:  {_fmt_rewards(s['best_team_reward'])}")
+    if s["episode_count"] or not s.get("rmaq_episode_count"):
+        print(f"train episodes: {s['episode_count']} (frames {s['final_frames']}), updates: {s['update_count']}")
+    if s["episode_count"]:
+        print(f"  team reward, mean of the last {s['last_k']} episodes: {_fmt_rewards(s['last_mean_team_reward'])}")
+        print(f"  team reward, final episode:  {_fmt_rewards(s['final_team_reward'])}")
+        print(f"  team reward, best episode:   {_fmt_rewards(s['best_team_reward'])}")
+    if s.get("rmaq_episode_count"):
+        print(f"RMAQ episodes (/rmaq/episode): {s['rmaq_episode_count']}")
     if s["eval_episode_count"]:
-        print(f"eval episodes: {s['eval_episode_count']}; final: {_fmt_rewards(s['eval_final_team_reward'])}; "
-              f"best: {_fmt_rewards(s['eval_best_team_reward'])}")
+        print(f"eval episodes: {s['eval_episode_count']}; team reward, mean of the last {s['eval_last_k']} episodes: "
+              f"{_fmt_rewards(s['eval_last_mean_team_reward'])}; best episode: {_fmt_rewards(s['eval_best_team_reward'])}")
     print(f"config: {json.dumps(s['config'], sort_keys=True) if s['config'] is not None else '-'}")
     if s["versions"]:
         print("versions: " + ", ".join(f"{k} {v}" for k, v in s["versions"].items()))
@@ -138,8 +148,12 @@ def _write_csv(run, topic: str, out: str) -> int:
     return len(rows)
 
 
-def _smooth(y: list[float]) -> list[float]:
-    win = max(1, len(y) // 50)
+def smoothing_window(n_episodes: int) -> int:
+    """Episodes per running mean in ``--plot``: a tenth of the run, at most 100 (1: no smoothing)."""
+    return max(1, min(100, n_episodes // 10))
+
+
+def _running_mean(y: list[float], win: int) -> list[float]:
     out, acc, q = [], 0.0, []
     for v in y:
         q.append(v)
@@ -150,6 +164,38 @@ def _smooth(y: list[float]) -> list[float]:
     return out
 
 
+def _per_batch(x: list, y: list[float]) -> tuple[list, list[float]]:
+    """One point per distinct frame count (a vectorised run's batch of episodes ends at one frame
+    count): the mean of the batch's values."""
+    xs: list = []
+    groups: list[list[float]] = []
+    for a, b in zip(x, y):
+        if xs and xs[-1] == a:
+            groups[-1].append(b)
+        else:
+            xs.append(a)
+            groups.append([b])
+    return xs, [sum(g) / len(g) for g in groups]
+
+
+def _perturbation_points(src: list[dict]) -> dict[str, list[tuple[int, float, float]]]:
+    by_team: dict[str, list[tuple[int, float, float]]] = {}
+    for r in src:
+        pert = r.get("perturbation")
+        if not pert:
+            continue
+        groups: dict[str, list[dict]] = {}
+        for agent, v in pert.items():
+            team = agent.rsplit("_", 1)[0] if agent.rsplit("_", 1)[0] in r.get("team_reward", {}) else "all agents"
+            groups.setdefault(team, []).append(v)
+        for team, vs in groups.items():
+            means = [v["mean"] for v in vs if v.get("mean") is not None]
+            maxes = [v["max"] for v in vs if v.get("max") is not None]
+            if means:
+                by_team.setdefault(team, []).append((r["frames"], sum(means) / len(means), max(maxes)))
+    return by_team
+
+
 def _plot(run, out: str) -> None:
     import matplotlib
 
@@ -158,8 +204,19 @@ def _plot(run, out: str) -> None:
 
     train, ev = run.records("/train/episode"), run.records("/eval/episode")
     if not train and not ev:
-        raise ValueError(f"nothing to plot: the log has no /train/episode or /eval/episode messages (topics: {sorted(run.channels)})")
-    fig, (ax_r, ax_p) = plt.subplots(2, 1, figsize=(9, 7), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+        rmaq = run.records("/rmaq/episode")
+        if rmaq:
+            return _plot_rmaq(run, rmaq, out)
+        raise ValueError(f"nothing to plot: the log has no /train/episode, /eval/episode or /rmaq/episode messages "
+                         f"(topics: {sorted(run.channels)})")
+    pert = {"train": _perturbation_points(train), "eval": _perturbation_points(ev)}
+    # A run without state adversaries (clean MADDPG, M3DDPG) records ‖s̃ − s‖ = 0: no panel for it.
+    has_pert = any(m > 0 or mx > 0 for d in pert.values() for pts in d.values() for _, m, mx in pts)
+    if has_pert:
+        fig, (ax_r, ax_p) = plt.subplots(2, 1, figsize=(9, 7), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    else:
+        fig, ax_r = plt.subplots(1, 1, figsize=(9, 5))
+        ax_p = None
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     teams = list(dict.fromkeys(g for r in train + ev for g in r.get("team_reward", {})))
     for i, g in enumerate(teams):
@@ -167,8 +224,20 @@ def _plot(run, out: str) -> None:
         pts = [(r["frames"], r["team_reward"][g]) for r in train if r.get("team_reward", {}).get(g) is not None]
         if pts:
             x, y = zip(*pts)
-            ax_r.plot(x, y, color=c, alpha=0.25, linewidth=0.8)
-            ax_r.plot(x, _smooth(list(y)), color=c, linewidth=2, label=f"{g} (train, smoothed)")
+            win = smoothing_window(len(y))
+            xb, yb = _per_batch(list(x), list(y))
+            per_batch = len(y) / len(xb)
+            raw_label = f"{g} (train{', mean of each batch of %g episodes' % per_batch if per_batch > 1 else ''})"
+            if win > 1:
+                # running mean over episodes, drawn once per batch (its last episode's value)
+                ends = {}
+                for a, v in zip(x, _running_mean(list(y), win)):
+                    ends[a] = v
+                ax_r.plot(xb, yb, color=c, alpha=0.25, linewidth=0.8)
+                ax_r.plot(xb, [ends[a] for a in xb], color=c, linewidth=2,
+                          label=f"{g} (train, running mean of {win} episodes)")
+            else:
+                ax_r.plot(xb, yb, color=c, linewidth=1.5, label=raw_label + ", not smoothed")
         pts = [(r["frames"], r["team_reward"][g]) for r in ev if r.get("team_reward", {}).get(g) is not None]
         if pts:
             x, y = zip(*pts)
@@ -176,61 +245,101 @@ def _plot(run, out: str) -> None:
     ax_r.set_ylabel("episode reward (mean over team's agents)")
     ax_r.legend(loc="best", fontsize=8)
     ax_r.grid(alpha=0.3)
-
-    drawn = False
-    for src, style in ((train, "-"), (ev, "o--")):
-        by_team: dict[str, list[tuple[int, float, float]]] = {}
-        for r in src:
-            pert = r.get("perturbation")
-            if not pert:
-                continue
-            groups: dict[str, list[dict]] = {}
-            for agent, v in pert.items():
-                team = agent.rsplit("_", 1)[0] if agent.rsplit("_", 1)[0] in r.get("team_reward", {}) else "all agents"
-                groups.setdefault(team, []).append(v)
-            for team, vs in groups.items():
-                means = [v["mean"] for v in vs if v["mean"] is not None]
-                maxes = [v["max"] for v in vs if v["max"] is not None]
-                if means:
-                    by_team.setdefault(team, []).append((r["frames"], sum(means) / len(means), max(maxes)))
-        for team, pts in by_team.items():
-            c = colors[(teams.index(team) if team in teams else len(teams)) % len(colors)]
-            x, m, mx = zip(*pts)
-            kind = "train" if src is train else "eval"
-            ax_p.plot(x, m, style, color=c, markersize=4, label=f"{team} mean ({kind})")
-            if src is train:  # eval max would only add clutter: eval markers show the mean
-                ax_p.plot(x, mx, ":", color=c, alpha=0.7, label=f"{team} max ({kind})")
-            drawn = True
-    norm = next((r.get("perturbation_norm") for r in train + ev if r.get("perturbation_norm")), "l2")
-    ax_p.set_ylabel(f"‖s̃ − s‖ ({norm})")
-    ax_p.set_title("perturbation applied by the state adversaries (solid: mean over steps and team agents; dotted: max)", fontsize=9)
-    ax_p.set_xlabel("env frames")
-    ax_p.grid(alpha=0.3)
-    if drawn:
+    if ax_p is not None:
+        for kind, style in (("train", "-"), ("eval", "o--")):
+            for team, pts in pert[kind].items():
+                c = colors[(teams.index(team) if team in teams else len(teams)) % len(colors)]
+                x, m, mx = zip(*pts)
+                xb, mb = _per_batch(list(x), list(m))
+                ax_p.plot(xb, mb, style, color=c, markersize=4, label=f"{team} mean ({kind})")
+                if kind == "train":  # eval max would only add clutter: eval markers show the mean
+                    xb, mxb = _per_batch(list(x), list(mx))
+                    ax_p.plot(xb, mxb, ":", color=c, alpha=0.7, label=f"{team} max ({kind})")
+        norm = next((r.get("perturbation_norm") for r in train + ev if r.get("perturbation_norm")), "l2")
+        ax_p.set_ylabel(f"‖s̃ − s‖ ({norm})")
+        ax_p.set_title("perturbation applied by the state adversaries (solid: mean over steps and team agents; "
+                       "dotted: max)", fontsize=9)
+        ax_p.set_xlabel("env frames")
+        ax_p.grid(alpha=0.3)
         ax_p.legend(loc="best", fontsize=8, ncol=2)
     else:
-        ax_p.text(0.5, 0.5, "no perturbation recorded", ha="center", va="center", transform=ax_p.transAxes)
+        ax_r.set_xlabel("env frames")
     cfg = run.config or {}
     exp = next((m.get("exp_name") for m in run.metadata.get("run", [])), None)
     title = " / ".join(str(x) for x in (exp, cfg.get("algorithm") or cfg.get("algo"), cfg.get("scenario") or cfg.get("env")) if x)
     status = "" if run.clean_close else " (recovered from a truncated log)"
-    fig.suptitle(f"{title or 'run'}: reward per team and perturbation size{status}")
+    what = "reward per team and perturbation size" if has_pert else "reward per team (no state perturbation)"
+    fig.suptitle(f"{title or 'run'}: {what}{status}")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
 
 
+def _plot_rmaq(run, records: list[dict], out: str) -> None:
+    """RMAQ logs (``mgspa rmaq``): every numeric field of /rmaq/episode against the episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fields = [k for k, v in flatten(records[-1]).items()
+              if k != "episode" and isinstance(v, (int, float)) and not isinstance(v, bool)]
+    if not fields:
+        raise ValueError("nothing to plot: the /rmaq/episode messages have no numeric field")
+    fig, axes = plt.subplots(len(fields), 1, figsize=(9, 2.2 * len(fields) + 1), sharex=True, squeeze=False)
+    for ax, k in zip(axes[:, 0], fields):
+        pts = [(r.get("episode"), flatten(r).get(k)) for r in records]
+        pts = [(a, b) for a, b in pts if isinstance(b, (int, float)) and a is not None]
+        if pts:
+            x, y = zip(*pts)
+            ax.plot(x, y, linewidth=1.2)
+        ax.set_ylabel(k, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("RMAQ episode")
+    fig.suptitle("RMAQ run: /rmaq/episode")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def _check_output(flag: str, out: str) -> None:
+    """One line (exit 2) for an output path that cannot be written, before the log is read."""
+    import os
+    from pathlib import Path
+
+    from torchrl_mgspa.cli import CLIError
+
+    p = Path(out)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise CLIError(f"{flag} {out} is a directory; give a file name")
+    if not parent.is_dir():
+        raise CLIError(f"{flag} {out}: the directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise CLIError(f"{flag} {out}: the directory {parent} is not writable")
+
+
 def _run(args: argparse.Namespace) -> int:
+    from torchrl_mgspa.cli import CLIError
     from torchrl_mgspa.loggers.reader import read_mcap
 
+    for flag, out in (("--csv", args.csv), ("--plot", args.plot)):
+        if out:
+            _check_output(flag, out)
     run = read_mcap(args.paths[0] if len(args.paths) == 1 else args.paths)
     s = summarize(run)
     if args.csv:
-        n = _write_csv(run, args.topic, args.csv)
+        try:
+            n = _write_csv(run, args.topic, args.csv)
+        except OSError as err:
+            raise CLIError(f"cannot write --csv {args.csv}: {err.strerror or err}") from None
         if not args.json:
             print(f"wrote {n} rows of {args.topic} to {args.csv}")
     if args.plot:
-        _plot(run, args.plot)
+        try:
+            _plot(run, args.plot)
+        except OSError as err:
+            raise CLIError(f"cannot write --plot {args.plot}: {err.strerror or err}") from None
         if not args.json:
             print(f"wrote plot to {args.plot}")
     if args.json:

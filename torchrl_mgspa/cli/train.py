@@ -52,34 +52,40 @@ def register(subparsers, name: str) -> None:
                     "schedule (one round every --frames-per-update frames after --warmup-frames) "
                     "follows its public code.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--algo", choices=ALGOS, default=d.algo)
-    p.add_argument("--scenario", default=d.scenario, help="short name (cc, cn, pd, ka, pp, nc, pp+, cn+, pd+, ka+) or an mpe2 module name")
-    p.add_argument("--backend", choices=BACKENDS, default=d.backend)
-    p.add_argument("--num-envs", type=int, default=d.num_envs)
+    p.add_argument("--algo", choices=ALGOS, default=d.algo,
+                   help="rmaac: robust, trained against its state adversaries; maddpg, m3ddpg: the baselines (clean)")
+    p.add_argument("--scenario", default=d.scenario,
+                   help="short name (cc, cn, pd, ka, pp, nc, pp+, cn+, pd+, ka+; any case), an mpe2 module name "
+                        "(simple_crypto_v3), or with --backend vmas a VMAS scenario (navigation); see `mgspa envs`")
+    p.add_argument("--backend", choices=BACKENDS, default=d.backend,
+                   help="mpe2 (PettingZoo) or vmas (vectorised; needs the [vmas] extra)")
+    p.add_argument("--num-envs", type=int, default=d.num_envs, help="environments stepped side by side")
     p.add_argument("--perturbation", choices=PERTURBATIONS, default=d.perturbation, help="RMAAC's format: f1 linear or f2 gaussian")
     p.add_argument("--epsilon", type=float, default=d.epsilon, help="radius of the state adversaries' set")
     p.add_argument("--sigma", type=float, default=d.sigma, help="σ of the gaussian format")
-    p.add_argument("--norm", choices=NORMS, default=d.norm)
-    p.add_argument("--episodes", type=int, default=d.episodes)
-    p.add_argument("--max-steps", type=int, default=d.max_steps)
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--norm", choices=NORMS, default=d.norm, help="the ε-set: linf box or l2 ball")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="training episodes")
+    p.add_argument("--max-steps", type=int, default=d.max_steps, help="steps per episode")
+    p.add_argument("--seed", type=int, default=d.seed, help="seeds torch, the envs and every noise source")
     p.add_argument("--history", type=int, default=d.history, help="observations stacked for history-dependent policies")
-    p.add_argument("--lr", type=float, default=d.lr)
-    p.add_argument("--adv-lr", type=float, default=d.adv_lr)
-    p.add_argument("--gamma", type=float, default=d.gamma)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--buffer-size", type=int, default=d.buffer_size)
-    p.add_argument("--tau", type=float, default=d.tau)
+    p.add_argument("--lr", type=float, default=d.lr, help="actors' and critics' learning rate (Adam)")
+    p.add_argument("--adv-lr", type=float, default=d.adv_lr, help="state adversaries' learning rate (Adam)")
+    p.add_argument("--gamma", type=float, default=d.gamma, help="discount factor")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="replay samples per gradient step")
+    p.add_argument("--buffer-size", type=int, default=d.buffer_size, help="replay capacity in transitions")
+    p.add_argument("--tau", type=float, default=d.tau, help="soft target-update rate")
     p.add_argument("--iterations", type=int, default=d.iterations, help="actor/adversary steps per critic step")
-    p.add_argument("--hidden", type=int, default=d.hidden)
-    p.add_argument("--depth", type=int, default=d.depth)
+    p.add_argument("--hidden", type=int, default=d.hidden, help="hidden units per layer")
+    p.add_argument("--depth", type=int, default=d.depth, help="hidden layers")
     p.add_argument("--share-params", action="store_true",
                    help="one network per group (actors, critics, state adversaries) instead of one per agent")
-    p.add_argument("--frames-per-update", type=int, default=d.frames_per_update)
-    p.add_argument("--critic-steps", type=int, default=d.critic_steps)
-    p.add_argument("--warmup-frames", type=int, default=d.warmup_frames)
-    p.add_argument("--action-noise", type=float, default=d.action_noise)
-    p.add_argument("--adversary-noise", type=float, default=d.adversary_noise, help="fraction of ε")
+    p.add_argument("--frames-per-update", type=int, default=d.frames_per_update,
+                   help="env frames between two update rounds once the warm-up has ended")
+    p.add_argument("--critic-steps", type=int, default=d.critic_steps, help="critic gradient steps per update round")
+    p.add_argument("--warmup-frames", type=int, default=d.warmup_frames,
+                   help="frames collected before the first update round (the paper's code: 1024 episodes)")
+    p.add_argument("--action-noise", type=float, default=d.action_noise, help="std of the agents' exploration noise")
+    p.add_argument("--adversary-noise", type=float, default=d.adversary_noise, help="std of the state adversaries' exploration noise, as a fraction of ε")
     p.add_argument("--max-grad-norm", type=float, default=d.max_grad_norm, help="0 disables clipping")
     p.add_argument("--eps-opp", type=float, default=d.eps_opp, help="M3DDPG step for opponents")
     p.add_argument("--eps-team", type=float, default=d.eps_team, help="M3DDPG step for teammates")
@@ -100,6 +106,10 @@ def register(subparsers, name: str) -> None:
                    help="torch intra-op threads; the 2x64 networks gain nothing from more, and on a busy "
                         "2-core machine 2 threads made collection 8x slower")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--test-episodes", type=int, default=100,
+                   help="after training, test the trained policy and its untrained networks on the same seeds "
+                        "for this many episodes each (clean and, for RMAAC, under the run's state adversaries) "
+                        "and print them side by side; 0 skips the test")
     p.set_defaults(func=_run)
 
 
@@ -122,6 +132,8 @@ def _run(args: argparse.Namespace) -> int:
         resume = False
     if args.threads < 1:
         raise ValueError(f"--threads must be an integer >= 1; got {args.threads}")
+    if args.test_episodes < 0:
+        raise ValueError(f"--test-episodes must be an integer >= 0; got {args.test_episodes}")
     # Everything above is cheap and validated; only now pay for importing the training stack.
     import torch
 
@@ -135,15 +147,37 @@ def _run(args: argparse.Namespace) -> int:
     except TrainingStopped as err:
         print(f"mgspa: error: {err}", file=sys.stderr)
         return 2
+    for w in summary.get("warnings", []):
+        print(f"mgspa: warning: {w}", file=sys.stderr)
+    if args.test_episodes:
+        from torchrl_mgspa.evaluation.comparison import compare_to_untrained
+
+        summary["test"] = compare_to_untrained(run_dir, episodes=args.test_episodes,
+                                               progress=not (args.no_progress or args.json) and sys.stderr.isatty())
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"trained {summary['algo']} on {summary['scenario']}: {summary['episodes']} episodes, "
-              f"{summary['frames']} frames, {summary['update_rounds']} update rounds in {summary['wall_seconds']:.1f} s")
-        if summary["recent_mean_reward"] is not None:
-            print(f"mean team reward over the last episodes: {summary['recent_mean_reward']:.3f} "
-                  f"(best episode {summary['best_episode_reward']:.3f})")
-        print(f"config:     {summary['config']}")
-        print(f"checkpoint: {summary['checkpoint']}")
-        print(f"MCAP log:   {summary['log']}  (inspect with: mgspa inspect {summary['out_dir']})")
+        print_summary(summary)
     return 0
+
+
+def print_summary(summary: dict) -> None:
+    """The text summary of ``mgspa train`` (per team; opposing teams are never averaged together)."""
+    print(f"trained {summary['algo']} on {summary['scenario']}: {summary['episodes']} episodes, "
+          f"{summary['frames']} frames, {summary['update_rounds']} update rounds in {summary['wall_seconds']:.1f} s")
+    st = summary.get("team_reward") or {}
+    if st.get("last_mean"):
+        print(f"training episodes (exploring{', under the state adversaries' if summary['algo'] == 'rmaac' else ''}), "
+              f"team reward, mean of the last {st['last_k']} episodes:")
+        for g, v in st["last_mean"].items():
+            best = (st.get("best") or {}).get(g)
+            print(f"  team {g}: {v:.3f}" + (f" (best episode {best:.3f})" if best is not None else ""))
+    if summary.get("test"):
+        from torchrl_mgspa.evaluation.comparison import format_comparison
+
+        for line in format_comparison(summary["test"]):
+            print(line)
+    print(f"config:     {summary['config']}")
+    print(f"checkpoint: {summary['checkpoint']}")
+    print(f"MCAP log:   {summary['log']}  (inspect with: mgspa inspect {summary['out_dir']})")

@@ -30,6 +30,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_mgspa.loggers.stats import LAST_K, team_reward_stats
 from torchrl_mgspa.training.build import Components, build_components, make_buffer, make_collector, stored_aliases
 from torchrl_mgspa.training.checkpoint import (
     CHECKPOINT_FORMAT,
@@ -130,6 +131,8 @@ class Trainer:
         self._probe_signs: dict[str, torch.Tensor] | None = None
         self.recent: deque[float] = deque(maxlen=100)
         self.best_reward = -math.inf
+        # per team, for the progress bar (opposing teams are never averaged together)
+        self._recent_team: dict[str, deque[float]] = {}
         self._t0 = time.monotonic()
         self._prepare_out_dir()
         # A resumed run's config and checkpoint are checked before anything is built.
@@ -294,8 +297,8 @@ class Trainer:
                 self._maybe_snapshot_adversaries()
                 if bar is not None:
                     bar.update(cfg.num_envs)
-                    if self.recent:
-                        bar.set_postfix(reward=f"{sum(self.recent) / len(self.recent):.2f}")
+                    if self._recent_team:
+                        bar.set_postfix({g: f"{sum(q) / len(q):.2f}" for g, q in self._recent_team.items()})
                 if every and self.episodes % every < cfg.num_envs and self.episodes < cfg.episodes:
                     self.save_checkpoint()
                 if self.episodes >= cfg.episodes:
@@ -402,6 +405,9 @@ class Trainer:
         self.episodes += 1
         mean_team = sum(rec["team_reward"].values()) / len(rec["team_reward"])
         self.recent.append(mean_team)
+        for g, v in rec["team_reward"].items():
+            if v is not None:
+                self._recent_team.setdefault(g, deque(maxlen=LAST_K)).append(v)
         self.best_reward = max(self.best_reward, mean_team)
 
     def _step(self, name: str, loss: torch.Tensor, params_of: str) -> float:
@@ -491,7 +497,37 @@ class Trainer:
             learning_rates={k: o.param_groups[0]["lr"] for k, o in self.parts.optimizers.items()},
         ))
 
+    def _team_stats(self) -> dict[str, Any]:
+        """Per-team statistics of every training episode of the run (all log segments, so a resumed
+        run counts its earlier episodes too): the same function and log as ``mgspa inspect``."""
+        try:
+            from torchrl_mgspa.loggers.reader import read_mcap
+
+            self.logger.flush()
+            episodes = read_mcap(self.out_dir).records("/train/episode")
+            if len(episodes) == self.episodes:
+                return team_reward_stats(r.get("team_reward", {}) for r in episodes)
+        except (OSError, ValueError):
+            pass
+        # The log could not be read back whole: the episodes of this process only.
+        st = team_reward_stats([])
+        st.update(episodes=self.episodes, last_k=max((len(q) for q in self._recent_team.values()), default=0),
+                  last_mean={g: sum(q) / len(q) for g, q in self._recent_team.items()}, final=None, best=None)
+        return st
+
+    def _warnings(self) -> list[str]:
+        cfg = self.config
+        if self.rounds == 0 and self.episodes > 0:
+            return [f"0 update rounds: the policy is untrained. The first round comes when the warm-up of "
+                    f"--warmup-frames {cfg.warmup_frames} frames ends, and this run collected {self.frames} "
+                    f"({self.episodes} episodes of {cfg.max_steps} steps); train for at least "
+                    f"{math.ceil(max(cfg.warmup_frames, 1) / cfg.max_steps)} episodes or lower --warmup-frames"]
+        return []
+
     def summary(self) -> dict[str, Any]:
+        """The run's summary; ``team_reward`` is per team (:func:`~torchrl_mgspa.loggers.stats.team_reward_stats`).
+        ``recent_mean_reward``/``best_episode_reward`` average the teams together and are kept for scripts
+        only: opposing teams' mean says nothing."""
         return {
             "algo": self.config.algo,
             "scenario": self.config.scenario,
@@ -499,6 +535,8 @@ class Trainer:
             "episodes": self.episodes,
             "frames": self.frames,
             "update_rounds": self.rounds,
+            "team_reward": self._team_stats(),
+            "warnings": self._warnings(),
             "recent_mean_reward": (sum(self.recent) / len(self.recent)) if self.recent else None,
             "best_episode_reward": self.best_reward if self.recent else None,
             "wall_seconds": round(time.monotonic() - self._t0, 3),

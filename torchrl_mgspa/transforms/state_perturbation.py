@@ -116,6 +116,14 @@ class StatePerturbation(Transform):
         laplace_scale = validate_sigma(laplace_scale, name="laplace_scale")
         if attack == "laplace" and laplace_scale == 0:
             raise ValueError("laplace_scale must be > 0 for attack='laplace'")
+        if psets is not None and not isinstance(psets, Mapping):
+            raise ValueError(
+                f"psets must map each group to its PerturbationSet, e.g. psets={{'agent': pset}}; got a "
+                f"{type(psets).__name__}")
+        if adversaries is not None and not isinstance(adversaries, Mapping):
+            raise ValueError(
+                f"adversaries must map each group to its StateAdversary, e.g. adversaries={{'agent': adv}}; got a "
+                f"{type(adversaries).__name__}")
         adversaries = dict(adversaries or {})
         psets = dict(psets or {})
         for g, adv in adversaries.items():
