@@ -32,7 +32,7 @@ def toy(algo: str = "maddpg", **kw) -> TrainConfig:
 
 TOY_FLAGS = ["--scenario", "cn", "--episodes", "8", "--warmup-frames", "50", "--batch-size", "32",
              "--iterations", "2", "--hidden", "16", "--buffer-size", "2000", "--checkpoint-every", "4",
-             "--frames-per-update", "50", "--no-progress"]
+             "--frames-per-update", "50", "--no-progress", "--test-episodes", "0"]
 
 
 def episode_rewards(run_dir: Path) -> list[dict]:

@@ -22,7 +22,7 @@ def register(subparsers, name: str) -> None:
                     "Finished jobs are not redone; failed jobs are reported and do not stop the others. "
                     "Exit code 0 when every job succeeded, 1 when some failed or were skipped.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--profile", choices=PROFILES, default="quick")
+    p.add_argument("--profile", choices=PROFILES, default="quick", help="the grid: scenarios, methods, seeds, budgets")
     p.add_argument("--scenarios", default=None, help="comma-separated (default: the profile's)")
     p.add_argument("--algos", default=None, help=f"comma-separated of {', '.join(ALGOS)} (default: all)")
     p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the profile's)")
@@ -34,7 +34,7 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--br-episodes", type=int, default=None,
                    help="override the best-response attack's training budget (episodes)")
     p.add_argument("--history", type=int, default=None, help="h of the history ablation; 0 disables it")
-    p.add_argument("--backend", choices=("local", "ray"), default="local")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="where the jobs run: a local process pool or Ray")
     p.add_argument("--workers", type=int, default=1,
                    help="local processes (one torch thread each); 1 = in this process")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: a local Ray instance)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 __all__ = ["register"]
@@ -22,14 +23,14 @@ def register(subparsers, name: str) -> None:
     p.add_argument("run_dir", metavar="RUN_DIR",
                    help="a run written by `mgspa train`, or a weights directory of the benchmark store "
                         "(config.json + weights.pt, read with torch.load(weights_only=True))")
-    p.add_argument("--attack", choices=ATTACKS, default="none")
+    p.add_argument("--attack", choices=ATTACKS, default="none", help="the test condition (docs/training.md, `mgspa eval`)")
     p.add_argument("--epsilon", type=float, default=None, help="ε of the attack (default: the run's)")
     p.add_argument("--sigma", type=float, default=None, help="σ of fixed-gaussian (default 1)")
-    p.add_argument("--episodes", type=int, default=400)
+    p.add_argument("--episodes", type=int, default=400, help="test episodes (the paper: 400)")
     p.add_argument("--num-envs", type=int, default=1,
                    help="test episodes played side by side (many times faster; the benchmark store uses 50): "
                         "results depend on it, so compare runs tested with the same value")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seeds the test envs and the attack's noise")
     p.add_argument("--adversary-from", metavar="RUN_DIR", default=None,
                    help="use the state adversaries of another run (same scenario)")
     p.add_argument("--log", metavar="FILE.mcap", default=None,
@@ -47,7 +48,10 @@ def register(subparsers, name: str) -> None:
     w.add_argument("--br-tol", type=float, default=None,
                    help="plateau rule: stop when the moving-average improvement is below this fraction (default 0.02)")
     w.add_argument("--br-window", type=int, default=None, help="plateau rule: rounds per moving average (default 5)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as one line of JSON (no progress bar)")
+    p.add_argument("--progress", action="store_true",
+                   help="show the progress bar even when stderr is not a terminal (it is shown on a terminal)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads; the 2x64 networks gain nothing from more, and on a busy "
                         "2-core machine 2 threads made collection 8x slower")
@@ -100,7 +104,8 @@ def _run(args: argparse.Namespace) -> int:
     log = Path(args.log) if args.log else _default_log(run_dir, args.attack, args.seed)
     res = evaluate(run_dir, attack=args.attack, epsilon=args.epsilon, sigma=args.sigma, episodes=args.episodes,
                    seed=args.seed, adversary_from=args.adversary_from, log_path=log, trajectories=args.trajectories,
-                   attack_options=options, num_envs=args.num_envs)
+                   attack_options=options, num_envs=args.num_envs,
+                   progress=not (args.json or args.no_progress) and (args.progress or sys.stderr.isatty()))
     if args.json:
         print(json.dumps(res))
         return 0

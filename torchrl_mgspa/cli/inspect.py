@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-__all__ = ["register", "summarize", "flatten"]
+__all__ = ["register", "summarize", "flatten", "figure", "smoothing_window"]
 
 
 def register(subparsers, name: str) -> None:
@@ -197,6 +197,17 @@ def _perturbation_points(src: list[dict]) -> dict[str, list[tuple[int, float, fl
 
 
 def _plot(run, out: str) -> None:
+    import matplotlib.pyplot as plt
+
+    fig = figure(run)
+    try:
+        fig.savefig(out, dpi=110)
+    finally:
+        plt.close(fig)
+
+
+def figure(run):
+    """The ``--plot`` figure of a read log (a matplotlib Figure; the caller saves and closes it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -206,7 +217,7 @@ def _plot(run, out: str) -> None:
     if not train and not ev:
         rmaq = run.records("/rmaq/episode")
         if rmaq:
-            return _plot_rmaq(run, rmaq, out)
+            return _rmaq_figure(rmaq)
         raise ValueError(f"nothing to plot: the log has no /train/episode, /eval/episode or /rmaq/episode messages "
                          f"(topics: {sorted(run.channels)})")
     pert = {"train": _perturbation_points(train), "eval": _perturbation_points(ev)}
@@ -271,11 +282,10 @@ def _plot(run, out: str) -> None:
     what = "reward per team and perturbation size" if has_pert else "reward per team (no state perturbation)"
     fig.suptitle(f"{title or 'run'}: {what}{status}")
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    return fig
 
 
-def _plot_rmaq(run, records: list[dict], out: str) -> None:
+def _rmaq_figure(records: list[dict]):
     """RMAQ logs (``mgspa rmaq``): every numeric field of /rmaq/episode against the episode."""
     import matplotlib
 
@@ -298,8 +308,7 @@ def _plot_rmaq(run, records: list[dict], out: str) -> None:
     axes[-1, 0].set_xlabel("RMAQ episode")
     fig.suptitle("RMAQ run: /rmaq/episode")
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def _check_output(flag: str, out: str) -> None:

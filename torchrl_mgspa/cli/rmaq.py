@@ -25,12 +25,12 @@ def register(subparsers, name: str) -> None:
         "agent's policy sees only its perturbed state. Defaults are the paper's settings.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--game", choices=GAMES, default="two-player")
+    p.add_argument("--game", choices=GAMES, default="two-player", help="the finite MG-SPA to learn")
     p.add_argument("--steps", type=int, default=7500, help="environment steps (one update and one stage solve each)")
-    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--gamma", type=float, default=0.99, help="discount factor")
     p.add_argument("--lr", type=float, default=0.1, help="learning rate α (constant)")
     p.add_argument("--epsilon", type=float, default=1.0, help="perturbation radius; < 1 leaves the state adversaries only b = 0")
-    p.add_argument("--episode-length", type=int, default=25)
+    p.add_argument("--episode-length", type=int, default=25, help="steps per episode")
     p.add_argument("--explore", type=float, default=1.0, help="probability of a uniformly random joint (a, b) per step")
     p.add_argument(
         "--formulation",
@@ -38,7 +38,7 @@ def register(subparsers, name: str) -> None:
         default="regret",
         help="how the stage game combines the true states (docs/rmaq.md); per_state lets policies see the true state",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seeds the exploration and the game")
     p.add_argument("--out", default=None, help="directory for the MCAP log (DIR/log.mcap)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_run)

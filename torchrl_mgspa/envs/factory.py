@@ -232,7 +232,7 @@ def make_env(
         raise ValueError(f"seed must be an integer or None, got {seed!r}")
     if not isinstance(vectorized, bool):
         raise ValueError(f"vectorized must be True or False, got {vectorized!r}")
-    spec = resolve_scenario(scenario)
+    spec = resolve_scenario(scenario, backend=backend)
     common = dict(num_envs=num_envs, seed=seed, max_steps=max_steps, device=torch.device(device),
                   scenario_kwargs=scenario_kwargs)
     if backend == "mpe2":

@@ -29,7 +29,8 @@ import re
 from types import MappingProxyType
 from typing import Any, Mapping
 
-__all__ = ["ScenarioSpec", "SCENARIOS", "list_scenarios", "mpe2_module_name", "resolve_scenario"]
+__all__ = ["ScenarioSpec", "SCENARIOS", "canonical_scenario", "list_scenarios", "mpe2_module_name", "resolve_scenario",
+           "vmas_scenario_names"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +66,8 @@ class ScenarioSpec:
     @property
     def mpe2_module_name(self) -> str:
         """:attr:`mpe2_module` with the installed mpe2's version suffix (dotted paths as they are)."""
+        if not self.mpe2_module:
+            raise ValueError(f"scenario {self.name!r} is a VMAS scenario without an mpe2 version; use backend='vmas'")
         return mpe2_module_name(self.mpe2_module)
 
     @property
@@ -167,20 +170,45 @@ def mpe2_module_name(name: str) -> str:
     return max(versions, key=_version_of)
 
 
+@functools.lru_cache(maxsize=None)
+def vmas_scenario_names() -> tuple[str, ...]:
+    """The scenarios of the installed VMAS (its ``scenarios/`` tree, as ``vmas.make_env`` finds them),
+    without importing it (VMAS imports torch); empty when VMAS is not installed."""
+    spec = importlib.util.find_spec("vmas")
+    if spec is None or not spec.submodule_search_locations:
+        return ()
+    import os
+
+    names = set()
+    for loc in spec.submodule_search_locations:
+        for dirpath, _, files in os.walk(os.path.join(loc, "scenarios")):
+            names.update(f[:-3] for f in files if f.endswith(".py") and not f.startswith("_"))
+    return tuple(sorted(names))
+
+
+def canonical_scenario(scenario: str, backend: str = "mpe2") -> str:
+    """The name a run stores for ``scenario``: short names and module names in lower case, without
+    surrounding spaces (``"CN"`` -> ``"cn"``), after checking that ``backend`` has the scenario."""
+    return resolve_scenario(scenario, backend=backend).name
+
+
 def list_scenarios() -> list[str]:
     """The short names of the named scenarios, in table order."""
     return list(SCENARIOS)
 
 
-def resolve_scenario(scenario: str) -> ScenarioSpec:
-    """Resolve a short name or an mpe2 module name to a :class:`ScenarioSpec`.
+def resolve_scenario(scenario: str, backend: str | None = None) -> ScenarioSpec:
+    """Resolve a short name, an mpe2 module name or (VMAS) a VMAS scenario to a :class:`ScenarioSpec`.
 
     Args:
-        scenario: a short name from :data:`SCENARIOS` (``"cn"``, ``"pp+"``, ...; case-insensitive)
-            or an mpe2 module name such as ``"simple_crypto_v3"``.
+        scenario: a short name from :data:`SCENARIOS` (``"cn"``, ``"pp+"``, ...), an mpe2 module name
+            such as ``"simple_crypto_v3"``, or with ``backend="vmas"`` any scenario of the installed
+            VMAS (``"navigation"``, ``"balance"``: :func:`vmas_scenario_names`); case-insensitive.
+        backend: ``"mpe2"``, ``"vmas"`` or ``None`` (the mpe2 names; backend-specific checks are
+            left to :func:`~torchrl_mgspa.envs.make_env`).
 
     Raises:
-        ValueError: ``scenario`` is neither.
+        ValueError: ``scenario`` is none of these (the message lists the backend's names).
 
     Examples:
         >>> resolve_scenario("cn").mpe2_module  # the installed mpe2's simple_spread_v*
@@ -193,7 +221,21 @@ def resolve_scenario(scenario: str) -> ScenarioSpec:
     key = scenario.strip().lower()
     if key in SCENARIOS:
         return SCENARIOS[key]
+    if backend == "vmas":
+        if key in vmas_scenario_names():
+            # VMAS's own scenario (an mpe2 module name without its version is VMAS's port of it)
+            return ScenarioSpec(key, f"VMAS scenario {key}", key if key in _VMAS_PORTS else "", {}, key, {})
+        if _MODULE_RE.match(key) and key.rsplit("_v", 1)[0] in _VMAS_PORTS:
+            base = key.rsplit("_v", 1)[0]
+            return ScenarioSpec(key, f"mpe2 module {key}", key, {}, base, {})
+        vmas_names = vmas_scenario_names()
+        listed = (f"any VMAS scenario: {', '.join(vmas_names)}" if vmas_names
+                  else "VMAS's own scenarios once vmas is installed (pip install torchrl_mgspa[vmas])")
+        raise ValueError(f"unknown scenario {scenario!r} for backend 'vmas': allowed are the short names "
+                         f"{', '.join(SCENARIOS)} and {listed}")
     hint = ""
+    if key in vmas_scenario_names():
+        hint = f" ({key!r} is a VMAS scenario: add --backend vmas / backend='vmas')"
     if _MODULE_RE.match(key):
         base = key.rsplit("_v", 1)[0]
         if importlib.util.find_spec(f"mpe2.{key}") is not None:

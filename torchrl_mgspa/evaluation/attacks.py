@@ -369,7 +369,20 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
             batch = batch.reshape(-1).exclude("collector")
             for g in groups:
                 batch.set(("next", g, "attacker_reward"), -batch.get(("next", g, "reward")))
-            buffer.extend(batch)
+            if buffer.storage.initialized:
+                buffer.extend(batch)
+            else:
+                # torchrl announces the storage's first allocation at INFO level, in colour, on stdout,
+                # where it would break `mgspa eval --json`: keep that one line quiet.
+                import logging
+
+                tl = logging.getLogger("torchrl")
+                level = tl.level
+                tl.setLevel(logging.WARNING)
+                try:
+                    buffer.extend(batch)
+                finally:
+                    tl.setLevel(level)
             n_ep = max(1, batch.numel() // cfg.max_steps)
             episodes += n_ep
             team = sum(batch.get(("next", g, "reward")).squeeze(-1).mean(-1).sum() for g in groups)

@@ -122,6 +122,7 @@ def evaluate(
     attack_options: dict[str, Any] | None = None,
     random_actions: bool = False,
     num_envs: int = 1,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Mean and variance of the episode reward per team of a trained run under one attack.
 
@@ -146,6 +147,7 @@ def evaluate(
         num_envs: test episodes played side by side (the backend's vectorised env); every attack
             then works on the whole batch at once, which makes a test many times faster. The
             episodes (and so the figures) depend on it: compare results made with the same value.
+        progress: show a tqdm bar over the test episodes (on stderr).
 
     Returns:
         ``{"attack", "episodes", "seed", "epsilon", "sigma", "teams": {group: {"mean_reward",
@@ -207,6 +209,7 @@ def evaluate(
                            "attack_options": dict(attack_options or {})})
     attack_info: dict[str, Any] = {}
     env = None
+    bar = None
     try:
         if attack in WORST_CASE_ATTACKS:
             from torchrl_mgspa.evaluation.attacks import build_attack_env
@@ -219,6 +222,10 @@ def evaluate(
                     "laplace": "laplace", "non-optimal": "gaussian"}[attack]
             env = build_env(cfg, psets=psets, adversaries=adversaries or None, attack=mode, sigma=noise_sigma,
                             seed=seed)
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=episodes, unit="ep", desc=f"test ({attack})", dynamic_ncols=True, leave=False)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             ep = 0
             while ep < episodes:
@@ -241,7 +248,11 @@ def evaluate(
                                 logger.log_trajectory(trajectory_record_from_tensordict(
                                     rollout[t], episode=ep, step=t, scenario=_mpe2_module(cfg), groups=groups))
                     ep += 1
+                    if bar is not None:
+                        bar.update(1)
     finally:
+        if bar is not None:
+            bar.close()
         if env is not None:
             env.close()
         if logger is not None:

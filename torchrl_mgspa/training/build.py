@@ -90,7 +90,7 @@ def build_env(
                                     sigma=config.sigma if sigma is None else sigma, seed=seed)
     else:
         perturb = StatePerturbation(psets, attack=attack, sigma=config.sigma if sigma is None else sigma, seed=seed)
-    env = TransformedEnv(base, perturb)
+    env = TransformedEnv(base, perturb, auto_unwrap=True)  # the default, said aloud: no "Nested TransformedEnvs" warning
     if config.history > 1:
         # History-dependent policies (paper, h = 4): the actors read the last h PERTURBED observations.
         env.append_transform(history_transform(list(psets), config.history))

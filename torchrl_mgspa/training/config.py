@@ -155,7 +155,8 @@ class TrainConfig:
             raise ValueError(f"scenario must be a non-empty string; got {self.scenario!r}")
         from torchrl_mgspa.envs.scenarios import resolve_scenario  # cheap: no torch import
 
-        resolve_scenario(self.scenario)
+        # stored canonical ("CN" -> "cn"), so runs of one scenario compare equal whatever the spelling
+        object.__setattr__(self, "scenario", resolve_scenario(self.scenario, backend=self.backend).name)
         for name in ("num_envs", "episodes", "max_steps", "history", "batch_size", "buffer_size",
                      "iterations", "hidden", "depth", "frames_per_update", "critic_steps"):
             _positive_int(name, getattr(self, name))
