@@ -269,3 +269,49 @@ def test_rmaq_log_is_summarised_and_plotted(tmp_path, capsys):
     assert "RMAQ episodes (/rmaq/episode): 5" in text and "frames None" not in text
     assert main(["inspect", str(tmp_path / "rmaq"), "--plot", str(tmp_path / "r.png")]) == 0
     assert (tmp_path / "r.png").stat().st_size > 0
+
+
+# ---------------------------------------------------------------------------- frozen copies in workers
+def _unpickle_in_child(data, queue):
+    import pickle
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pickle.loads(data)
+    queue.put([str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)])
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_state_adversary_copied_into_a_worker_warns_unless_shared(shared):
+    import multiprocessing
+    import pickle
+
+    from torchrl_mgspa.modules import StateAdversary
+    from torchrl_mgspa.perturbations import PerturbationSet
+
+    adv = StateAdversary(PerturbationSet(0.5, n_agents=2, obs_dim=4), group="agent", n_agents=2, obs_dim=4)
+    if shared:
+        from multiprocessing.reduction import ForkingPickler
+
+        adv.share_memory()
+        data = bytes(ForkingPickler.dumps(adv))
+    else:
+        data = pickle.dumps(adv)
+    if not shared:  # in this (parent) process: no warning (shared bytes can be unpickled only once)
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            pickle.loads(data)
+    ctx = multiprocessing.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_unpickle_in_child, args=(data, q))
+    p.start()
+    msgs = q.get(timeout=120)
+    p.join(timeout=60)
+    frozen = [m for m in msgs if "copied by value into worker process" in m]
+    assert bool(frozen) is not shared, msgs
+    if frozen:
+        assert "SharedAdversaryEnvFactory" in frozen[0]
+

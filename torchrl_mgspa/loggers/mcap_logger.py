@@ -345,8 +345,11 @@ class MCAPLogger(Logger):
             self._writing = True
             try:
                 t = self._now()
-                self._writer.add_message(self._channel(topic, data), log_time=t, data=data, publish_time=t)
-                self.counts[topic] = self.counts.get(topic, 0) + 1
+                # sequence: the message's number on its channel in this file (1, 2, ...), so gaps show
+                seq = self.counts.get(topic, 0) + 1
+                self._writer.add_message(self._channel(topic, data), log_time=t, data=data, publish_time=t,
+                                         sequence=seq & 0xFFFFFFFF)
+                self.counts[topic] = seq
                 self._since_flush += 1
                 if flush or self._since_flush >= self._flush_every:
                     self._flush_locked()
@@ -560,7 +563,8 @@ class MCAPLogger(Logger):
             video = (video.float().clamp(0, 1) * 255).round().to(torch.uint8)
         n, t_len, c, h, w = video.shape
         frames = video.permute(0, 1, 3, 4, 2).contiguous().numpy()  # N, T, H, W, C
-        t0 = self._last_time
+        # on log_time's clock (wall-clock ns), also when the video is the logger's first message
+        t0 = max(self._last_time, int(self._clock()))
         for i in range(n):
             for t in range(t_len):
                 ts = t0 + int(t * 1e9 / fps)

@@ -174,10 +174,22 @@ def trajectory_record_from_tensordict(
 _COLORS = {"agent": (0.2, 0.4, 1.0), "adversary": (0.9, 0.2, 0.2), "landmark": (0.5, 0.5, 0.5)}
 
 
-def _sphere(p: Mapping[str, float], entity: str, alpha: float) -> dict[str, Any]:
+#: MPE entity radii (mpe2's ``entity.size``) per scenario module and kind; others use mpe2's default 0.05
+_RADII = {"simple_spread": {"agent": 0.15, "landmark": 0.05},
+          "simple_tag": {"adversary": 0.075, "agent": 0.05, "landmark": 0.2}}
+
+
+def entity_radius(scenario: str | None, kind: str) -> float:
+    """The radius of an MPE entity of ``kind`` (agent, adversary, landmark) in ``scenario``'s module."""
+    base = (scenario or "").rsplit(".", 1)[-1]
+    base = base.rsplit("_v", 1)[0] if base.rsplit("_v", 1)[-1].isdigit() else base
+    return _RADII.get(base, {}).get(kind, 0.05)
+
+
+def _sphere(p: Mapping[str, float], entity: str, alpha: float, scenario: str | None = None) -> dict[str, Any]:
     kind = "landmark" if entity.startswith("landmark") else ("adversary" if entity.startswith("adversary") else "agent")
     r, g, b = _COLORS[kind]
-    d = 0.05 if kind == "landmark" else 0.1
+    d = 2 * entity_radius(scenario, kind)  # foxglove's sphere size is a diameter
     return {
         "pose": {"position": {"x": p["x"] or 0.0, "y": p["y"] or 0.0, "z": 0.0},
                  "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
@@ -197,7 +209,9 @@ def scene_update(record: Mapping[str, Any], *, timestamp_ns: int) -> dict[str, A
     """A ``foxglove.SceneUpdate`` drawing a trajectory record: solid spheres at the true positions,
     translucent ones at each observer's perceived positions (entity ``perceived/<observer>``, which
     the 3D panel can toggle one by one)."""
-    entities = [_entity("true", [_sphere(p, e, 1.0) for e, p in record["true"].items()], timestamp_ns)]
+    sc = record.get("scenario")
+    entities = [_entity("true", [_sphere(p, e, 1.0, sc) for e, p in record["true"].items()], timestamp_ns)]
     for obs_name, pos in record["perceived"].items():
-        entities.append(_entity(f"perceived/{obs_name}", [_sphere(p, e, 0.35) for e, p in pos.items()], timestamp_ns))
+        entities.append(_entity(f"perceived/{obs_name}", [_sphere(p, e, 0.35, sc) for e, p in pos.items()],
+                                timestamp_ns))
     return {"deletions": [], "entities": entities}

@@ -30,6 +30,23 @@ def _positive_int(value: Any, name: str) -> int:
     return value
 
 
+def _warn_if_frozen_copy(adv: nn.Module) -> None:
+    """Warns when a state adversary arrives by value in a worker process (a ParallelEnv or multi-process
+    collector worker): its copy never sees the parent's optimiser steps."""
+    import multiprocessing
+    import warnings
+
+    if multiprocessing.parent_process() is None:
+        return
+    tensors = [*adv.parameters(), *adv.buffers()]
+    if tensors and not all(t.is_shared() for t in tensors):
+        warnings.warn(
+            f"a StateAdversary of group {getattr(adv, 'group', '?')!r} was copied by value into worker process "
+            f"{multiprocessing.current_process().name}: it stays frozen there while the parent trains it. Build "
+            "the workers' envs with torchrl_mgspa.transforms.SharedAdversaryEnvFactory to share it (docs/design.md)",
+            RuntimeWarning, stacklevel=2)
+
+
 class StateAdversary(TensorDictModuleBase):
     """State adversary ĩ of every agent of one group (the paper's ρ^ĩ(b | s)), on torchrl's MultiAgentMLP.
 
@@ -191,6 +208,10 @@ class StateAdversary(TensorDictModuleBase):
     def perturbation(self, s: torch.Tensor, *, generator: torch.Generator | None = None) -> torch.Tensor:
         """b for true observations ``s`` of shape ``(*batch, n_agents, obs_dim)``, honouring the exploration type."""
         return self._compute(s, generator)[0]
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        _warn_if_frozen_copy(self)
 
     def forward(self, tensordict: TensorDictBase, *, generator: torch.Generator | None = None) -> TensorDictBase:
         """Writes b (and, if stochastic, loc and scale) for the true observation in ``tensordict``.
