@@ -315,3 +315,16 @@ def test_state_adversary_copied_into_a_worker_warns_unless_shared(shared):
     if frozen:
         assert "SharedAdversaryEnvFactory" in frozen[0]
 
+
+
+def test_logging_md_mcap_only_reader_snippet_runs(tmp_path, capsys):
+    import re
+    from pathlib import Path
+
+    run = _small_log(tmp_path, n=3)
+    text = (Path(__file__).resolve().parents[1] / "docs" / "logging.md").read_text()
+    block = re.search(r"### Reading a log with the `mcap` library alone.*?```python\n(.*?)```", text, re.S).group(1)
+    exec(compile(block.replace("runs/quickstart/log.mcap", str(run / "log.mcap")), "logging.md", "exec"), {})
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 3
+    assert [int(l.split()[1]) for l in lines] == [1, 2, 3]  # per-channel sequence numbers
