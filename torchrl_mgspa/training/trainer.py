@@ -490,7 +490,7 @@ class Trainer:
             for g, m in meta.items():
                 if isinstance(m, dict):
                     for k, v in m.items():
-                        critic_values[f"{g}/{k}"] = float(v)
+                        critic_values[f"{g}__{k}"] = float(v)  # identifier-like: a Foxglove path and a CSV column without "/"
         self.logger.log_update(update_record(
             update=self.rounds, frames=self.frames, losses=losses, critic_values=critic_values,
             grad_norms=grad_norms,
