@@ -147,12 +147,12 @@ def format_comparison(c: dict[str, Any]) -> list[str]:
              f"test seeds (seed {c['seed']}, {c['num_envs']} side by side), mean ± standard error:"]
     head = ["clean"] + ([f"under the run's state adversaries (ε {c['epsilon']})"] if c["attacked"] else [])
     conds = ["clean", "attacked"] if c["attacked"] else ["clean"]
-    w = 24
+    w, col = 24, 18
     for g, t in c["teams"].items():
-        lines.append(f"  team {g:<{w - 7}}" + "".join(f"{h:<{w + 12}}" for h in head).rstrip())
+        lines.append(f"  {'team ' + g:<{w}}" + "".join(f"{h:<{col}}" for h in head).rstrip())
         for label, key, sign in (("trained policy", "trained", False), ("untrained policy", "untrained", False),
                                  ("trained − untrained", "diff", True)):
-            lines.append(f"    {label:<{w - 2}}" + "".join(f"{_pm(t[f'{key}_{k}'], sign):<{w + 12}}" for k in conds).rstrip())
+            lines.append(f"    {label:<{w - 2}}" + "".join(f"{_pm(t[f'{key}_{k}'], sign):<{col}}" for k in conds).rstrip())
     if not c["attacked"]:
         lines.append("  (no state adversaries in this run: test it under RMAAC's with "
                      "mgspa eval RUN --attack trained --adversary-from RMAAC_RUN)")
