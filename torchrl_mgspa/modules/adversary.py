@@ -209,9 +209,20 @@ class StateAdversary(TensorDictModuleBase):
         """b for true observations ``s`` of shape ``(*batch, n_agents, obs_dim)``, honouring the exploration type."""
         return self._compute(s, generator)[0]
 
+    def __getstate__(self) -> dict[str, Any]:
+        import os
+
+        state = dict(super().__getstate__())
+        state["_pickled_in_pid"] = os.getpid()
+        return state
+
     def __setstate__(self, state: dict[str, Any]) -> None:
+        import os
+
+        pid = state.pop("_pickled_in_pid", None)
         super().__setstate__(state)
-        _warn_if_frozen_copy(self)
+        if pid is not None and pid != os.getpid():  # not a deepcopy: bytes from another process
+            _warn_if_frozen_copy(self)
 
     def forward(self, tensordict: TensorDictBase, *, generator: torch.Generator | None = None) -> TensorDictBase:
         """Writes b (and, if stochastic, loc and scale) for the true observation in ``tensordict``.

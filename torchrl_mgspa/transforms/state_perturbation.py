@@ -116,11 +116,11 @@ class StatePerturbation(Transform):
         laplace_scale = validate_sigma(laplace_scale, name="laplace_scale")
         if attack == "laplace" and laplace_scale == 0:
             raise ValueError("laplace_scale must be > 0 for attack='laplace'")
-        if psets is not None and not isinstance(psets, Mapping):
+        if psets is not None and not hasattr(psets, "items"):  # a dict, a Mapping, an nn.ModuleDict
             raise ValueError(
                 f"psets must map each group to its PerturbationSet, e.g. psets={{'agent': pset}}; got a "
                 f"{type(psets).__name__}")
-        if adversaries is not None and not isinstance(adversaries, Mapping):
+        if adversaries is not None and not hasattr(adversaries, "items"):  # a dict, a Mapping, an nn.ModuleDict
             raise ValueError(
                 f"adversaries must map each group to its StateAdversary, e.g. adversaries={{'agent': adv}}; got a "
                 f"{type(adversaries).__name__}")
