@@ -95,7 +95,7 @@ def test_numeric_flag_table(cmd, flag, dest, raw, capsys):
     (["bench", "--out", "OUT", "--seeds", "100000000000000000000", "--dry-run"], "--seeds must be an integer <= 1000"),
     (["bench", "--out", "OUT", "--train-episodes", "0"], "--train-episodes must be an integer >= 1"),
     (["bench", "--out", "OUT", "--train-episodes", "-1"], "--train-episodes must be an integer >= 1"),
-    (["rmaq", "--steps", "100000000000000000000"], "--steps must be an integer <= 1000000000"),
+    (["rmaq", "--steps", "100000000000000000000"], "--steps must be an integer in [1, 1000000]"),
 ])
 def test_out_of_range_answers_in_one_line_within_2_s(argv, message):
     t0 = time.monotonic()

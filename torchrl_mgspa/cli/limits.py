@@ -32,7 +32,7 @@ LIMITS: dict[str, dict[str, tuple[float | None, float | None, bool]]] = {
         "epsilon": (0, 1e3, True), "sigma": (0, 1e3, False), "lr": (0, 10, True), "adv_lr": (0, 10, True),
         "gamma": (0, 1, False), "tau": (0, 1, True), "action_noise": (0, 1e3, False),
         "adversary_noise": (0, 1e3, False), "max_grad_norm": (0, 1e6, False), "eps_opp": (0, 1e3, False),
-        "eps_team": (0, 1e3, False), "actor_reg": (0, 1e3, False),
+        "eps_team": (0, 1e3, False), "actor_reg": (0, 1e3, False), "test_episodes": (0, 10**7, False),
     },
     "eval": {
         "epsilon": (0, 1e3, True), "sigma": (0, 1e3, False), "episodes": (1, 10**7, False),
