@@ -169,7 +169,10 @@ PROFILES: dict[str, Profile] = {
         train={"episodes": 10_000, "save_buffer": False, "checkpoint_every": 0},
         eval_episodes=400,
         conditions=("clean", "random", "trained", "trained-f2", "best-response", "critic", "mad"),
-        best_response={},
+        # A fixed budget of 1,000 episodes: the plateau rule stopped after 140-200 noisy episodes while
+        # longer training kept attacking harder (docs/records/2026-12-19/br_budget_cc_s0.json), so the
+        # rule is held off until the budget is spent (100 rounds of 10 episodes).
+        best_response={"max_episodes": 1000, "min_rounds": 100},
         history=4,
         history_conditions=("clean", "trained"),
         history_seeds=3,
