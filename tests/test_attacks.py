@@ -17,7 +17,7 @@ from torchrl_mgspa.evaluation.reference import write_go_to_landmark_run
 from torchrl_mgspa.evaluation.attacks import BestResponseOptions, GradientAttack, _plateaued, critic_value
 from torchrl_mgspa.perturbations import PerturbationSet
 from torchrl_mgspa.training import TrainConfig
-from torchrl_mgspa.training.checkpoint import load_checkpoint, write_checkpoint
+from torchrl_mgspa.training.checkpoint import save_weights
 
 
 @pytest.fixture(scope="module")
@@ -40,13 +40,8 @@ def test_crafted_policy_is_good(crafted_run, clean_reward):
     with torch.no_grad():
         for p in run.parts.actors["agent"].parameters():
             p.zero_()
-    ckpt = load_checkpoint(crafted_run / "checkpoint.pt")
-    idle = ckpt.copy()
-    idle["loss"] = run.parts.loss.state_dict()
     idle_dir = crafted_run.parent / "idle"
-    idle_dir.mkdir(exist_ok=True)
-    (idle_dir / "config.json").write_text((crafted_run / "config.json").read_text())
-    write_checkpoint(idle, idle_dir / "checkpoint.pt")
+    save_weights(run.parts.loss, idle_dir, config=run.config, episodes_trained=0)
     assert clean_reward > _mean(evaluate(idle_dir, attack="none", episodes=4, seed=3)) + 5
 
 

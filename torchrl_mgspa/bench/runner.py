@@ -135,20 +135,15 @@ def _reference(job: Job, out: Path) -> dict[str, Any]:
     cfg = TrainConfig.from_dict(job.train)
     weights = out / job.weights
     if job.reference == "go-to-landmark":
-        from torchrl_mgspa.evaluation.protocol import load_run
-        from torchrl_mgspa.evaluation.reference import craft_go_to_landmark
+        from torchrl_mgspa.evaluation.reference import write_go_to_landmark_run
 
-        cfg = cfg.replace(episodes=1, warmup_frames=10_000, batch_size=8, buffer_size=100)
-        parts = build_components(cfg)
-        save_weights(parts.loss, weights, config=cfg, episodes_trained=0)
-        run = load_run(weights)
-        craft_go_to_landmark(run.parts.actors["agent"])
-        save_weights(run.parts.loss, weights, config=cfg, episodes_trained=0)
+        write_go_to_landmark_run(weights, config=cfg)
     else:
         import torch
 
         torch.manual_seed(cfg.seed)
         parts = build_components(cfg)  # seeded by the config: the networks a run of this seed starts from
+        # Random actions use no network, but evaluate() reads the run's config (the env) from here.
         save_weights(parts.loss, weights, config=cfg, episodes_trained=0)
     run_dir = out / job.run_dir
     if run_dir.exists():

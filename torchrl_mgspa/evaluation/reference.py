@@ -1,7 +1,7 @@
 """A hand-written reference policy for checking attacks on a policy that reacts to what it sees.
 
 Trained toy-size runs often end with actions that barely depend on the observation, and no state
-perturbation can hurt such a policy. :func:`write_go_to_landmark_run` writes a run directory whose
+perturbation can hurt such a policy. :func:`write_go_to_landmark_run` writes a weights directory whose
 MADDPG actors are set by hand to "agent i moves towards landmark i" on simple_spread (cn), so the
 attacks of :mod:`torchrl_mgspa.evaluation.attacks` can be shown to bite (tests and
 benchmarks/attacks_crafted.py use it).
@@ -40,20 +40,32 @@ def craft_go_to_landmark(actor, n_agents: int = 3, gain: float = 6.0) -> None:
             b2[i] = -3.0  # tanh(-3): about zero force when the landmark is reached
 
 
-def write_go_to_landmark_run(run_dir: str | Path, *, epsilon: float = 0.5) -> Path:
-    """A one-episode MADDPG run on cn (no update) whose checkpointed actors are :func:`craft_go_to_landmark`."""
+def write_go_to_landmark_run(out_dir: str | Path, *, epsilon: float = 0.5, config=None) -> Path:
+    """A weights directory (:func:`~torchrl_mgspa.training.checkpoint.save_weights`) of cn MADDPG
+    networks whose actors are :func:`craft_go_to_landmark`; ``evaluate`` and ``load_run`` read it.
+
+    Args:
+        out_dir: the directory to write (``config.json`` and ``weights.pt``).
+        epsilon: the run's perturbation budget, used when ``config`` is not given.
+        config: the :class:`~torchrl_mgspa.training.TrainConfig` of the networks (scenario ``cn``,
+            algo ``maddpg``); its seed draws the critics. Default: MADDPG on cn with ``epsilon``.
+    """
     from torchrl_mgspa.evaluation.protocol import load_run
     from torchrl_mgspa.training import TrainConfig
-    from torchrl_mgspa.training.checkpoint import load_checkpoint, write_checkpoint
-    from torchrl_mgspa.training.trainer import Trainer
+    from torchrl_mgspa.training.build import build_components
+    from torchrl_mgspa.training.checkpoint import save_weights
 
-    run_dir = Path(run_dir)
-    cfg = TrainConfig(algo="maddpg", scenario="cn", episodes=1, warmup_frames=10_000, batch_size=8,
-                      buffer_size=100, save_buffer=False, checkpoint_every=0, epsilon=epsilon)
-    Trainer(cfg, run_dir).run()
-    run = load_run(run_dir)
+    cfg = config if config is not None else TrainConfig(algo="maddpg", scenario="cn", epsilon=epsilon)
+    if cfg.scenario != "cn" or cfg.algo != "maddpg":
+        raise ValueError(f"the go-to-landmark policy is written for scenario 'cn' and algo 'maddpg' only; "
+                         f"got scenario {cfg.scenario!r}, algo {cfg.algo!r}")
+    # No training happens: a small buffer and one episode keep building the components cheap.
+    cfg = cfg.replace(episodes=1, warmup_frames=10_000, batch_size=8, buffer_size=100)
+    out = Path(out_dir)
+    torch.manual_seed(cfg.seed)
+    save_weights(build_components(cfg).loss, out, config=cfg, episodes_trained=0)
+    # Crafted through the loaded run: its actors are the modules the loss's parameters drive.
+    run = load_run(out)
     craft_go_to_landmark(run.parts.actors["agent"])
-    ckpt = load_checkpoint(run_dir / "checkpoint.pt")
-    ckpt["loss"] = run.parts.loss.state_dict()
-    write_checkpoint(ckpt, run_dir / "checkpoint.pt")
-    return run_dir
+    save_weights(run.parts.loss, out, config=cfg, episodes_trained=0)
+    return out
