@@ -109,3 +109,19 @@ def test_report_from_a_synthetic_store(tmp_path):
     assert "**Verdict: undecided (scenarios not run yet: cc, pd, pp)" in text
     assert "| cn | -17.95 ± 0.12 (n=3; Δ untrained 6.15 ± 0.37)" in text
     assert "Findings" not in text  # every method beats the untrained networks here
+
+
+def test_best_response_budget_statistics():
+    from torchrl_mgspa.bench.core_report import _br_rule, _late_gain
+
+    fixed = {"episodes_per_round": 10, "max_episodes": 1000, "min_rounds": 100, "window": 5, "tol": 0.02}
+    rising = [{"scenario": "cc", "method": m, "seed": 0, "br_returns": [float(i) for i in range(100)],
+               "br_options": fixed} for m in ("a", "b")]
+    flat = [{"scenario": "cc", "method": m, "seed": 0, "br_returns": [5.0 + (i % 2) * 0.1 * k for i in range(100)],
+             "br_options": fixed} for k, m in enumerate(("a", "b"))]
+    g = _late_gain(rising)
+    assert g["n"] == 2 and g["mean"] == pytest.approx(20.0) and g["total"] == pytest.approx(80.0)
+    assert abs(_late_gain(flat)["mean"]) < 1e-9
+    assert _late_gain([{**rising[0], "br_returns": [1.0] * 59}]) is None  # too short to compare windows
+    assert _br_rule(rising) == "a fixed budget of 1,000 episodes, 10 per round"
+    assert "plateau rule" in _br_rule([{**rising[0], "br_options": {**fixed, "min_rounds": 10}}])

@@ -279,6 +279,41 @@ def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
 
 
 # ------------------------------------------------------------------------------------------------ report
+def _br_rule(brs: Sequence[Mapping[str, Any]]) -> str:
+    """The best responses' stopping rule, in words, from the options their records hold."""
+    rules = set()
+    for r in brs:
+        o = r.get("br_options") or {}
+        if not o:
+            continue
+        per, budget, minr = o["episodes_per_round"], o["max_episodes"], o["min_rounds"]
+        if minr * per >= budget:
+            rules.add(f"a fixed budget of {budget:,} episodes, {per} per round")
+        else:
+            rules.add(f"plateau rule: the mean adversary return of the last {o['window']} rounds of {per} episodes "
+                      f"improved by less than {o['tol']:.0%} on the {o['window']} before, after at least {minr} "
+                      f"rounds; budget {budget:,} episodes")
+    return "; ".join(sorted(rules)) or "options not recorded"
+
+
+def _late_gain(brs: Sequence[Mapping[str, Any]], k: int = 20) -> dict[str, Any] | None:
+    """Over runs with at least 3k rounds: mean and 95 % half-width of (last k rounds − the k before)
+    and of (last k − first k) of the best response's per-round adversary return."""
+    late, total = [], []
+    for r in {(r["scenario"], r["method"], r["seed"]): r for r in brs}.values():
+        ret = r.get("br_returns") or []
+        if len(ret) < 3 * k:
+            continue
+        last, before, first = (sum(x) / k for x in (ret[-k:], ret[-2 * k:-k], ret[:k]))
+        late.append(last - before)
+        total.append(last - first)
+    if not late:
+        return None
+    m, h = interval(late)
+    mt, ht = interval(total)
+    return {"n": len(late), "mean": m, "ci95": h, "total": mt, "total_ci95": ht}
+
+
 def _costs(out: Path) -> dict[str, list[float]]:
     costs: dict[str, list[float]] = defaultdict(list)
     for p in (out / "jobs").glob("*.json"):
@@ -309,6 +344,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
             br = rec["result"].get("best_response") or {}
             r["br_returns"] = br.get("adversary_returns")
             r["br_episodes_per_round"] = (br.get("options") or {}).get("episodes_per_round")
+            r["br_options"] = br.get("options") or {}
     rows = derived_rows(base_rows)
     idx = _index(rows)
     commits = sorted({r["commit"] for r in base_rows if r.get("commit")})
@@ -335,8 +371,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
           "policy is tested for 400 episodes (the paper's 10,000 steps), 50 side by side, test seed 10,000 + the "
           "training seed, under: `clean`; `random` s + N(0, I); `trained` = the same seed's RM1 state adversaries "
           "(f1, s + b); `trained-f2` = the same seed's RM2 state adversaries (f2, s + N(b, I)); and `worst-case` = the "
-          "lowest of a fresh best-response state adversary (trained against the frozen policy until its return "
-          "plateaus, at most 2,000 episodes), the critic attack and the MAD attack (10 PGD steps of 0.25 ε), all within "
+          "lowest of a fresh best-response state adversary (trained against the frozen policy; budget below), "
+          "the critic attack and the MAD attack (10 PGD steps of 0.25 ε), all within "
           "the same ε = 0.5 box.", ""]
     L += ["**Offset convention.** Rewards are raw: Σ over the 25 steps of the team's mean agent reward. The paper adds "
           "+100 to every figure; add 100 to compare with its plots. `all` = the mean over every agent of the "
@@ -444,8 +480,13 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         stops[r.get("br_stopped")] += 1
     if stops:
         L += ["", "Best response's budget: " + ", ".join(f"stopped by {k}: {v}" for k, v in stops.items())
-              + " (plateau rule: the mean adversary return of the last 5 rounds of 10 episodes improved by less than "
-                "2 % on the 5 before, after at least 10 rounds; budget 2,000 episodes)."]
+              + " (" + _br_rule(brs) + ")."]
+        late = _late_gain(brs)
+        if late is not None:
+            L += ["", "Is the budget enough? The mean adversary return of the last 20 rounds minus that of the 20 "
+                  f"before, over the {late['n']} best-response runs: {_fmt(late['mean'], late['ci95'])} "
+                  f"(first 20 rounds to last 20: {_fmt(late['total'], late['total_ci95'])}). A late gain "
+                  "whose interval excludes 0 means the attack had not plateaued."]
         if "best response" in rel:
             L += ["", f"![best response]({rel['best response']})"]
     L += [""]

@@ -403,10 +403,10 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
             if logger is not None:
                 logger.log_record("/attack/best_response", {"round": len(returns), "episodes": episodes,
                                                             "adversary_return": returns[-1]})
+            if episodes >= opts.max_episodes:
+                break  # the budget is spent: "budget" even if the plateau rule would also stop here
             if _plateaued(returns, opts):
                 reason = "plateau"
-                break
-            if episodes >= opts.max_episodes:
                 break
     finally:
         collector.shutdown()
