@@ -329,6 +329,17 @@ def part_plot_checks(args) -> None:
     print(f"wrote {path.relative_to(ROOT)}")
 
 
+_PLAYERS = ("agent_0", "agent_1", "adversary_0", "adversary_1")
+
+
+def _print_table(header: list[str], rows) -> None:
+    """A markdown table: the header, its rule, then one line per row of cells."""
+    print("| " + " | ".join(header) + " |")
+    print("|---" * len(header) + "|")
+    for cells in rows:
+        print("| " + " | ".join(cells) + " |")
+
+
 def part_markdown(args) -> None:
     """Print docs/rmaq.md's tables from the JSON records in ``--out`` (what the other parts wrote)."""
     out = Path(args.out)
@@ -339,56 +350,51 @@ def part_markdown(args) -> None:
 
     conv = load("converged")
     if conv:
-        print("| γ, ε (ṽ*) | seed | steps | wall s | CPU s | exact value (s0, s1) | Q-derived (s0, s1) | "
-              "gains: agent_0, agent_1, adversary_0, adversary_1 | max gain | value within tol, gain <= 0.5 |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
-        for r in conv["runs"]:
-            g = r["exploitability"]
-            print(f"| {r['gamma']}, {r['epsilon']:g} ({r['v_star']:g}) | {r['seed']} | {r['steps']} | {r['wall_seconds']:.1f} | "
-                  f"{r['cpu_seconds']:.1f} | {r['policy_value'][0]:.4f}, {r['policy_value'][1]:.4f} | "
-                  f"{r['q_value'][0]:.2f}, {r['q_value'][1]:.2f} | "
-                  + ", ".join(f"{g[k]:.4f}" for k in ("agent_0", "agent_1", "adversary_0", "adversary_1"))
-                  + f" | {r['max_exploitability']:.4f} | {'yes' if r['value_ok'] else 'NO'}, {'yes' if r['exploitability_ok'] else 'NO'} |")
+        _print_table(
+            ["γ, ε (ṽ*)", "seed", "steps", "wall s", "CPU s", "exact value (s0, s1)", "Q-derived (s0, s1)",
+             "gains: agent_0, agent_1, adversary_0, adversary_1", "max gain", "value within tol, gain <= 0.5"],
+            ([f"{r['gamma']}, {r['epsilon']:g} ({r['v_star']:g})", str(r["seed"]), str(r["steps"]),
+              f"{r['wall_seconds']:.1f}", f"{r['cpu_seconds']:.1f}",
+              f"{r['policy_value'][0]:.4f}, {r['policy_value'][1]:.4f}", f"{r['q_value'][0]:.2f}, {r['q_value'][1]:.2f}",
+              ", ".join(f"{r['exploitability'][k]:.4f}" for k in _PLAYERS), f"{r['max_exploitability']:.4f}",
+              f"{'yes' if r['value_ok'] else 'NO'}, {'yes' if r['exploitability_ok'] else 'NO'}"]
+             for r in conv["runs"]))
         print(f"\nall met: {conv['all_ok']}; {conv['machine']}; {conv['wall_seconds_total']:.0f} s in total\n")
     tab = load("table")
     if tab:
-        print("| seed | v(s0) | v(s1) | Q-derived (s0, s1) | certified gains: agent_0, agent_1, adversary_0, adversary_1 | "
-              "agents, deterministic search only | product, product_loss | CPU s | wall s |")
-        print("|---|---|---|---|---|---|---|---|---|")
-        for r in tab["runs"]:
-            g, d = r["exploitability"], r["exploitability_deterministic_search"]
-            pv = r["policy_value"]["agent_0"]
-            qv = r["q_value"]["agent_0"]
-            print(f"| {r['seed']} | {pv['s0']:.3f} | {pv['s1']:.3f} | {qv['s0']:.2f}, {qv['s1']:.2f} | "
-                  + ", ".join(f"{g[k]:.3f}" for k in ("agent_0", "agent_1", "adversary_0", "adversary_1"))
-                  + f" | {d['agent_0']:.3f}, {d['agent_1']:.3f} | {'yes' if r['team_policy_is_product'] else 'no'}, "
-                  f"{r['product_loss']:.3g} | {r['cpu_seconds']:.1f} | {r['wall_seconds']:.1f} |")
+        def table_row(r):
+            d, pv, qv = r["exploitability_deterministic_search"], r["policy_value"]["agent_0"], r["q_value"]["agent_0"]
+            return [str(r["seed"]), f"{pv['s0']:.3f}", f"{pv['s1']:.3f}", f"{qv['s0']:.2f}, {qv['s1']:.2f}",
+                    ", ".join(f"{r['exploitability'][k]:.3f}" for k in _PLAYERS), f"{d['agent_0']:.3f}, {d['agent_1']:.3f}",
+                    f"{'yes' if r['team_policy_is_product'] else 'no'}, {r['product_loss']:.3g}",
+                    f"{r['cpu_seconds']:.1f}", f"{r['wall_seconds']:.1f}"]
+
+        _print_table(["seed", "v(s0)", "v(s1)", "Q-derived (s0, s1)",
+                      "certified gains: agent_0, agent_1, adversary_0, adversary_1", "agents, deterministic search only",
+                      "product, product_loss", "CPU s", "wall s"], map(table_row, tab["runs"]))
         print(f"\n{tab['machine']}; {tab['wall_seconds_total']:.0f} s in total\n")
     fig = load("figure")
     if fig:
         names = list(dict.fromkeys(r["policy"] for r in fig["rows"]))
-        print("| p | " + " | ".join(names) + " |")
-        print("|---" * (len(names) + 1) + "|")
-        for p in sorted({r["p"] for r in fig["rows"]}):
-            cells = []
-            for n in names:
-                r = next(x for x in fig["rows"] if x["policy"] == n and x["p"] == p)
-                sm = "" if r["sampled_accumulated_mean"] is None else f" ({r['sampled_accumulated_mean']:.0f})"
-                cells.append(f"{r['accumulated']:.1f} / {r['discounted']:.2f}{sm}")
-            print(f"| {p:.1f} | " + " | ".join(cells) + " |")
+        def figure_cell(r):
+            sm = "" if r["sampled_accumulated_mean"] is None else f" ({r['sampled_accumulated_mean']:.0f})"
+            return f"{r['accumulated']:.1f} / {r['discounted']:.2f}{sm}"
+
+        _print_table(["p", *names], ([f"{p:.1f}"] + [figure_cell(next(x for x in fig["rows"] if x["policy"] == n
+                                                                      and x["p"] == p)) for n in names]
+                                     for p in sorted({r["p"] for r in fig["rows"]})))
         print(f"\nRE stopped at {fig['re_steps']} steps, max gain {max(fig['re_exploitability'].values()):.4f}; "
               f"paper-setting max gain {max(fig['paper_exploitability'].values()):.4f}; {fig['machine']}; "
               f"{fig['wall_seconds_total']:.0f} s in total\n")
     cv = load("convergence")
     if cv:
-        print("| steps | " + " | ".join(f"{r['label']}: exact value (s0, s1), Q-derived (s0, s1), max gain" for r in cv["runs"]) + " |")
-        print("|---" * (len(cv["runs"]) + 1) + "|")
-        for k, c0 in enumerate(cv["runs"][0]["checkpoints"]):
-            cells = []
-            for r in cv["runs"]:
-                c = r["checkpoints"][k]
-                cells.append(f"{c['policy_value'][0]:.3f}, {c['policy_value'][1]:.3f}; {c['q_value'][0]:.2f}, {c['q_value'][1]:.2f}; {c['max_gain']:.4f}")
-            print(f"| {c0['step']} | " + " | ".join(cells) + " |")
+        def checkpoint_cell(c):
+            return (f"{c['policy_value'][0]:.3f}, {c['policy_value'][1]:.3f}; {c['q_value'][0]:.2f}, "
+                    f"{c['q_value'][1]:.2f}; {c['max_gain']:.4f}")
+
+        _print_table(["steps", *(f"{r['label']}: exact value (s0, s1), Q-derived (s0, s1), max gain" for r in cv["runs"])],
+                     ([str(c0["step"])] + [checkpoint_cell(r["checkpoints"][k]) for r in cv["runs"]]
+                      for k, c0 in enumerate(cv["runs"][0]["checkpoints"])))
         print(f"\n{cv['machine']}; {cv['wall_seconds_total']:.0f} s in total\n")
 
 
