@@ -4,7 +4,7 @@ This script is executed INSIDE BenchMARL's own virtual environment (BenchMARL 1.
 torchrl 0.11, which cannot share an environment with torchrl_mgspa's torchrl 0.14), by
 ``benchmarks/peer_benchmarl.py``. It must not import torchrl_mgspa.
 
-The configuration mirrors issue 6 / REFERENCE.md section 6: VMAS simple_spread, 3 agents,
+The configuration is issue 6's workload (W1/W2): VMAS simple_spread, 3 agents,
 max_steps 25, 60 vectorised envs, 6000 frames per batch, batch 1024, 2x64 ReLU actor and
 critic, lr 0.01, gamma 0.95, polyak tau 0.01, replay buffer 1e6. Every other option keeps
 BenchMARL's own default (``base_experiment.yaml`` / ``maddpg.yaml``), recorded in the JSON.

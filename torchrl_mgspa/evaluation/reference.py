@@ -4,7 +4,7 @@ Trained toy-size runs often end with actions that barely depend on the observati
 perturbation can hurt such a policy. :func:`write_go_to_landmark_run` writes a run directory whose
 MADDPG actors are set by hand to "agent i moves towards landmark i" on simple_spread (cn), so the
 attacks of :mod:`torchrl_mgspa.evaluation.attacks` can be shown to bite (tests and
-benchmarks/attacks_crafted.py use it).
+tools/diagnostics/attacks_crafted.py use it).
 """
 
 from __future__ import annotations

@@ -8,9 +8,9 @@ shortened), and MADDPG (BenchMARL-equal work) and M3DDPG on VMAS CN (one actor s
 W1/W2).
 
 Examples:
-    PYTHONPATH=<old checkout> python benchmarks/bit_identity.py --out before.pt
-    python benchmarks/bit_identity.py --out after.pt
-    python benchmarks/bit_identity.py --compare before.pt after.pt
+    PYTHONPATH=<old checkout> python tools/perf/bit_identity.py --out before.pt
+    python tools/perf/bit_identity.py --out after.pt
+    python tools/perf/bit_identity.py --compare before.pt after.pt
 """
 
 from __future__ import annotations

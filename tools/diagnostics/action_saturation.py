@@ -1,6 +1,6 @@
 """How saturated are the trained actors? Fraction of action entries within 0.01 of the box bounds.
 
-    python benchmarks/action_saturation.py RUN_DIR [RUN_DIR ...]
+    python tools/diagnostics/action_saturation.py RUN_DIR [RUN_DIR ...]
 
 Feeds 256 standard-normal observations (the same for every run, seed 0) to each group's actor and
 prints, per run and group: the mean over entries of the action's std across observations (0 means

@@ -1,6 +1,6 @@
 """The worst-case attacks against a crafted, known-good policy (cooperative navigation).
 
-    python benchmarks/attacks_crafted.py --out /tmp/crafted --episodes 50 --br-episodes 300
+    python tools/diagnostics/attacks_crafted.py --out /tmp/crafted --episodes 50 --br-episodes 300
 
 Agent i of simple_spread moves towards landmark i (its action is a monotone function of the
 landmark's relative position in its observation), written into a real run's actor weights (as in

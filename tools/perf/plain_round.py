@@ -5,11 +5,14 @@ logging: shared 2×64 actor and centralised critic over 3 agents (CN: 18-d obser
 actions), batch 1024, one critic step (TD(0) target from target networks), one actor step with every
 agent's current action in the critic (BenchMARL's update), fused Adam, soft target update. It is not
 a second implementation of the package (no replay buffer, no exploration, random data); it only
-gives the number our `Trainer._gradient_round` is compared with in docs/performance.md.
+gives a floor to compare our round with (``step_costs.py``'s ``round`` at the same sizes: VMAS CN
+has 14-d observations and 2-d actions).
 
 Examples:
-    python benchmarks/plain_round.py
-    python benchmarks/plain_round.py --batch-size 8 --repeats 200
+    python tools/perf/plain_round.py
+    python tools/perf/plain_round.py --obs 14 --act 2
+    python tools/perf/step_costs.py --workload W1 --share-params --other-actions policy
+    python tools/perf/plain_round.py --batch-size 8 --repeats 200
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from step_costs import _median_ms  # noqa: E402  (the benchmarks' one timing helper)
+from step_costs import _median_ms  # noqa: E402  (the tools' one timing helper)
 
 __all__ = ["plain_round_ms", "main"]
 

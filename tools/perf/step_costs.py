@@ -1,8 +1,9 @@
 """Median cost of each part of one update round, on one collected minibatch (a profiling aid).
 
-Builds the :class:`~torchrl_mgspa.training.Trainer` of one of issue 6's workloads
+Builds the :class:`~torchrl_mgspa.training.Trainer` of one of the throughput workloads W1-W3
 (``benchmarks/throughput.py``'s ``workload_config``), collects a few batches into its replay buffer,
-then times, each ``--repeats`` times after a warm-up, and prints the medians in milliseconds:
+then times, each ``--repeats`` times after a warm-up, and prints the medians in milliseconds
+(with the optimiser steps one round makes, counted by torch's optimiser step hooks):
 
 * ``collect_batch``: one collector batch (env stepping with the exploring policy);
 * ``sample``: one ``buffer.sample()``;
@@ -15,13 +16,15 @@ then times, each ``--repeats`` times after a warm-up, and prints the medians in 
 * ``soft_update``: the target update;
 * ``round``: ``Trainer._gradient_round`` (critic step, ``iterations`` actor steps, soft update).
 
-Unlike ``throughput.py`` it runs no training loop; use it to compare two checkouts part by part
-(``PYTHONPATH=<checkout> python benchmarks/step_costs.py ...``, alternating).
+Unlike ``throughput.py`` it runs no training loop. ``critic_step`` and ``actor_step`` repeat what
+``Trainer._gradient_round`` does with the Trainer's own step methods; keep them in step with it.
+To compare two checkouts part by part, alternate runs with ``PYTHONPATH=<checkout>`` (its package
+is then the one timed).
 
 Examples:
-    python benchmarks/step_costs.py --workload W3 --algo maddpg
-    python benchmarks/step_costs.py --workload W2 --algo maddpg --share-params --other-actions policy --json
-    python benchmarks/step_costs.py --workload W3 --algo rmaac --set actor_reg=0
+    python tools/perf/step_costs.py --workload W3 --algo maddpg
+    python tools/perf/step_costs.py --workload W2 --algo maddpg --share-params --other-actions policy --json
+    python tools/perf/step_costs.py --workload W3 --algo rmaac --set actor_reg=0
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # throughput.py: the workloads
 
 __all__ = ["step_costs", "main"]
 
@@ -59,25 +62,11 @@ def step_costs(workload: str, algo: str, *, share_params: bool = False, other_ac
     import torch
 
     import throughput
+    from torchrl_mgspa.training.build import make_collector
+    from torchrl_mgspa.training.malloc import tune_malloc
     from torchrl_mgspa.training.trainer import Trainer
 
-    try:
-        from torchrl_mgspa.training.build import make_collector
-    except ImportError:  # an older checkout: its Trainer's collector
-        def make_collector(env, policy, *, frames_per_batch, device):
-            from torchrl.collectors import Collector
-            from torchrl.envs.utils import ExplorationType
-
-            return Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1, device=device,
-                             reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
-                             auto_register_policy_transforms=False)
-
-    try:
-        from torchrl_mgspa.training.malloc import tune_malloc
-    except ImportError:  # an older checkout
-        tune_malloc = None
-    if tune_malloc is not None:
-        tune_malloc()  # what Trainer.run() does first
+    tune_malloc()  # what Trainer.run() does first
     torch.set_num_threads(1)
     w = throughput.WORKLOADS[workload]
     per_batch = w["num_envs"] * throughput.MAX_STEPS
@@ -126,22 +115,18 @@ def step_costs(workload: str, algo: str, *, share_params: bool = False, other_ac
         out["round"] = _median_ms(lambda: trainer._gradient_round(sample), repeats=max(5, repeats // 2), warmup=3)
         # What one timed round contains: optimiser steps per parameter set, counted on one more round.
         counts: dict[str, int] = {}
-        step, joint = trainer._step, trainer._joint_step
 
-        def counted_step(name, loss, key):
-            counts[key] = counts.get(key, 0) + 1
-            return step(name, loss, key)
-
-        def counted_joint(name, loss, keys):
-            for key in keys:
+        def counter(key):
+            def hook(optimizer, args, kwargs):
                 counts[key] = counts.get(key, 0) + 1
-            return joint(name, loss, keys)
+            return hook
 
-        trainer._step, trainer._joint_step = counted_step, counted_joint
+        handles = [opt.register_step_post_hook(counter(key)) for key, opt in p.optimizers.items()]
         try:
             trainer._gradient_round(sample)
         finally:
-            trainer._step, trainer._joint_step = step, joint
+            for handle in handles:
+                handle.remove()
         out["optimizer_steps_per_round"] = counts
         trainer.logger.finish()
     return out

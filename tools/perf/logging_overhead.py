@@ -1,6 +1,6 @@
 """Cost of MCAP logging against a realistic per-episode training cost (target: < 2%).
 
-Until the training loop exists, this compares, per episode:
+It compares, per episode (against a stand-in for training, not the Trainer itself):
 
 * logging: building the ``/train/episode`` record from a 25-step rollout tensordict of simple_spread
   (3 agents, obs 18, with true and perturbed observations) + ``log_episode`` (which FLUSHES: closes
@@ -12,7 +12,7 @@ Until the training loop exists, this compares, per episode:
   random actions (``env.rollout(25)``) + one Adam step of a 2x64 MLP (18 -> 5) on a batch of 1024.
 
 Usage:
-    python benchmarks/logging_overhead.py [--episodes 300] [--repeats 5] [--json OUT]
+    python tools/perf/logging_overhead.py [--episodes 300] [--repeats 5] [--json OUT]
 
 Timings are medians over ``--repeats`` runs, one torch thread.
 """
