@@ -29,7 +29,7 @@ from torchrl_mgspa.bench.results import LABELS, _t975, collect_rows
 
 __all__ = ["AGENTS", "CLAIMS", "derived_rows", "interval", "paired_difference", "verdict", "write_core_report"]
 
-#: Agents per team of the core scenarios (REFERENCE.md §4; tests/test_core_report.py checks it against the envs).
+#: Agents per team of the core scenarios (tests/test_core_report.py checks it against the envs).
 AGENTS: dict[str, dict[str, int]] = {
     "cc": {"agent": 2}, "cn": {"agent": 3}, "pd": {"adversary": 1, "agent": 2}, "ka": {"adversary": 1, "agent": 1},
     "pp": {"adversary": 3, "agent": 1},

@@ -40,7 +40,7 @@ ALGO_VARIANTS: dict[str, dict[str, Any]] = {
 METHODS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg")
 #: Reference policies tested clean beside every trained one (``go-to-landmark`` on cn only).
 REFERENCES = ("untrained", "random-actions", "go-to-landmark")
-#: The paper's RMAAC scenarios (REFERENCE.md §4).
+#: The paper's RMAAC scenarios.
 SCENARIOS = ("cc", "cn", "pd", "ka", "pp", "pp+")
 #: The attacking run of the paper's "optimal" perturbation.
 ATTACKER_VARIANT = "rmaac-linear"

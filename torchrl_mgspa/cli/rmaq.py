@@ -18,7 +18,7 @@ GAMES = ("two-player",)
 FORMULATIONS = ("regret", "worst_state", "weighted", "per_state")
 STEP_SIZES = ("rescaled", "polynomial", "constant")
 EXPLORATIONS = ("balanced", "uniform")
-MAX_STEPS = 1_000_000  # about an hour of CPU at ~3 ms per step: anything larger is a typo
+MAX_STEPS = 1_000_000  # already about an hour of CPU: anything larger is a typo
 #: our defaults (the RE-returning setting) and the paper's (``--paper``)
 DEFAULTS = {"steps": 200_000, "step_size": "rescaled", "lr": 0.1, "exploration": "balanced", "explore": 1.0,
             "target_exploitability": 0.1}

@@ -120,14 +120,14 @@ def _make_mpe2(spec, *, num_envs, seed, max_steps, device, scenario_kwargs, vect
         from torchrl_mgspa.envs.mpe2_vec import MPE2VecEnv
 
         # Same specs, seeds and rollouts as the SerialEnv below (tests/test_mpe2_vec.py), without
-        # its ~1 ms per copy and step of wrapper overhead.
+        # its per-copy, per-step wrapper bookkeeping, which costs more than the mpe2 step itself.
         try:
             return MPE2VecEnv(module, num_envs=num_envs, max_steps=max_steps, seed=seed, device=device, **kwargs)
         except (AssertionError, TypeError) as err:
             # mpe2 checks its keyword values with bare asserts
             raise ValueError(f"invalid scenario keywords {kwargs} for {module.__name__}: {err}") from err
-    # SerialEnv, not ParallelEnv: on a 2-core machine the worker processes cost more than the
-    # ~1 ms a PettingZoo step takes, and process start-up adds seconds. Each copy gets seed + i.
+    # SerialEnv, not ParallelEnv: a PettingZoo step is too small to pay for the inter-process
+    # round trip of every step, and process start-up adds seconds. Each copy gets seed + i.
     fns = [
         functools.partial(_make_one_mpe2, module, kwargs, max_steps=max_steps,
                           seed=None if seed is None else seed + i, device=device)

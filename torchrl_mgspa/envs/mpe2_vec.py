@@ -2,7 +2,7 @@
 
 Written by hand because torchrl has no vectorised PettingZoo wrapper: the only batched path is a
 :class:`~torchrl.envs.SerialEnv` of :class:`~torchrl.envs.libs.pettingzoo.PettingZooWrapper` s, and
-on CN with 4 copies that adds about 1 ms per copy and step on top of the ~0.3 ms mpe2 itself takes
+on CN that wrapper bookkeeping costs several times the step mpe2 itself takes
 (per-agent ``spec.encode`` and ``torch.tensor`` calls, a deepcopy of every observation dict for
 action masks mpe2 does not have, one TensorDict per copy, then SerialEnv's buffer copies). Here the
 copies' outputs are written into a few numpy arrays per step and wrapped once as tensors.

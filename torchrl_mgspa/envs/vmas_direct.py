@@ -2,9 +2,8 @@
 
 VmasWrapper's step builds one TensorDict per agent, stacks them lazily, densifies the stack and
 wraps it in another TensorDict, and reads ``continuous_actions`` / ``n_agents`` through
-``EnvBase.__getattr__``, which lists ``dir()`` of the module on every look-up. On VMAS CN with 60
-envs that is about a third of a step (``python benchmarks/micro_costs.py vmas``: raw VMAS step
-≈ 1.5 ms, VmasWrapper.step ≈ 2.2 ms), and W1's collector makes 2000 of them. This subclass steps
+``EnvBase.__getattr__``, which lists ``dir()`` of the module on every look-up. For small
+scenarios such as CN that bookkeeping is a large share of every step. This subclass steps
 the same VMAS env with the same actions and writes the same entries (each group's observations and
 rewards stacked along the agent dimension in one ``torch.stack``, the root ``done`` and a cloned
 ``terminated``, the agents' infos as VmasWrapper stacks them), all of it looked up once at
@@ -17,9 +16,8 @@ is VmasWrapper's. tests/test_vmas_direct.py compares it with VmasWrapper entry b
 The VMAS step itself runs under a torch-only copy of VMAS's random-state isolation where that is the
 same thing (:func:`_lean_step_fn`). ``Environment.step`` is wrapped in VMAS's ``local_seed``,
 which on every call saves the global torch, numpy AND Python random states, swaps VMAS's own in,
-and swaps back afterwards: about 0.17 ms of a 1.0 ms CN step here (``python
-benchmarks/micro_costs.py vmas``: "VMAS local_seed alone"; ``np.random.get_state`` alone ≈ 30 µs),
-a tenth of a W1 collector batch. Neither VMAS's
+and swaps back afterwards; the numpy and Python halves copy each generator's whole state twice
+a step, a noticeable part of a small scenario's step. Neither VMAS's
 simulator nor its MPE scenarios (nor this package's sized push) draw from numpy or Python's
 ``random`` while stepping, so for them the numpy and Python halves of that swap restore exactly
 what they saved; the torch half is kept as VMAS does it. Any other scenario steps through VMAS's own

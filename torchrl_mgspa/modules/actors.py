@@ -43,8 +43,8 @@ def _activate(act: nn.Module, h: torch.Tensor, owned: bool) -> torch.Tensor:
     would have to copy back into its base) and ``act`` is a ReLU or a Tanh.
 
     Why: at a gradient step's sizes ((3, 1024, 64) floats, larger than the core's L2 cache) an
-    out-of-place activation writes a second tensor that must first be fetched; in place, an update
-    round costs 2-4 % less (``benchmarks/switches.py inplace-act``, docs/performance.md). ReLU's and
+    out-of-place activation writes a second tensor that must first be fetched, in place it rewrites
+    one that is still in the cache (docs/performance.md has the measured gain). ReLU's and
     Tanh's backward read their output, which autograd keeps for relu_/tanh_ as for relu/tanh: the
     same numbers either way.
     """
@@ -64,7 +64,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
     same maths as its parent, so checkpoints and functional parameter swaps (``to_module``) work
     unchanged. vmap re-enters the functional machinery for every call, which on a 2×64 network
     costs more than the arithmetic; ``baddbmm`` over the agent dimension does the same products
-    in one kernel per layer (docs/performance.md has the profile). An input that is the SAME for
+    in one kernel per layer. An input that is the SAME for
     every agent (an ``expand`` along the agent dimension, stride 0 — a centralised critic's joint
     vector) runs the first layer as a single ``(B, D) @ (D, n·out)`` matmul.
 

@@ -19,8 +19,9 @@ __all__ = ["MatrixGameSolution", "MatrixGameSolver", "solve_matrix_game"]
 
 # HiGHS itself, through its pybind11 bindings: the public ``highspy`` package when installed, else
 # the copy scipy ships (the same module, which ``linprog(method="highs")`` drives). For these tiny
-# LPs (about 8 x 16) ``linprog`` spends ~80% of its ~3 ms validating options; the direct call takes
-# ~0.6 ms, which is what makes a 7500-step run take seconds. Any failure falls back to ``linprog``.
+# LPs (about 8 x 16) ``linprog`` spends most of its time validating its options, not solving; the
+# direct call skips that, which is what makes a 7500-step run take seconds. Any failure falls back
+# to ``linprog``.
 try:  # pragma: no cover - depends on the environment
     import highspy as _HIGHS_MOD  # type: ignore[import-not-found]
 

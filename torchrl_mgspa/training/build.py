@@ -119,9 +119,9 @@ def make_collector(env: EnvBase, policy: TensorDictModuleBase, *, frames_per_bat
     (a batch is whole episodes), exploration on, endless (``total_frames=-1``; the caller stops).
 
     ``device`` is given explicitly: without it the collector's policy device is None against the
-    env's "cpu" and the whole carrier is cast to cpu at every step (~1-3 ms per mpe2 batch).
+    env's "cpu" and the whole carrier is cast to cpu at every step (a copy of every entry).
     ``track_traj_ids=False``: nothing here reads ``("collector", "traj_ids")`` (a batch is whole
-    episodes, rows are envs), and updating them costs ~4 ms per 60-env VMAS batch (~6 %).
+    episodes, rows are envs), so updating them at every step would be work for nothing.
     """
     return Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1, device=device,
                      reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
@@ -181,7 +181,7 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
     loss = _make_loss(config, actors, critics, adversaries, psets)
     loss.make_value_estimator(gamma=config.gamma)
     # fused=True: one kernel for all parameters instead of a Python loop over them (the same Adam
-    # update; about 4x cheaper per step for these small networks, docs/performance.md).
+    # update; for these small networks the loop, not the arithmetic, is most of a step).
     fused = {"fused": True} if torch.device(config.device).type in ("cpu", "cuda") else {}
     optimizers = {
         "critic": torch.optim.Adam(list(loss.critic_parameters()), lr=config.lr, **fused),

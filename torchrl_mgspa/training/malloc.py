@@ -22,8 +22,8 @@ def tune_malloc(*, mmap_threshold: int = 256 * 2**20, trim_threshold: int = 1 * 
     0.1-1 MB. Above glibc's mmap threshold each one is a fresh ``mmap`` whose pages fault in on first
     touch and go back to the OS on ``free``, so an elementwise op such as a ReLU costs several times
     its arithmetic. With the thresholds raised, freed blocks stay in the heap and are reused. The
-    same advice as torch's CPU performance guide (jemalloc / tcmalloc), without a dependency:
-    measured ~15 % off an update round of the paper's protocol (docs/performance.md).
+    same advice as torch's CPU performance guide (jemalloc / tcmalloc), without a dependency
+    (docs/performance.md has its measured gain).
 
     Applies to allocations made after the call; a no-op (None) off glibc or when
     ``TORCHRL_MGSPA_NO_MALLOC_TUNING`` is set. Memory freed by the process is then kept for reuse

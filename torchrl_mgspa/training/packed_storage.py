@@ -25,7 +25,6 @@ class RowPackedTensorStorage(LazyTensorStorage):
     same entries, same writes and reads (torchrl's own ``set`` / ``get`` index the views), so a
     buffer over it samples exactly what one over LazyTensorStorage samples
     (tests/test_packed_storage.py); ``state_dict`` / ``load_state_dict`` are LazyTensorStorage's.
-    ``python benchmarks/switches.py packed-storage`` times a sample either way.
 
     Only a single-dimensional tensordict storage is packed; anything else (tensors, pytrees,
     ``ndim > 1``, shared or consolidated storages) is initialised as LazyTensorStorage does.
