@@ -86,11 +86,15 @@ def bench_logging(episodes: int, repeats: int) -> dict:
 
 
 def bench_training(episodes: int, repeats: int) -> dict:
-    from mpe2 import simple_spread_v3
+    import importlib
+
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
     from torchrl.modules import MLP
 
-    env = PettingZooWrapper(simple_spread_v3.parallel_env(continuous_actions=True, max_cycles=25, N=3))
+    from torchrl_mgspa.envs.scenarios import SCENARIOS
+
+    simple_spread = importlib.import_module(SCENARIOS["cn"].mpe2_module_path)  # the installed mpe2's version
+    env = PettingZooWrapper(simple_spread.parallel_env(continuous_actions=True, max_cycles=25, N=3))
     env.set_seed(0)
     net = MLP(in_features=18, out_features=5, num_cells=[64, 64])
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
