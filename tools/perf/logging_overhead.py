@@ -1,6 +1,6 @@
 """Cost of MCAP logging against a realistic per-episode training cost (target: < 2%).
 
-Until the training loop exists, this compares, per episode:
+It compares, per episode (against a stand-in for training, not the Trainer itself):
 
 * logging: building the ``/train/episode`` record from a 25-step rollout tensordict of simple_spread
   (3 agents, obs 18, with true and perturbed observations) + ``log_episode`` (which FLUSHES: closes
@@ -12,7 +12,7 @@ Until the training loop exists, this compares, per episode:
   random actions (``env.rollout(25)``) + one Adam step of a 2x64 MLP (18 -> 5) on a batch of 1024.
 
 Usage:
-    python benchmarks/logging_overhead.py [--episodes 300] [--repeats 5] [--json OUT]
+    python tools/perf/logging_overhead.py [--episodes 300] [--repeats 5] [--json OUT]
 
 Timings are medians over ``--repeats`` runs, one torch thread.
 """
@@ -86,11 +86,15 @@ def bench_logging(episodes: int, repeats: int) -> dict:
 
 
 def bench_training(episodes: int, repeats: int) -> dict:
-    from mpe2 import simple_spread_v3
+    import importlib
+
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
     from torchrl.modules import MLP
 
-    env = PettingZooWrapper(simple_spread_v3.parallel_env(continuous_actions=True, max_cycles=25, N=3))
+    from torchrl_mgspa.envs.scenarios import SCENARIOS
+
+    simple_spread = importlib.import_module(SCENARIOS["cn"].mpe2_module_path)  # the installed mpe2's version
+    env = PettingZooWrapper(simple_spread.parallel_env(continuous_actions=True, max_cycles=25, N=3))
     env.set_seed(0)
     net = MLP(in_features=18, out_features=5, num_cells=[64, 64])
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
