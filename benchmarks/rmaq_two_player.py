@@ -396,6 +396,23 @@ def part_markdown(args) -> None:
                      ([str(c0["step"])] + [checkpoint_cell(r["checkpoints"][k]) for r in cv["runs"]]
                       for k, c0 in enumerate(cv["runs"][0]["checkpoints"])))
         print(f"\n{cv['machine']}; {cv['wall_seconds_total']:.0f} s in total\n")
+    form = load("formulations")
+    if form:
+        # The regret rows are the paper-setting table's first seeds: the same runs, not rerun here.
+        blocks = [("regret (default)", (tab or {}).get("runs", [])[:len(form["worst_state"]["runs"])])]
+        blocks += [(f, form[f]["runs"]) for f in ("worst_state", "weighted", "per_state")]
+
+        def formulation_row(name, r):
+            pv, qv = r["policy_value"]["agent_0"], r["q_value"]["agent_0"]
+            gain = ("n/a (not an MG-SPA policy)" if r["exploitability_deterministic_search"] is None
+                    else f"{max(r['exploitability'].values()):.2f}")
+            return [name, str(r["seed"]), f"{pv['s0']:.3f}, {pv['s1']:.3f}", f"{qv['s0']:.2f}, {qv['s1']:.2f}", gain,
+                    f"{r['cpu_seconds']:.1f}"]
+
+        _print_table(["formulation", "seed", "exact value (s0, s1)", "Q-derived value (s0, s1)",
+                      "largest certified best-response gain", "CPU s"],
+                     (formulation_row(name, r) for name, runs in blocks for r in runs))
+        print(f"\n{form['machine']}; {form['wall_seconds_total']:.0f} s in total\n")
 
 
 def main() -> None:
