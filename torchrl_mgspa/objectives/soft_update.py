@@ -13,8 +13,8 @@ class FlatSoftUpdate(SoftUpdate):
     ``target ← (1 − τ)·target + τ·source``, applied by one ``torch._foreach_lerp_`` over flat lists.
 
     torchrl's ``step()`` walks its source/target tensordicts and calls ``lerp_`` per module through
-    tensordict's nested apply; for the 2×64 networks here that bookkeeping costs more than the
-    arithmetic (about 0.4 ms per update round on this machine's CPU, docs/performance.md). The lists
+    tensordict's nested apply; for networks as small as the paper's (2×64) that bookkeeping costs more
+    than the arithmetic itself. The lists
     are the leaves of the very tensordicts torchrl built in ``init_()``, taken once: as with torchrl's
     own updater, moving the loss to another device afterwards needs a new updater.
 
