@@ -112,7 +112,7 @@ def step_costs(workload: str, algo: str, *, share_params: bool = False, other_ac
         def actor_step(batch=None):
             batch = sample if batch is None else batch
             if simultaneous:
-                actor, _, _ = p.loss.loss_actor_and_adversary(batch)
+                actor, _ = p.loss.loss_actor_and_adversary(batch)
                 trainer._joint_step("loss_actor", actor, ("actor", "adversary"))
             else:
                 actor, _ = p.loss.loss_actor(batch)

@@ -54,7 +54,7 @@ def test_joint_rmaac_step_gives_the_penalty_to_actors_only():
     reg, plain = _losses(1.0)["rmaac"], _losses(0.0)["rmaac"]
     grads = {}
     for name, loss in (("reg", reg), ("plain", plain)):
-        la, _, _ = loss.loss_actor_and_adversary(batch)
+        la, _ = loss.loss_actor_and_adversary(batch)
         la.backward()
         grads[name] = {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None}
     adv = [n for n in grads["reg"] if n.startswith("adversary_network_params")]

@@ -48,7 +48,7 @@ def _losses_and_grads(loss, td):
     terms = [value, actor]
     if isinstance(loss, RMAACLoss):
         adv, _ = loss.loss_adversary(td)
-        joint, _, _ = loss.loss_actor_and_adversary(td)
+        joint, _ = loss.loss_actor_and_adversary(td)
         terms += [adv, joint]
         names += ["loss_adversary", "joint"]
     params = [p for p in loss.parameters() if p.requires_grad]
@@ -266,7 +266,7 @@ def test_rmaac_diagnostics_off_changes_only_the_metadata():
     loss.loss_adversary(td, diagnostics=False)
     results = {}
     for diagnostics in (True, False):
-        joint, adv_logged, meta = loss.loss_actor_and_adversary(td, diagnostics=diagnostics)
+        joint, meta = loss.loss_actor_and_adversary(td, diagnostics=diagnostics)
         adv, adv_meta = loss.loss_adversary(td, diagnostics=diagnostics)
         grads = torch.autograd.grad(joint + adv, params, allow_unused=True)
         results[diagnostics] = (joint.detach(), adv.detach(), [g for g in grads if g is not None], meta, adv_meta)

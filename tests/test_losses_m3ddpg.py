@@ -94,7 +94,7 @@ def test_minimax_step_is_used_in_the_target_value():
     td = random_batch(MIXED, 16)
     y3, y0 = m3.value_targets(td), ma.value_targets(td)
     nxt = td["next"]
-    next_actions = m3._actions(m3.target_actor_network_params, nxt)
+    next_actions, _ = m3._actions(m3.target_actor_network_params, nxt)
     joint = {(h, "action"): a for h, a in next_actions.items()}
     for g in MIXED:
         moved = m3.minimax_actions(g, nxt, joint, target=True)
@@ -111,7 +111,7 @@ def test_minimax_step_is_used_in_the_actor_loss():
     # The attack lowers every q_i, so the actor loss −Σ q_i goes up ...
     assert l3 > l0
     # ... by the value drop of the attacked joint actions built independently here.
-    own = ma._actions(ma.actor_network_params, td)
+    own, _ = ma._actions(ma.actor_network_params, td)
     params = ma.value_network_params.detach()
     expected = 0.0
     for g, s in MIXED.items():
@@ -173,9 +173,13 @@ def test_bad_options_are_rejected():
 
 def _losses_and_grads(loss, td, which):
     loss.zero_grad(set_to_none=True)
-    value, _ = loss.loss_value(td) if which == "value" else loss.loss_actor(td)
+    value, meta = loss.loss_value(td) if which == "value" else loss.loss_actor(td)
     value.backward()
-    return value.detach(), {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None}
+    return value.detach(), {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None}, meta
+
+
+def _closed_form_counts(metas):
+    return {name: sum(m.get(f"closed_form_{name}", 0) for m in metas) for name in ("samples", "recomputed")}
 
 
 @pytest.mark.parametrize("share", [False, True])
@@ -194,9 +198,12 @@ def test_closed_form_equals_the_generic_form(share, eps):
     td = random_batch(MIXED, 64)
     opt_fast = torch.optim.SGD(fast.actor_parameters(), lr=0.5)
     opt_slow = torch.optim.SGD(slow.actor_parameters(), lr=0.5)
+    fast_metas, slow_metas = [], []
     for which in ("value", "actor", "actor", "actor"):
-        lf, gf = _losses_and_grads(fast, td, which)
-        ls, gs = _losses_and_grads(slow, td, which)
+        lf, gf, mf = _losses_and_grads(fast, td, which)
+        ls, gs, ms = _losses_and_grads(slow, td, which)
+        fast_metas.append(mf)
+        slow_metas.append(ms)
         torch.testing.assert_close(lf, ls, rtol=1e-5, atol=1e-6)
         assert set(gf) == set(gs) and gf
         for k in gf:
@@ -204,13 +211,13 @@ def test_closed_form_equals_the_generic_form(share, eps):
         if which == "actor":  # the actors move: the next step sees new own actions on the same batch
             opt_fast.step()
             opt_slow.step()
-    counts = fast.closed_form_counts
+    counts = _closed_form_counts(fast_metas)
     assert counts["samples"] == 64 * 2 * 4  # 2 groups, 4 calls: every evaluation took the closed form
     if eps[0] == 1.0:
         assert counts["recomputed"] == counts["samples"]  # large steps cross activation boundaries
     else:
         assert 0 < counts["recomputed"] < counts["samples"]  # both branches ran
-    assert slow.closed_form_counts["samples"] == 0
+    assert _closed_form_counts(slow_metas)["samples"] == 0
 
 
 def test_closed_form_falls_back_for_a_critic_that_is_not_piecewise_linear():
@@ -222,6 +229,7 @@ def test_closed_form_falls_back_for_a_critic_that_is_not_piecewise_linear():
                       epsilon_team=EPS_TEAM, closed_form=False)
     slow.load_state_dict(fast.state_dict())
     td = random_batch(MIXED, 16)
-    torch.testing.assert_close(fast.loss_actor(td)[0], slow.loss_actor(td)[0])
-    torch.testing.assert_close(fast.loss_value(td)[0], slow.loss_value(td)[0])
-    assert fast.closed_form_counts["samples"] == 0
+    (la_fast, meta_actor), (lv_fast, meta_value) = fast.loss_actor(td), fast.loss_value(td)
+    torch.testing.assert_close(la_fast, slow.loss_actor(td)[0])
+    torch.testing.assert_close(lv_fast, slow.loss_value(td)[0])
+    assert _closed_form_counts([meta_actor, meta_value])["samples"] == 0

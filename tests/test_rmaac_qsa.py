@@ -135,10 +135,10 @@ def test_joint_step_gives_actor_and_adversary_their_own_gradients(actor_reg, act
         g_adv = torch.autograd.grad(lb, adv_p)
         for p in actor_p + adv_p + critic_p:
             p.grad = None
-        joint_actor, joint_adv, _ = loss.loss_actor_and_adversary(td)
+        joint_actor, joint_meta = loss.loss_actor_and_adversary(td)
         joint_actor.backward()
         torch.testing.assert_close(joint_actor.detach(), la.detach())
-        torch.testing.assert_close(joint_adv, lb.detach())
+        torch.testing.assert_close(joint_meta["loss_adversary"], lb.detach())
         for g, p in zip(g_actor, actor_p):
             torch.testing.assert_close(p.grad, g, rtol=1e-4, atol=1e-6)
         for g, p in zip(g_adv, adv_p):

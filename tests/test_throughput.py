@@ -158,10 +158,10 @@ def test_rmaac_joint_step_gives_each_loss_its_own_gradient(reg, actor_reg, activ
     g_actor = torch.autograd.grad(la, actor_p)
     lb, _ = loss.loss_adversary(batch)
     g_adv = torch.autograd.grad(lb, adv_p)
-    joint_actor, joint_adv, _ = loss.loss_actor_and_adversary(batch)
+    joint_actor, joint_meta = loss.loss_actor_and_adversary(batch)
     joint_actor.backward()
     torch.testing.assert_close(joint_actor.detach(), la.detach())
-    torch.testing.assert_close(joint_adv, lb.detach())
+    torch.testing.assert_close(joint_meta["loss_adversary"], lb.detach())
     for g, p in zip(g_actor, actor_p):
         torch.testing.assert_close(p.grad, g)
     for g, p in zip(g_adv, adv_p):
@@ -285,7 +285,7 @@ def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
             return out
 
     def by_copy():
-        out = loss._actions(loss.target_actor_network_params, batch)
+        out, _ = loss._actions(loss.target_actor_network_params, batch)
         out["q"] = loss._q(loss.target_value_network_params, "agent", batch, {})
         return out
 

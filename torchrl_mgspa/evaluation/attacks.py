@@ -79,23 +79,22 @@ def critic_value(loss, s: Mapping[str, torch.Tensor], a: Mapping[str, torch.Tens
     ``(*B, n_g, d)``. The critics' parameters are used detached: nothing accumulates in them.
     """
     params = loss.value_network_params.detach()
-    keys = loss.tensor_keys
     total = 0.0
     for g in loss.groups:
         n_g = s[g].shape[-2]
         batch = s[g].shape[:-2]
         td = TensorDict({}, batch_size=batch)
         for h in loss.groups:
-            td.set((h, keys.true_observation), s[h].detach())
+            td.set(loss.group_key(h, "true_observation"), s[h].detach())
             rows_a = as_rows(a[h].detach(), n_g)
-            td.set((h, keys.action), replace_own(rows_a, a[h]) if h == g else rows_a)
+            td.set(loss.group_key(h, "action"), replace_own(rows_a, a[h]) if h == g else rows_a)
             if b is not None:
                 rows_b = as_rows(b[h].detach(), n_g)
-                td.set((h, keys.perturbation), replace_own(rows_b, b[h]) if h == g else rows_b)
+                td.set(loss.group_key(h, "perturbation"), replace_own(rows_b, b[h]) if h == g else rows_b)
         critic = loss.value_network[g]
         with params.to_module(loss.value_network, preserve_module_state=False):
             critic(td)
-        total = total + td.get((g, keys.state_action_value)).sum()
+        total = total + td.get(loss.group_key(g, "state_action_value")).sum()
     return total
 
 

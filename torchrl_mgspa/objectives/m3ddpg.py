@@ -70,7 +70,13 @@ class M3DDPGLoss(MADDPGLoss):
             it does not certify are evaluated at a + Δ directly. So the minimax step costs one
             hand-written input gradient instead of a critic forward and backward, with the same
             values and gradients up to float rounding (tests/test_losses_m3ddpg.py). Critics that
-            are not fused Linear/ReLU stacks take the generic form.
+            are not fused Linear/ReLU stacks take the generic form. The metadata of ``loss_value``
+            and ``loss_actor`` count the samples evaluated in closed form (``closed_form_samples``)
+            and those of them re-evaluated at the attacked point (``closed_form_recomputed``).
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` over the batch (agents and groups
+            are always summed).
+        delay_actor: must be True (target actors π'), as for :class:`~torchrl_mgspa.objectives.MADDPGLoss`.
+        delay_value: must be True (target critics q').
 
     Per-step call pattern: the same as :class:`~torchrl_mgspa.objectives.MADDPGLoss`
     (``loss_value``, then ``iterations`` × ``loss_actor``, then ``SoftUpdate.step()``).
@@ -101,13 +107,15 @@ class M3DDPGLoss(MADDPGLoss):
         loss_function: str = "l2",
         actor_reg: float = 1e-3,
         closed_form: bool = True,
+        reduction: str = "mean",
+        delay_actor: bool = True,
+        delay_value: bool = True,
     ) -> None:
         if not isinstance(closed_form, bool):
             raise ValueError(f"closed_form must be True or False, got {closed_form!r}")
-        super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg)
+        super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg, reduction=reduction,
+                         delay_actor=delay_actor, delay_value=delay_value)
         self.closed_form = closed_form
-        #: samples evaluated in closed form / of them re-evaluated at the attacked point (not certified)
-        self.closed_form_counts = {"samples": 0, "recomputed": 0}
         self.epsilon_opponent = _check_eps(epsilon_opponent, "epsilon_opponent")
         self.epsilon_team = _check_eps(epsilon_team, "epsilon_team")
         if teams is None:
@@ -149,7 +157,7 @@ class M3DDPGLoss(MADDPGLoss):
         params = self.target_value_network_params if target else self._cached_detached_value_params
         nb = src.batch_dims
         groups_of = self._action_key_groups()
-        own = actions[self._gk(g, self.tensor_keys.action)]
+        own = actions[self._gk(g, "action")]
         n_g = own.shape[-2] if own.ndim == nb + 2 else own.shape[-3]
         rows = {key: (as_rows(a, n_g) if a.ndim == nb + 2 else a).detach().clone().requires_grad_(True) for key, a in actions.items()}
         with torch.enable_grad():
@@ -173,14 +181,16 @@ class M3DDPGLoss(MADDPGLoss):
         *,
         target: bool,
         own: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor | None] | None:
+    ) -> tuple[torch.Tensor, torch.Tensor | None, dict[str, int]] | None:
         """Critic g's value at the minimax joint actions of :meth:`minimax_actions`, in closed form.
 
         ``actions``: every group's action key -> ``(*B, n_h, d)``, the same joint action for every
         row; with ``own`` ``(*B, n_g, d)`` (the actor loss), row i's own slot holds ``own[..., i, :]``
-        instead. Returns ``(q, g_own)``: q ``(*B, n_g, 1)`` at the attacked actions and (with
-        ``own``) row i's gradient with respect to its own action there, ``(*B, n_g, d)``; no graph.
-        None where the closed form does not apply (the caller then takes the generic path).
+        instead. Returns ``(q, g_own, counts)``: q ``(*B, n_g, 1)`` at the attacked actions, (with
+        ``own``) row i's gradient with respect to its own action there, ``(*B, n_g, d)``, no graph,
+        and the counts of samples (``closed_form_samples``) and of those re-evaluated at the attacked
+        point (``closed_form_recomputed``). None where the closed form does not apply (the caller
+        then takes the generic path).
         """
         if not self.closed_form:
             return None
@@ -194,7 +204,7 @@ class M3DDPGLoss(MADDPGLoss):
         keys = list(groups_of)
         if [unravel_key(k) for k in critic.in_keys[len(critic.static_keys):]] != keys:
             return None
-        own_key = unravel_key(self._gk(g, self.tensor_keys.action))
+        own_key = unravel_key(self._gk(g, "action"))
         if own is not None and not critic.supports_own_slots([own_key]):
             return None
         batch, n_g = tuple(src.batch_size), critic.n_agents
@@ -202,7 +212,7 @@ class M3DDPGLoss(MADDPGLoss):
         shapes = {k: critic.in_shapes[k] for k in keys}
         with ctx, torch.no_grad():
             # Agent-major (n_g, B, ·) throughout: the layout of the per-agent matmuls (FusedMultiAgentMLP.relu_pass).
-            td = TensorDict({k: src.get(k) for k in critic.static_keys}, batch_size=src.batch_size, device=src.device)
+            td = TensorDict({k: self._entry(src, k, f"the critic of group {g!r}") for k in critic.static_keys}, batch_size=src.batch_size, device=src.device)
             for k in keys:
                 td.set(k, actions[k])
 
@@ -242,11 +252,11 @@ class M3DDPGLoss(MADDPGLoss):
             g_own = own_slots(grad) if own is not None else None
             # ‖Δ‖ of row i is at most √Σ_j ε_j² (each block is a unit direction times ε_j, or 0).
             certified = net.certify_affine(relu, step_sq.sqrt().unsqueeze(-1), start, stop).all(0)  # (B,)
-            self.closed_form_counts["samples"] += certified.numel()
+            counts = {"closed_form_samples": certified.numel(), "closed_form_recomputed": 0}
             if not bool(certified.all()):
                 # Near an activation boundary: evaluate those samples at the attacked point itself.
                 idx = (~certified).nonzero().squeeze(-1)
-                self.closed_form_counts["recomputed"] += idx.numel()
+                counts["closed_form_recomputed"] = idx.numel()
                 moved = net.first_layer_block(delta.index_select(0, idx), start, stop, bias=False, agent_major=True)
                 exact = net.relu_pass(pre.index_select(1, idx) + moved, with_grad=own is not None, with_min_abs=False)
                 q = q.index_copy(0, idx, exact.value.transpose(0, 1))
@@ -256,7 +266,7 @@ class M3DDPGLoss(MADDPGLoss):
             q = q.reshape(*batch, n_g, 1)
             if g_own is not None:
                 g_own = g_own.reshape(*batch, n_g, g_own.shape[-1])
-        return q, g_own
+        return q, g_own, counts
 
     def _step_sq(self, g: str, h: str, n_g: int, n_h: int, like: torch.Tensor) -> torch.Tensor:
         """``Σ_j ε_j²`` over group h's agents j for every critic row of group g, ``(n_g,)``; cached as
@@ -278,18 +288,18 @@ class M3DDPGLoss(MADDPGLoss):
     def _next_value(self, g, nxt, joint):
         keys = self._action_key_groups()
         res = self._closed_form_attack(g, nxt, {k: joint[k] for k in keys}, target=True)
-        return super()._next_value(g, nxt, joint) if res is None else res[0]
+        return super()._next_value(g, nxt, joint) if res is None else (res[0], res[2])
 
     def _actor_value(self, g, tensordict, own, current):
         keys = self._action_key_groups()
-        res = self._closed_form_attack(g, tensordict, {k: tensordict.get(k) for k in keys}, target=False,
-                                       own=own.detach())
+        res = self._closed_form_attack(g, tensordict, {k: self._entry(tensordict, k, f"the critic of group {g!r}")
+                                                       for k in keys}, target=False, own=own.detach())
         if res is None:
             return super()._actor_value(g, tensordict, own, current)
-        q, g_own = res
+        q, g_own, counts = res
         # q(s, a*) in value, ∂q_i/∂a_i at a* as the gradient into a_i = π_i(o_i): the same value and
         # actor gradient as back-propagating through the critic at a*, which is what the generic form does.
-        return q + ((own - own.detach()) * g_own).sum(-1, keepdim=True)
+        return q + ((own - own.detach()) * g_own).sum(-1, keepdim=True), counts
 
     def _target_inputs(self, g, nxt, joint):
         moved = self.minimax_actions(g, nxt, {k: joint[k] for k in self._action_key_groups()}, target=True)
@@ -297,8 +307,8 @@ class M3DDPGLoss(MADDPGLoss):
 
     def _actor_action_inputs(self, g, tensordict, own, current=None):
         keys = self._action_key_groups()
-        own_key = self._gk(g, self.tensor_keys.action)
-        base = {k: tensordict.get(k) for k in keys}
+        own_key = self._gk(g, "action")
+        base = {k: self._entry(tensordict, k, f"the critic of group {g!r}") for k in keys}
         # The attack is computed at a_i = π_i(o_i) (Li et al. eq. 11), then a_i is put back with its gradient.
         base[own_key] = replace_own(as_rows(base[own_key], own.shape[-2]), own.detach())
         moved = self.minimax_actions(g, tensordict, base)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
@@ -59,6 +59,11 @@ class MADDPGLoss(MultiGroupLoss):
             ∂q_i/∂a_i), which is what torchrl's DDPG loss and BenchMARL's MADDPG do. With a
             shared-parameter critic (``make_critics(..., share_params=True)``) every agent's row is
             then the same joint vector, so the critic runs once per sample instead of once per agent.
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` over the batch; agents and groups
+            are always summed (:class:`~torchrl_mgspa.objectives.common.MultiGroupLoss`).
+        delay_actor: accepted for torchrl's DDPG signature; must be True (the target value uses the
+            target actors π').
+        delay_value: accepted for torchrl's DDPG signature; must be True (target critics q').
 
     Per-step call pattern (the paper's Algorithm: one critic step, then K "iteration steps" of the
     actors, then the soft target update)::
@@ -74,8 +79,12 @@ class MADDPGLoss(MultiGroupLoss):
             la, _ = loss.loss_actor(batch); actor_opt.zero_grad(); la.backward(); actor_opt.step()
         updater.step()
 
-    ``loss(batch)`` computes both and returns a TensorDict with ``loss_value``, ``loss_actor`` and
-    detached diagnostics (``pred_value``, ``target_value``, ``td_error`` overall and per group).
+    ``loss(batch)`` computes both and returns a TensorDict with exactly ``loss.out_keys``:
+    ``loss_actor``, ``loss_value``, the detached diagnostics ``pred_value``, ``target_value`` and
+    ``td_error`` (the mean squared TD error) over all groups, and per group ``(g, "pred_value")``,
+    ``(g, "target_value")``, ``(g, "td_error")`` and ``(g, "actor_value")``; ``select_out_keys``
+    narrows it as for any torchrl loss. ``loss_value`` also writes the per-sample priority into the
+    sample (``tensor_keys.priority``, see :class:`~torchrl_mgspa.objectives.common.MultiGroupLoss`).
 
     Examples:
         >>> import torch
@@ -100,10 +109,10 @@ class MADDPGLoss(MultiGroupLoss):
         >>> out = loss(batch)
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_actor', 'loss_value']
+        >>> out["agent", "actor_value"].shape, batch["td_error"].shape
+        (torch.Size([]), torch.Size([16]))
         >>> updater = SoftUpdate(loss, tau=0.01)
     """
-
-    out_keys = ["loss_actor", "loss_value", "pred_value", "target_value", "td_error"]
 
     def __init__(
         self,
@@ -113,10 +122,14 @@ class MADDPGLoss(MultiGroupLoss):
         loss_function: str = "l2",
         actor_reg: float = 1e-3,
         other_actions: str = "buffer",
+        reduction: str = "mean",
+        delay_actor: bool = True,
+        delay_value: bool = True,
     ) -> None:
         if other_actions not in OTHER_ACTIONS:
             raise ValueError(f"other_actions must be one of {', '.join(map(repr, OTHER_ACTIONS))}, got {other_actions!r}")
-        super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg)
+        super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg, reduction=reduction,
+                         delay_actor=delay_actor, delay_value=delay_value)
         self.other_actions = other_actions
 
     # ------------------------------------------------------------------ hook (M3DDPG overrides it)
@@ -125,10 +138,10 @@ class MADDPGLoss(MultiGroupLoss):
     ) -> dict[NestedKey, torch.Tensor]:
         """Critic-g action inputs of the actor loss: row i has a_i = π_i(o_i), the others from the
         buffer (``other_actions="buffer"``) or from ``current``, every group's policy actions."""
-        key = self._gk(g, self.tensor_keys.action)
+        key = self._gk(g, "action")
         if self.other_actions == "buffer":
-            return {key: OwnSlot(tensordict.get(key), own)}
-        inputs = {self._gk(h, self.tensor_keys.action): a.detach() for h, a in current.items() if h != g}
+            return {key: OwnSlot(self._entry(tensordict, key, f"the critic of group {g!r}"), own)}
+        inputs = {self._gk(h, "action"): a.detach() for h, a in current.items() if h != g}
         n = own.shape[-2]
         if getattr(getattr(self.value_network[g], "net", None), "share_params", False):
             # Every row is the same joint vector, so (with shared critic parameters) every q_i is the
@@ -142,31 +155,35 @@ class MADDPGLoss(MultiGroupLoss):
 
     def _actor_value(
         self, g: str, tensordict: TensorDictBase, own: torch.Tensor, current: Mapping[str, torch.Tensor]
-    ) -> torch.Tensor:
-        """q_g of the actor loss, ``(*B, n_g, 1)``, differentiable in ``own`` (M3DDPG overrides it)."""
+    ) -> tuple[torch.Tensor, dict[str, int]]:
+        """q_g of the actor loss, ``(*B, n_g, 1)``, differentiable in ``own``, and counts for the
+        metadata (none here; M3DDPG overrides it and counts its closed-form samples)."""
         inputs = self._actor_action_inputs(g, tensordict, own, current)
-        return self._q(self._cached_detached_value_params, g, tensordict, inputs)
+        return self._q(self._cached_detached_value_params, g, tensordict, inputs), {}
 
     # ------------------------------------------------------------------ losses
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """Actor loss Σ_g Σ_i mean_batch −q_i(s, a_1, ..., π_i(o_i), ..., a_N); critics are not trained by it.
+        """Actor loss Σ_g Σ_i −q_i(s, a_1, ..., π_i(o_i), ..., a_N), reduced over the batch; critics are
+        not trained by it.
 
         Args:
             tensordict: a replay-buffer sample with the layout of docs/design.md.
 
         Returns:
-            ``(loss, metadata)``.
+            ``(loss, metadata)``; the metadata holds ``actor_value`` per group (detached).
         """
         self._check_layout()
         nb = tensordict.batch_dims
-        own = self._actions(self.actor_network_params, tensordict)
-        penalty = self._actor_penalty(nb)
+        own, own_params = self._actions(self.actor_network_params, tensordict)
+        penalty = self._actor_penalty(own_params, nb)
         total = 0.0
         meta: dict = {}
         for g in self.groups:
-            q = self._actor_value(g, tensordict, own[g], own)
+            q, counts = self._actor_value(g, tensordict, own[g], own)
             total = total - self._reduce_per_agent(q, nb)
             meta[g] = {"actor_value": q.detach().mean()}
+            for name, n in counts.items():
+                meta[name] = meta.get(name, 0) + n
         return total + penalty, meta
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -176,10 +193,9 @@ class MADDPGLoss(MultiGroupLoss):
             tensordict: a replay-buffer sample with the layout of docs/design.md.
 
         Returns:
-            a TensorDict with ``loss_value``, ``loss_actor`` and detached diagnostics.
+            a TensorDict with exactly ``self.out_keys``: ``loss_actor``, ``loss_value`` and the
+            detached diagnostics, over all groups and per group.
         """
         loss_value, meta = self.loss_value(tensordict)
         loss_actor, meta_actor = self.loss_actor(tensordict)
-        for g in self.groups:
-            meta[g].update(meta_actor[g])
-        return TensorDict({"loss_value": loss_value, "loss_actor": loss_actor, **meta}, batch_size=[])
+        return self._forward_output({"loss_actor": loss_actor, "loss_value": loss_value}, meta, meta_actor)

@@ -8,7 +8,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
@@ -117,6 +117,10 @@ class RMAACLoss(MultiGroupLoss):
         loss_function: critic distance, ``"l2"`` (default), ``"l1"`` or ``"smooth_l1"``.
         actor_reg: weight of openai/maddpg's actor regulariser Σ_i mean(pre-squash output²)
             (default 1e-3, as there; 0 disables it). Keeps the tanh out of saturation.
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` over the batch (agents and groups
+            are always summed); :meth:`loss_actor_and_adversary` refuses ``"none"``.
+        delay_actor: must be True (target actors π'), as for :class:`~torchrl_mgspa.objectives.MADDPGLoss`.
+        delay_value: must be True (target critics q'). The state adversaries always have targets ρ'.
 
     Per-step call pattern (the paper's Algorithm: one critic step, then ``iterations`` steps of the
     actors and the state adversaries, then the soft update of all targets)::
@@ -173,7 +177,8 @@ class RMAACLoss(MultiGroupLoss):
     adversary_network_params: TensorDictParams
     target_adversary_network_params: TensorDictParams
 
-    out_keys = ["loss_actor", "loss_adversary", "loss_value", "pred_value", "target_value", "td_error"]
+    _LOSS_KEYS = ("loss_actor", "loss_adversary", "loss_value")
+    _GROUP_DIAGNOSTICS = (*MultiGroupLoss._GROUP_DIAGNOSTICS, "adversary_value", "perturbation_size")
 
     def __init__(
         self,
@@ -186,8 +191,12 @@ class RMAACLoss(MultiGroupLoss):
         reg: bool = True,
         loss_function: str = "l2",
         actor_reg: float = 1e-3,
+        reduction: str = "mean",
+        delay_actor: bool = True,
+        delay_value: bool = True,
     ) -> None:
-        super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg)
+        super().__init__(actors, critics, loss_function=loss_function, actor_reg=actor_reg, reduction=reduction,
+                         delay_actor=delay_actor, delay_value=delay_value)
         if not isinstance(adversaries, Mapping) or set(adversaries) != set(self.groups):
             got = sorted(adversaries) if isinstance(adversaries, Mapping) else type(adversaries).__name__
             raise ValueError(
@@ -209,67 +218,63 @@ class RMAACLoss(MultiGroupLoss):
         """``{group: whether its critic reads b}``, from the critics' in_keys: q_i(s, a, b) (the paper,
         ``make_critics(..., with_perturbation=True)``) or q_i(s, a) (the ablation). A critic reading
         any group's b must read every group's (checked on the first call)."""
-        key = self.tensor_keys.perturbation
+        b_keys = {self._gk(h, "perturbation") for h in self.groups}
+        key = tuple(sorted(b_keys, key=str))
         cached = self.__dict__.get("_critic_reads_b")
         if cached is not None and cached[0] == key:
             return cached[1]
-        b_keys = {self._gk(h, key) for h in self.groups}
         reads = {g: any(unravel_key(i) in b_keys for i in self.value_network[g].in_keys) for g in self.groups}
         self.__dict__["_critic_reads_b"] = (key, reads)
         return reads
 
     def _required_critic_inputs(self, g: str) -> list[NestedKey]:
-        k = self.tensor_keys
-        actions = [self._gk(h, k.action) for h in self.groups]
+        actions = [self._gk(h, "action") for h in self.groups]
         if not self.critic_reads_perturbation()[g]:
             return actions
-        return actions + [self._gk(h, k.perturbation) for h in self.groups]
+        return actions + [self._gk(h, "perturbation") for h in self.groups]
 
     def _validate_layout(self) -> None:
         super()._validate_layout()
-        k = self.tensor_keys
         for g in self.groups:
             if not self.reg and not self.critic_reads_perturbation()[g]:
                 raise ValueError(
-                    f"reg=False with a critic of group {g!r} that does not read b ({self._gk(g, k.perturbation)}): "
+                    f"reg=False with a critic of group {g!r} that does not read b ({self._gk(g, 'perturbation')}): "
                     f"the state adversaries of {g!r} would get no gradient at all (with a q(s, a) critic their "
                     f"only gradient is the path through the agent's policy, which reg=False cuts)"
                 )
             adv, actor = self.adversary_network[g], self.actor_network[g]
-            if self._gk(g, k.perturbation) not in [unravel_key(o) for o in adv.out_keys]:
+            if self._gk(g, "perturbation") not in [unravel_key(o) for o in adv.out_keys]:
                 raise ValueError(
-                    f"state adversary of group {g!r} must write {self._gk(g, k.perturbation)}, its out_keys are {adv.out_keys}"
+                    f"state adversary of group {g!r} must write {self._gk(g, 'perturbation')}, its out_keys are {adv.out_keys}"
                 )
             reads = [unravel_key(i) for i in actor.in_keys]
-            if self._gk(g, k.observation) not in reads and self._gk(g, k.observation_history) not in reads:
+            if self._gk(g, "observation") not in reads and self._gk(g, "observation_history") not in reads:
                 raise ValueError(
-                    f"actor of group {g!r} must read {self._gk(g, k.observation)} or "
-                    f"{self._gk(g, k.observation_history)} (RMAAC feeds it s̃ = f(s, b)); its in_keys are {actor.in_keys}"
+                    f"actor of group {g!r} must read {self._gk(g, 'observation')} or "
+                    f"{self._gk(g, 'observation_history')} (RMAAC feeds it s̃ = f(s, b)); its in_keys are {actor.in_keys}"
                 )
 
     def _set_in_keys(self) -> None:
         super()._set_in_keys()
         keys = set(self._in_keys)
-        k = self.tensor_keys
         for g in self.groups:
             for key in self.adversary_network[g].in_keys:
                 keys.add(unravel_key(key))
                 keys.add(unravel_key(("next", key)))
-            keys.add(unravel_key((g, k.true_observation)))
-            keys.add(unravel_key(("next", g, k.true_observation)))
+            keys.add(self._gk(g, "true_observation"))
+            keys.add(unravel_key(("next", self._gk(g, "true_observation"))))
         # Entries RMAAC recomputes and never reads from a sample (so a replay buffer need not keep
-        # them; mpe2 CN: 648 of 1384 B per transition): the perceived observation s̃ = f(s, ρ(s))
+        # them, about half of an mpe2 CN transition): the perceived observation s̃ = f(s, ρ(s))
         # at s and s' (the stored one was made by an older ρ; the actors get it recomputed,
-        # _actor_inputs), and every group's b and actions at s' (the target takes ρ'(s') and
-        # π'(s̃'), _next_joint_inputs). An observation a critic reads itself is kept. b at s is
+        # _actor_inputs), and every group's b at s' (the target takes ρ'(s'), _next_joint_inputs;
+        # the base class drops the actions at s'). An observation a critic reads itself is kept. b at s is
         # kept only because (and where) a critic reads it: with q(s, a) critics it is not stored.
         critic_reads = {unravel_key(key) for g in self.groups for key in self.value_network[g].in_keys}
         for g in self.groups:
-            if unravel_key((g, k.observation)) not in critic_reads:
-                keys.discard(unravel_key((g, k.observation)))
-                keys.discard(unravel_key(("next", g, k.observation)))
-            keys.discard(unravel_key(("next", g, k.perturbation)))
-            keys.discard(unravel_key(("next", g, k.action)))
+            if self._gk(g, "observation") not in critic_reads:
+                keys.discard(self._gk(g, "observation"))
+                keys.discard(unravel_key(("next", self._gk(g, "observation"))))
+            keys.discard(unravel_key(("next", self._gk(g, "perturbation"))))
         self._in_keys = sorted(keys, key=str)
 
     def adversary_parameters(self) -> list[nn.Parameter]:
@@ -285,15 +290,15 @@ class RMAACLoss(MultiGroupLoss):
             x = src.get(adv.in_keys[0], None) if _direct_adversary(adv) else None
             if x is not None:
                 # A plain StateAdversary: its deterministic b called directly, without a new
-                # TensorDict, the exploration context and the module dispatch around it
-                # (benchmarks/switches.py direct-adversary); tests/test_direct_paths.py checks it
+                # TensorDict, the exploration context and the module dispatch around it, which do
+                # more work than the small network itself; tests/test_direct_paths.py checks it
                 # against _run.
                 modules, ctx = self._resolve(self.adversary_network, params)
                 with ctx:
                     out[g] = modules[g].deterministic_perturbation(x)
                 continue
             td = self._run(self.adversary_network, params, g, src)
-            out[g] = td.get(self._gk(g, self.tensor_keys.perturbation))
+            out[g] = td.get(self._gk(g, "perturbation"))
         return out
 
     def perturb(self, g: str, s: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -305,21 +310,20 @@ class RMAACLoss(MultiGroupLoss):
         return gaussian(s, b, sigma=self.sigma, mask=mask)
 
     def _perceived(self, src: TensorDictBase, b: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        return {g: self.perturb(g, src.get(self._gk(g, self.tensor_keys.true_observation)), b[g]) for g in self.groups}
+        return {g: self.perturb(g, self._entry(src, self._gk(g, "true_observation"), "the perturbation f(s, b)"), b[g]) for g in self.groups}
 
     def _actor_inputs(self, src: TensorDictBase, s_tilde: Mapping[str, torch.Tensor]) -> dict[str, dict[NestedKey, torch.Tensor]]:
         """Actor inputs with s̃ = f(s, ρ(s)) recomputed: the observation itself or, for a history-dependent
         actor, the NEWEST frame of its stacked history (the older frames stay the buffer's: they were
         produced by earlier state adversaries and cannot be recomputed from one transition)."""
-        k = self.tensor_keys
         out = {}
         for g in self.groups:
             reads = [unravel_key(i) for i in self.actor_network[g].in_keys]
-            obs_key, hist_key = self._gk(g, k.observation), self._gk(g, k.observation_history)
+            obs_key, hist_key = self._gk(g, "observation"), self._gk(g, "observation_history")
             if obs_key in reads:
                 out[g] = {obs_key: s_tilde[g]}
             else:
-                hist = src.get(hist_key)
+                hist = self._entry(src, hist_key, f"the actor of group {g!r}")
                 d = s_tilde[g].shape[-1]
                 if hist.shape[-1] % d:
                     raise ValueError(f"{hist_key} has {hist.shape[-1]} features, not a multiple of obs_dim={d}")
@@ -327,13 +331,13 @@ class RMAACLoss(MultiGroupLoss):
         return out
 
     def _next_joint_inputs(self, nxt: TensorDictBase) -> dict[NestedKey, torch.Tensor]:
-        k = self.tensor_keys
         b_next = self._perturbations(self.target_adversary_network_params, nxt)
-        a_next = self._actions(self.target_actor_network_params, nxt, self._actor_inputs(nxt, self._perceived(nxt, b_next)))
-        joint = {self._gk(h, k.action): a for h, a in a_next.items()}
+        a_next, _ = self._actions(self.target_actor_network_params, nxt,
+                                  self._actor_inputs(nxt, self._perceived(nxt, b_next)))
+        joint = {self._gk(h, "action"): a for h, a in a_next.items()}
         if any(self.critic_reads_perturbation().values()):
             # (q(s, a) critics: b' only made s̃' for the target actors; a critic reads what it reads)
-            joint.update({self._gk(h, k.perturbation): b for h, b in b_next.items()})
+            joint.update({self._gk(h, "perturbation"): b for h, b in b_next.items()})
         return joint
 
     def _own_inputs(
@@ -343,12 +347,11 @@ class RMAACLoss(MultiGroupLoss):
 
         A q(s, a) critic gets a_i only: b then reaches q_i through a_i = π_i(f(s_i, b_i)) alone (and
         the sample need not hold b)."""
-        k = self.tensor_keys
         out = {}
-        owns = ((k.action, a_own), (k.perturbation, b_own)) if self.critic_reads_perturbation()[g] else ((k.action, a_own),)
-        for leaf, own in owns:
-            key = self._gk(g, leaf)
-            out[key] = OwnSlot(tensordict.get(key), own)
+        owns = (("action", a_own), ("perturbation", b_own)) if self.critic_reads_perturbation()[g] else (("action", a_own),)
+        for name, own in owns:
+            key = self._gk(g, name)
+            out[key] = OwnSlot(self._entry(tensordict, key, f"the critic of group {g!r}"), own)
         return out
 
     # ------------------------------------------------------------------ losses
@@ -366,8 +369,8 @@ class RMAACLoss(MultiGroupLoss):
         with torch.no_grad():
             b = self._perturbations(self.adversary_network_params, tensordict)
             s_tilde = self._perceived(tensordict, b)
-        a = self._actions(self.actor_network_params, tensordict, self._actor_inputs(tensordict, s_tilde))
-        penalty = self._actor_penalty(nb)
+        a, a_params = self._actions(self.actor_network_params, tensordict, self._actor_inputs(tensordict, s_tilde))
+        penalty = self._actor_penalty(a_params, nb)
         total = 0.0
         meta: dict = {}
         for g in self.groups:
@@ -400,7 +403,7 @@ class RMAACLoss(MultiGroupLoss):
         s_tilde = self._perceived(tensordict, b)
         if not self.reg:
             s_tilde = {g: s.detach() for g, s in s_tilde.items()}
-        a = self._actions(self._cached_detached_actor_params, tensordict, self._actor_inputs(tensordict, s_tilde))
+        a, _ = self._actions(self._cached_detached_actor_params, tensordict, self._actor_inputs(tensordict, s_tilde))
         total = 0.0
         meta: dict = {}
         for g in self.groups:
@@ -419,24 +422,24 @@ class RMAACLoss(MultiGroupLoss):
         net = getattr(first, "module", None)
         if not isinstance(net, FusedMultiAgentMLP):
             return None
-        if [unravel_key(k) for k in first.out_keys] != [self._gk(g, self.tensor_keys.action_param)] or len(first.in_keys) != 1:
+        if [unravel_key(k) for k in first.out_keys] != [self._gk(g, "action_param")] or len(first.in_keys) != 1:
             return None
         return net
 
-    def _penalty_input_grad(self, net: FusedMultiAgentMLP, g: str, x: torch.Tensor, nb: int,
+    def _penalty_input_grad(self, net: FusedMultiAgentMLP, param: torch.Tensor | None, x: torch.Tensor, nb: int,
                             recorded: list | None) -> torch.Tensor | None:
-        """∂(actor regulariser)/∂x for group g's actor input ``x`` (its one input, see
-        :meth:`_plain_actor_net`), by hand from the forward's ``recorded`` activations; None where
-        ``net`` has no hand-written derivative."""
-        param = self._last_action_params.get(g)
+        """∂(actor regulariser)/∂x for a group's actor input ``x`` (its one input, see
+        :meth:`_plain_actor_net`) and pre-squash output ``param``, by hand from the forward's
+        ``recorded`` activations; None where ``net`` has no hand-written derivative."""
         if param is None:
             return None
-        # _actor_penalty: actor_reg · Σ_agents mean_batch mean_d(u²)  ⇒  ∂/∂u = actor_reg · 2u / (d · batch size)
-        count = param.shape[-1] * math.prod(param.shape[:nb])
+        # _actor_penalty: actor_reg · Σ_agents reduce_batch mean_d(u²)  ⇒  ∂/∂u = actor_reg · 2u / (d · batch
+        # size) for the mean over the batch, actor_reg · 2u / d for the sum
+        count = param.shape[-1] * (math.prod(param.shape[:nb]) if self.reduction == "mean" else 1)
         return net.input_vjp(x.detach(), param.detach() * (2.0 * self.actor_reg / count), recorded)
 
     def loss_actor_and_adversary(self, tensordict: TensorDictBase, *,
-                                 diagnostics: bool = True) -> tuple[torch.Tensor, torch.Tensor, dict]:
+                                 diagnostics: bool = True) -> tuple[torch.Tensor, dict]:
         """The actor and the state-adversary loss from ONE evaluation of q_i(s, π_i(f(s_i, ρ_i(s_i))), ρ_i(s_i)).
 
         The paper's Algorithm updates θ and ω with gradients taken at the same point (a_i = π_i(s̃_i),
@@ -455,9 +458,18 @@ class RMAACLoss(MultiGroupLoss):
             diagnostics: as in :meth:`loss_adversary` (``perturbation_size`` in the metadata).
 
         Returns:
-            ``(loss_actor, loss_adversary, metadata)``; ``loss_adversary`` is ``-loss_actor``,
-            detached (for logging): call ``backward`` on ``loss_actor`` only, once.
+            ``(loss_actor, metadata)``: call ``backward`` on ``loss_actor`` only, once. The metadata
+            holds ``loss_adversary`` (``-loss_actor`` without the regulariser, detached, for logging)
+            and per group ``actor_value``, ``adversary_value`` (and ``perturbation_size``).
+
+        Raises:
+            ValueError: with ``reduction="none"``: one backward of a per-sample loss would need the
+                caller's weights of every sample in the regulariser's correction; use
+                :meth:`loss_actor` and :meth:`loss_adversary` then.
         """
+        if self.reduction == "none":
+            raise ValueError("loss_actor_and_adversary needs reduction 'mean' or 'sum' (one backward serves two "
+                             "losses); with reduction='none' call loss_actor and loss_adversary")
         self._check_layout()
         nb = tensordict.batch_dims
         b = self._perturbations(self.adversary_network_params, tensordict)
@@ -467,8 +479,8 @@ class RMAACLoss(MultiGroupLoss):
         penalty = 0.0
         if not (self.actor_reg and self.reg):
             # (with reg=False s̃ is detached: the regulariser cannot reach ω)
-            a = self._actions(self.actor_network_params, tensordict, inputs)
-            penalty = self._actor_penalty(nb)
+            a, a_params = self._actions(self.actor_network_params, tensordict, inputs)
+            penalty = self._actor_penalty(a_params, nb)
         else:
             # The regulariser trains θ only, but on the live s̃ its gradient would also flow (reversed)
             # through s̃ into ω. That part is computed alone — an input-only backward through the
@@ -479,15 +491,15 @@ class RMAACLoss(MultiGroupLoss):
             nets = {g: self._plain_actor_net(g) for g in inputs}
             with contextlib.ExitStack() as stack:
                 recorded = {g: stack.enter_context(net.recording()) for g, net in nets.items() if net is not None}
-                a = self._actions(self.actor_network_params, tensordict, inputs)
-            penalty = self._actor_penalty(nb)
+                a, a_params = self._actions(self.actor_network_params, tensordict, inputs)
+            penalty = self._actor_penalty(a_params, nb)
             leaves = []
             for g, d in inputs.items():
                 for k, v in d.items():
                     if not v.requires_grad:
                         continue
                     net = nets[g]
-                    by_hand = None if net is None else self._penalty_input_grad(net, g, v, nb, recorded.get(g))
+                    by_hand = None if net is None else self._penalty_input_grad(net, a_params[g], v, nb, recorded.get(g))
                     if by_hand is not None:
                         holders[g, k]["correction"] = by_hand
                     else:
@@ -506,7 +518,8 @@ class RMAACLoss(MultiGroupLoss):
             meta[g] = {"actor_value": value, "adversary_value": value}
             if diagnostics:
                 meta[g]["perturbation_size"] = _perturbation_size(b[g])
-        return total + penalty, -total.detach(), meta
+        meta["loss_adversary"] = -total.detach()
+        return total + penalty, meta
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The critic, actor and state-adversary losses and their diagnostics.
@@ -515,15 +528,11 @@ class RMAACLoss(MultiGroupLoss):
             tensordict: a replay-buffer sample with the layout of docs/design.md.
 
         Returns:
-            a TensorDict with ``loss_value``, ``loss_actor``, ``loss_adversary`` and detached diagnostics.
+            a TensorDict with exactly ``self.out_keys``: ``loss_actor``, ``loss_adversary``,
+            ``loss_value`` and the detached diagnostics, over all groups and per group.
         """
         loss_value, meta = self.loss_value(tensordict)
         loss_actor, meta_actor = self.loss_actor(tensordict)
         loss_adversary, meta_adv = self.loss_adversary(tensordict)
-        for g in self.groups:
-            meta[g].update(meta_actor[g])
-            meta[g].update(meta_adv[g])
-        return TensorDict(
-            {"loss_value": loss_value, "loss_actor": loss_actor, "loss_adversary": loss_adversary, **meta},
-            batch_size=[],
-        )
+        losses = {"loss_actor": loss_actor, "loss_adversary": loss_adversary, "loss_value": loss_value}
+        return self._forward_output(losses, meta, meta_actor, meta_adv)

@@ -692,10 +692,10 @@ class Trainer:
         simultaneous = has_adversary and cfg.adversary_update == "simultaneous"
         for _ in range(cfg.iterations):
             if simultaneous:
-                actor, adv, _ = loss.loss_actor_and_adversary(batch, diagnostics=False)
+                actor, joint_meta = loss.loss_actor_and_adversary(batch, diagnostics=False)
                 grad_norms["actor"], grad_norms["adversary"] = self._joint_step(
                     "loss_actor", actor, ("actor", "adversary"))
-                losses["loss_actor"], losses["loss_adversary"] = float(actor.detach()), float(adv)
+                losses["loss_actor"], losses["loss_adversary"] = float(actor.detach()), float(joint_meta["loss_adversary"])
                 continue
             actor, _ = loss.loss_actor(batch)
             grad_norms["actor"] = self._step("loss_actor", actor, "actor")
@@ -716,10 +716,9 @@ class Trainer:
 
         critic_values = {}
         if isinstance(meta, dict):
-            for g, m in meta.items():
-                if isinstance(m, dict):
-                    for k, v in m.items():
-                        critic_values[f"{g}__{k}"] = float(v)  # identifier-like: a Foxglove path and a CSV column without "/"
+            for g in self.parts.loss.groups:  # the per-group diagnostics of loss_value
+                for k, v in meta.get(g, {}).items():
+                    critic_values[f"{g}__{k}"] = float(v)  # identifier-like: a Foxglove path and a CSV column without "/"
         self.logger.log_update(update_record(
             update=self.rounds, frames=self.frames, losses=losses, critic_values=critic_values,
             grad_norms=grad_norms,
