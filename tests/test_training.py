@@ -223,7 +223,7 @@ def _bad_inputs(tmp_path: Path):
         (["train", "--gamma", "1.5"], "gamma must be a finite number >= 0 and < 1; got 1.5"),
         (["train", "--threads", "0"], "--threads must be an integer >= 1; got 0"),
         (["eval", str(good_run), "--threads", "0"], "--threads must be an integer >= 1; got 0"),
-        (["train", "--out", str(readonly / "file" / "sub")], "is not writable"),
+        (["train", "--out", str(readonly / "file" / "sub")], "--out: cannot write"),
         (["train", "--resume", str(not_a_run)], "is not a training run"),
         (["train", "--resume", str(other_algo)], "was trained with algo='maddpg', but algo='rmaac'"),
         (["train", "--resume", str(truncated)], "is truncated or not a torchrl_mgspa checkpoint"),

@@ -70,12 +70,97 @@ def _small_log(tmp_path, *, frames_per_episode=25, per_batch=1, n=12, perturbati
     return tmp_path / "exp"
 
 
+# Every output-path flag of every subcommand. A path below a regular file can never be created, not
+# even by root (for whom chmod denies nothing), so it stands for "unwritable" on any machine.
+def _unwritable_outputs(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    below = blocker / "sub"
+    run = tmp_path / "run"  # enough of a run for eval to reach its output checks
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    (run / "old.mcap").write_bytes(b"")
+    read_only_run = tmp_path / "ro-run"  # its default log directory RUN/eval cannot be made
+    read_only_run.mkdir()
+    (read_only_run / "config.json").write_text("{}")
+    (read_only_run / "eval").write_text("a file where the eval logs go")
+    log = _small_log(tmp_path / "logs")
+    return {
+        "train --out": (["train", "--out", str(below / "run"), *SMALL], "--out", below / "run"),
+        "train --out (a file)": (["train", "--out", str(blocker), *SMALL], "--out", blocker),
+        "eval --log": (["eval", str(run), "--log", str(below / "x.mcap")], "--log", below / "x.mcap"),
+        "eval --log (exists)": (["eval", str(run), "--log", str(run / "old.mcap")], "--log", run / "old.mcap"),
+        "eval (default log)": (["eval", str(read_only_run)], "--log", read_only_run / "eval"),
+        "rmaq --out": (["rmaq", "--out", str(below / "d")], "--out", below / "d"),
+        "inspect --csv": (["inspect", str(log), "--csv", str(below / "x.csv")], "--csv", below / "x.csv"),
+        "inspect --plot": (["inspect", str(log), "--plot", str(below / "x.png")], "--plot", below / "x.png"),
+        "inspect --plot (a directory)": (["inspect", str(log), "--plot", str(tmp_path)], "--plot", tmp_path),
+        "bench --out": (["bench", "--out", str(below / "b"), "--train-episodes", "1"], "--out", below / "b"),
+        "bench --out (a file)": (["bench", "--out", str(blocker)], "--out", blocker),
+        "bench --results-md": (["bench", "--profile", "core", "--out", str(tmp_path / "store"), "--report-only",
+                                "--results-md", str(below / "r.md")], "--results-md", below / "r.md"),
+    }
+
+
+UNWRITABLE_CASES = ["train --out", "train --out (a file)", "eval --log", "eval --log (exists)", "eval (default log)",
+                    "rmaq --out", "inspect --csv", "inspect --plot", "inspect --plot (a directory)", "bench --out",
+                    "bench --out (a file)", "bench --results-md"]
+
+
+@pytest.mark.parametrize("case", UNWRITABLE_CASES)
+def test_unwritable_output_path_is_one_line_naming_the_flag_exit_2(tmp_path, capsys, monkeypatch, case):
+    import torchrl_mgspa.training.trainer as trainer_mod
+
+    def no_training(*a, **kw):
+        raise AssertionError("training started before the output path was checked")
+
+    monkeypatch.setattr(trainer_mod.Trainer, "__init__", no_training)
+    cases = _unwritable_outputs(tmp_path)
+    assert sorted(cases) == sorted(UNWRITABLE_CASES)
+    argv, flag, path = cases[case]
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.count("\n") == 1, err
+    assert err.startswith(f"mgspa: error: {flag}: cannot write {path}: "), err
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # nothing was made
+
+
+def test_unwritable_train_out_exits_2_in_a_real_process_before_the_training_stack(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    code = ("import sys; from torchrl_mgspa.cli import main; rc = main(sys.argv[1:]); "
+            "print('trainer imported' if 'torchrl_mgspa.training.trainer' in sys.modules else 'no trainer'); "
+            "sys.exit(rc)")
+    r = subprocess.run([sys.executable, "-c", code, "train", "--out", str(blocker / "run"), *SMALL],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr == f"mgspa: error: --out: cannot write {blocker / 'run'}: Not a directory ({blocker} is not a directory)\n"
+    assert r.stdout.strip() == "no trainer"
+
+
+def test_output_checks_accept_writable_paths_and_leave_nothing_behind(tmp_path):
+    from torchrl_mgspa.cli.paths import check_dir, check_file
+
+    (tmp_path / "kept.csv").write_text("a,b\n")
+    check_file("--csv", tmp_path / "kept.csv")  # an existing file may be overwritten where allowed ...
+    with pytest.raises(Exception, match="the file exists"):
+        check_file("--log", tmp_path / "kept.csv", overwrite=False)  # ... a log never is
+    check_file("--log", tmp_path / "new" / "deeper" / "x.mcap")  # missing directories are made by the writer
+    with pytest.raises(Exception, match="does not exist"):
+        check_file("--csv", tmp_path / "new" / "x.csv", parents=False)
+    check_dir("--out", tmp_path / "run" / "nested")
+    check_dir("--out", tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.csv"]  # no probe file, no directory
+    assert (tmp_path / "kept.csv").read_text() == "a,b\n"
+
+
 @pytest.mark.parametrize("flag", ["--plot", "--csv"])
 def test_inspect_output_in_a_missing_directory_is_one_line_exit_2(tmp_path, capsys, flag):
     run = _small_log(tmp_path)
     assert main(["inspect", str(run), flag, str(tmp_path / "missing" / "x.out")]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith(f"mgspa: error: {flag} ") and "does not exist" in err
+    assert err.count("\n") == 1 and err.startswith(f"mgspa: error: {flag}: cannot write ") and "does not exist" in err
 
 
 def test_inspect_into_a_closed_pipe_exits_quietly(tmp_path):

@@ -51,6 +51,12 @@ def register(subparsers, name: str) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if not args.dry_run:  # before the heavy imports; a dry run only lists the jobs
+        from torchrl_mgspa.cli.paths import check_dir, check_file
+
+        check_dir("--out", args.out)
+        if args.results_md:
+            check_file("--results-md", args.results_md)
     from torchrl_mgspa.bench import CONDITIONS, PROFILES as P, build_grid, run_bench
     from torchrl_mgspa.bench.grid import ALGO_VARIANTS, parse_list
 

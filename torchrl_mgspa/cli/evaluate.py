@@ -94,6 +94,12 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--threads must be an integer >= 1; got {args.threads}")
     if args.num_envs < 1:
         raise ValueError(f"--num-envs must be an integer >= 1; got {args.num_envs}")
+    from torchrl_mgspa.cli.paths import check_dir, check_file
+
+    if args.log:
+        check_file("--log", args.log, overwrite=False)  # the MCAP logger creates missing directories
+    else:  # the default log goes under RUN_DIR/eval/
+        check_dir("--log", run_dir / "eval", hint="the default log is under RUN_DIR; give --log FILE.mcap elsewhere")
     import torch
 
     from torchrl_mgspa.evaluation import evaluate

@@ -314,20 +314,11 @@ def _rmaq_figure(records: list[dict]):
 
 
 def _check_output(flag: str, out: str) -> None:
-    """One line (exit 2) for an output path that cannot be written, before the log is read."""
-    import os
-    from pathlib import Path
+    """One line (exit 2) for an output path that cannot be written, before the log is read (the CSV
+    and the figure are written into an existing directory)."""
+    from torchrl_mgspa.cli.paths import check_file
 
-    from torchrl_mgspa.cli import CLIError
-
-    p = Path(out)
-    parent = p.parent if str(p.parent) else Path(".")
-    if p.is_dir():
-        raise CLIError(f"{flag} {out} is a directory; give a file name")
-    if not parent.is_dir():
-        raise CLIError(f"{flag} {out}: the directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise CLIError(f"{flag} {out}: the directory {parent} is not writable")
+    check_file(flag, out, parents=False)
 
 
 def _one_run(paths: list[str], compare: bool) -> None:

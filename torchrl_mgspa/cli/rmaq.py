@@ -155,6 +155,10 @@ def _validate(args) -> dict:
 
 def _run(args) -> int:
     cfg = _validate(args)
+    if args.out is not None:
+        from torchrl_mgspa.cli.paths import check_dir
+
+        check_dir("--out", args.out)
     import numpy as np
 
     from torchrl_mgspa.envs.tabular import two_player_game

@@ -190,6 +190,9 @@ def _run(args: argparse.Namespace) -> int:
     check("train", args)  # the upper bounds (TrainConfig checked the rest), before any allocation
     if args.test_episodes < 0:
         raise ValueError(f"--test-episodes must be an integer >= 0; got {args.test_episodes}")
+    from torchrl_mgspa.cli.paths import check_dir
+
+    check_dir("--resume" if resume else "--out", run_dir)  # before the training stack is imported
     # Everything above is cheap and validated; only now pay for importing the training stack.
     import torch
 
