@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import params, toy
 from torchrl_mgspa.cli import main
 from torchrl_mgspa.loggers import read_mcap
 from torchrl_mgspa.training import TrainConfig
@@ -28,19 +29,8 @@ from torchrl_mgspa.training.checkpoint import load_checkpoint
 from torchrl_mgspa.training.trainer import Trainer, TrainingStopped
 
 
-def toy(algo: str = "maddpg", **kw) -> TrainConfig:
-    base = dict(algo=algo, scenario="cn", episodes=8, warmup_frames=50, batch_size=32, iterations=2,
-                hidden=16, buffer_size=2000, checkpoint_every=4, frames_per_update=50)
-    base.update(kw)
-    return TrainConfig(**base)
-
-
 TOY_FLAGS = ["--scenario", "cn", "--warmup-frames", "50", "--batch-size", "32", "--iterations", "2",
              "--hidden", "16", "--buffer-size", "2000", "--frames-per-update", "50", "--no-progress"]
-
-
-def params(run_dir: Path) -> dict[str, torch.Tensor]:
-    return load_checkpoint(run_dir / "checkpoint.pt")["loss"]
 
 
 def same_params(a: Path, b: Path) -> bool:

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import params, toy
 from torchrl_mgspa.cli import main
 from torchrl_mgspa.loggers import read_mcap
 from torchrl_mgspa.training import TrainConfig
@@ -23,13 +24,6 @@ from torchrl_mgspa.training.trainer import Trainer, TrainingStopped
 ALGOS = ["maddpg", "m3ddpg", "rmaac"]
 
 
-def toy(algo: str = "maddpg", **kw) -> TrainConfig:
-    base = dict(algo=algo, scenario="cn", episodes=8, warmup_frames=50, batch_size=32, iterations=2,
-                hidden=16, buffer_size=2000, checkpoint_every=4, frames_per_update=50)
-    base.update(kw)
-    return TrainConfig(**base)
-
-
 TOY_FLAGS = ["--scenario", "cn", "--episodes", "8", "--warmup-frames", "50", "--batch-size", "32",
              "--iterations", "2", "--hidden", "16", "--buffer-size", "2000", "--checkpoint-every", "4",
              "--frames-per-update", "50", "--no-progress", "--test-episodes", "0"]
@@ -37,10 +31,6 @@ TOY_FLAGS = ["--scenario", "cn", "--episodes", "8", "--warmup-frames", "50", "--
 
 def episode_rewards(run_dir: Path) -> list[dict]:
     return [e["reward"] for e in read_mcap(run_dir).episodes]
-
-
-def params(run_dir: Path) -> dict[str, torch.Tensor]:
-    return load_checkpoint(run_dir / "checkpoint.pt")["loss"]
 
 
 @pytest.mark.parametrize("algo", ALGOS)
