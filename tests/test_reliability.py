@@ -293,8 +293,10 @@ def test_resume_refuses_any_other_changed_flag(tmp_path, capsys):
         rc = main(["train", "--resume", str(run), "--episodes", "8", *flags])
         one_line_error(capsys, rc, name)
     assert _tree_digest(run) == before
-    # giving the run's own value changes nothing, so it is accepted
-    assert main(["train", "--resume", str(run), "--episodes", "8", "--lr", str(toy().lr), "--no-progress"]) == 0
+    # giving the run's own value changes nothing, so it is accepted, and so are the flags that only
+    # drive the process (--test-episodes: the test after training, not part of the run's config)
+    assert main(["train", "--resume", str(run), "--episodes", "8", "--lr", str(toy().lr), "--no-progress",
+                 "--test-episodes", "0", "--threads", "1"]) == 0
 
 
 # ----------------------------------------------------------------------------- one run per directory

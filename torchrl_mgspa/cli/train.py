@@ -128,7 +128,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 _SWITCHES = {"no_reg": ("reg", False), "no_save_buffer": ("save_buffer", False), "share_params": ("share_params", True),
              "no_critic_perturbation": ("critic_perturbation", False)}
 #: flags that may go with --resume: they change how the run is driven, not what it trains
-_RUNTIME_FLAGS = {"resume", "json", "threads", "no_progress", "func", "episodes"}
+_RUNTIME_FLAGS = {"resume", "json", "threads", "no_progress", "func", "episodes", "test_episodes"}
 
 
 def _given_flags(args: argparse.Namespace) -> set[str]:
