@@ -1,7 +1,10 @@
 """make_collector_policy's direct policy against the TensorDictSequential of the same modules.
 
-Every comparison is entry by entry (``torch.equal``) from the same torch seed, so the exploration
-noise must come from the same draws in the same order.
+Every comparison is entry by entry from the same torch seed, so the exploration noise must come from
+the same draws in the same order. The two policies run the networks through other calls (kernels,
+summation orders), so float entries are compared to float32 rounding (``conftest.assert_close_f32``:
+relative 1e-5, absolute 1e-6 of the entry's magnitude; a noise draw out of order or a wrong sigma
+moves an action by ~0.1), integer and boolean entries exactly.
 """
 
 from __future__ import annotations
@@ -12,15 +15,16 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import AdditiveGaussianModule
 
+from conftest import assert_close_f32, assert_tensordicts_close
 from torchrl_mgspa.envs import make_env
 from torchrl_mgspa.modules.actors import _DirectCollectorPolicy, make_actors, make_collector_policy, make_exploration
 
 
+pytestmark = pytest.mark.numerics  # run again under ATEN_CPU_CAPABILITY=default by .ci/run
+
+
 def assert_same(a, b):
-    assert set(a.keys(True, True)) == set(b.keys(True, True))
-    for key in a.keys(True, True):
-        x, y = a.get(key), b.get(key)
-        assert x.dtype == y.dtype and torch.equal(x, y), key
+    assert_tensordicts_close(a, b)
 
 
 def policies(env, *, share_params=False, sigma_end=None, steps=1):
@@ -49,7 +53,9 @@ def test_direct_policy_equals_the_sequential_policy(scenario, share_params, mode
                 outs.append(policy(td.clone()))
     assert_same(*outs)
     for g in env.group_map:
-        noisy = not torch.equal(outs[0][g, "action"], outs[0][g, "action_param"].tanh().add(1).div(2))
+        # exploration noise (sigma 0.3) moves actions far beyond rounding
+        noisy = not torch.allclose(outs[0][g, "action"], outs[0][g, "action_param"].tanh().add(1).div(2),
+                                   rtol=1e-5, atol=1e-6)
         assert noisy == (mode is not ExplorationType.DETERMINISTIC)
 
 
@@ -72,7 +78,7 @@ def test_direct_policy_follows_the_annealed_sigma_and_rolls_out_like_the_sequent
     torch.manual_seed(2)
     with set_exploration_type(ExplorationType.RANDOM):
         other = direct(first.clone())
-    assert not torch.equal(other["agent", "action"], first["agent", "action"])
+    assert (other["agent", "action"] - first["agent", "action"]).abs().max() > 1e-3
 
 
 def test_direct_policy_gradients_equal_the_sequential_policy():
@@ -86,7 +92,9 @@ def test_direct_policy_gradients_equal_the_sequential_policy():
         with set_exploration_type(ExplorationType.RANDOM):
             policy(td.clone())["agent", "action"].square().sum().backward()
         grads.append([p.grad.clone() for p in policy.parameters()])
-    assert all(torch.equal(a, b) for a, b in zip(*grads)) and len(grads[0]) > 0
+    assert len(grads[0]) == len(grads[1]) > 0
+    for a, b in zip(*grads):
+        assert_close_f32(a, b)
 
 
 def test_other_module_layouts_get_the_sequential_policy():

@@ -1,9 +1,12 @@
-"""The losses' direct calls of make_actors' modules compute exactly what the tensordict-module path does.
+"""The losses' direct calls of make_actors' modules compute what the tensordict-module path does.
 
 For actors with :func:`make_actors`' layout the losses call the network and TanhModule's map
 directly (``direct_actor_call``); any other actor goes through the modules. A no-op forward hook
 on the actor is enough to force the module path, so every loss value and gradient is compared
-bit for bit between the two, and the direct path is checked to have been taken.
+between the two, and the direct path is checked to have been taken. Two paths run other kernels in
+another order, so they are compared to float32 rounding (``conftest.assert_close_f32``: relative
+1e-5, absolute 1e-6 of the tensor's magnitude), not bit for bit; only the diagnostics switch, which
+replays the same computation, is compared bit for bit.
 """
 
 from __future__ import annotations
@@ -13,12 +16,15 @@ import torch
 from torchrl.data import Bounded
 
 import torchrl_mgspa.objectives.common as common
+from conftest import assert_close_f32
 from torchrl_mgspa.modules.actors import GroupSpec, direct_actor_keys, make_actors
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.modules.critics import make_critics
 from torchrl_mgspa.objectives import M3DDPGLoss, MADDPGLoss, RMAACLoss
 from torchrl_mgspa.objectives.synthetic import random_batch
 from torchrl_mgspa.perturbations import PerturbationSet
+
+pytestmark = pytest.mark.numerics  # run again under ATEN_CPU_CAPABILITY=default by .ci/run
 
 MIXED = {
     "adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))),
@@ -59,16 +65,19 @@ def _losses_and_grads(loss, td):
     return out
 
 
-def _assert_bitwise_equal(direct, modules):
-    """Every loss value, gradient and TD target of two _losses_and_grads results equal bit for bit."""
+def _assert_same_results(direct, modules):
+    """Every loss value, gradient and TD target of two _losses_and_grads results of two code paths
+    equal to float32 rounding (a wrong sign, a missing term or another input fails it)."""
     for name in direct:
         if name == "targets":
             for g in MIXED:
-                assert torch.equal(direct[name][g], modules[name][g]), (name, g)
+                assert_close_f32(direct[name][g], modules[name][g], msg=(name, g))
             continue
         (v1, g1), (v2, g2) = direct[name], modules[name]
-        assert torch.equal(v1, v2), name
-        assert len(g1) == len(g2) and all(torch.equal(a, b) for a, b in zip(g1, g2)), name
+        assert_close_f32(v1, v2, msg=name)
+        assert len(g1) == len(g2), name
+        for i, (a, b) in enumerate(zip(g1, g2)):
+            assert_close_f32(a, b, msg=(name, i))
 
 
 @pytest.mark.parametrize("algo", ["maddpg", "m3ddpg", "rmaac"])
@@ -89,7 +98,7 @@ def test_direct_actor_path_equals_the_module_path(algo, share_params, monkeypatc
     n_direct = len(calls)
     modules = _losses_and_grads(hooked_loss, td)
     assert len(calls) == n_direct, "a hooked actor must go through its modules"
-    _assert_bitwise_equal(direct, modules)
+    _assert_same_results(direct, modules)
 
 
 def test_renamed_action_key_takes_the_module_path(monkeypatch):
@@ -117,7 +126,7 @@ def test_renamed_action_key_takes_the_module_path(monkeypatch):
 @pytest.mark.parametrize("shared_inputs", [True, False])
 def test_shared_critic_on_one_joint_vector_equals_the_expanded_input(shared_inputs):
     """A shared-parameter critic whose rows all read one joint vector evaluates it once
-    (``CentralisedCritic.forward``'s row path): value and input gradients bit for bit those of the
+    (``CentralisedCritic.forward``'s row path): value and input gradients those (to float32 rounding) of the
     network on the expanded joint input; per-row inputs keep the network's own path."""
     from tensordict import TensorDict
 
@@ -136,17 +145,19 @@ def test_shared_critic_on_one_joint_vector_equals_the_expanded_input(shared_inpu
     out = critic(td.clone(False)).get(critic.out_keys[0])
     assert calls == ([torch.Size([7, critic.joint_dim])] if shared_inputs else [])
     ref = critic.net(critic.joint_input(td))
-    assert out.shape == ref.shape == (7, n, 1) and torch.equal(out, ref)
+    assert out.shape == ref.shape == (7, n, 1)
+    assert_close_f32(out, ref)  # one row evaluated once against the expanded input: two paths
     weights = torch.randn(7, n, 1)
     got = torch.autograd.grad((out * weights).sum(), list(leaves.values()))
     want = torch.autograd.grad((ref * weights).sum(), list(leaves.values()))
     for g, w in zip(got, want):
-        assert torch.equal(g, w)
+        assert_close_f32(g, w)
 
 
 def test_direct_state_adversary_equals_the_module_path(monkeypatch):
     """RMAAC calls a plain StateAdversary's deterministic b directly; a hooked one runs through its
-    module (``_run``, under DETERMINISTIC exploration): every loss, gradient and target equal."""
+    module (``_run``, under DETERMINISTIC exploration): every loss, gradient and target equal (to float32
+    rounding: two paths)."""
     from torchrl_mgspa.modules.adversary import StateAdversary
 
     loss, _ = _build("rmaac", False)
@@ -167,7 +178,7 @@ def test_direct_state_adversary_equals_the_module_path(monkeypatch):
     assert n_direct, "the direct path was not taken"
     modules = _losses_and_grads(hooked_loss, td)
     assert len(calls) == n_direct, "a hooked state adversary must go through its module"
-    _assert_bitwise_equal(direct, modules)
+    _assert_same_results(direct, modules)
 
 
 @pytest.mark.parametrize("algo", ["maddpg", "m3ddpg", "rmaac"])
@@ -176,7 +187,7 @@ def test_in_place_activations_compute_what_out_of_place_ones_do(algo, share_para
     """The fused networks overwrite their own fresh layer outputs with the ReLU (actors._activate);
     every loss, gradient and target, in a first and a second step on the same batch (the second
     reuses the critics' cached first-layer products, own slots added in place), equals what the
-    out-of-place activations give, bit for bit."""
+    out-of-place activations give (to float32 rounding: in-place and out-of-place kernels)."""
     import torchrl_mgspa.modules.actors as actors_mod
 
     td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(3))
@@ -190,7 +201,7 @@ def test_in_place_activations_compute_what_out_of_place_ones_do(algo, share_para
     assert any(calls), "no activation was offered to be done in place"
     assert real is not actors_mod._activate
     for a, b in zip(in_place, plain):
-        _assert_bitwise_equal(a, b)
+        _assert_same_results(a, b)
 
 
 @pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh, torch.nn.ELU])
@@ -202,22 +213,23 @@ def test_the_callers_pre_activation_is_only_overwritten_when_handed_over(activat
     pre = torch.randn(3, 5, 8)
     kept = pre.clone()
     out = net.forward_from_first_layer(pre, agent_major=True)
-    assert torch.equal(pre, kept)  # not handed over: read only
+    assert torch.equal(pre, kept)  # not handed over: read only (not one bit written)
     again = net.forward_from_first_layer(pre.clone(), agent_major=True, consume=True)
-    assert torch.equal(out, again)
+    assert_close_f32(again, out)  # in place against out of place: two kernels
     # the own slots added inside the batched matmul: the product plus the tensor added to, unchanged
     x = torch.randn(5, 3, 2)
     base = torch.randn(3, 5, 8)
     base_kept = base.clone()
     summed = net.first_layer_own_slots(x, 0, agent_major=True, add_to=base)
-    assert torch.equal(base, base_kept)
-    torch.testing.assert_close(summed, base + net.first_layer_own_slots(x, 0, agent_major=True))
+    assert torch.equal(base, base_kept)  # not one bit written
+    assert_close_f32(summed, base + net.first_layer_own_slots(x, 0, agent_major=True))
     with pytest.raises(ValueError, match="agent_major=True"):
         net.first_layer_own_slots(x, 0, add_to=base)
-    # inplace=True adds INTO the tensor handed over (same bits as into a copy of it)
+    # inplace=True adds INTO the tensor handed over (what adding into a copy of it gives; baddbmm_
+    # against baddbmm: compared to float32 rounding)
     into = base.clone()
     assert net.first_layer_own_slots(x, 0, agent_major=True, add_to=into, inplace=True) is into
-    assert torch.equal(into, summed)
+    assert_close_f32(into, summed)
     with pytest.raises(ValueError, match="inplace=True"):
         net.first_layer_own_slots(x, 0, agent_major=True, inplace=True)
 
@@ -225,8 +237,9 @@ def test_the_callers_pre_activation_is_only_overwritten_when_handed_over(activat
 @pytest.mark.parametrize("share_params", [False, True])  # (the actors'; the critics are per-agent)
 def test_rmaac_second_own_slot_in_place_equals_into_a_copy(share_params, monkeypatch):
     """RMAAC's critics take two own slots (action, perturbation); the second is added into the first's
-    fresh sum. Two steps on one batch (the second on the cached static part) equal, bit for bit,
-    the same steps with every slot added into a copy; the cached static part is never written."""
+    fresh sum. Two steps on one batch (the second on the cached static part) equal, to float32
+    rounding, the same steps with every slot added into a copy; the cached static part is never
+    written (bit for bit)."""
     from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
 
     td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(4))
@@ -252,7 +265,7 @@ def test_rmaac_second_own_slot_in_place_equals_into_a_copy(share_params, monkeyp
     copy_loss, _ = _build("rmaac", share_params)
     copies = [_losses_and_grads(copy_loss, td) for _ in range(2)]
     for a, b in zip(package, copies):
-        _assert_bitwise_equal(a, b)
+        _assert_same_results(a, b)
 
 
 def test_rmaac_diagnostics_off_changes_only_the_metadata():
@@ -271,11 +284,13 @@ def test_rmaac_diagnostics_off_changes_only_the_metadata():
         grads = torch.autograd.grad(joint + adv, params, allow_unused=True)
         results[diagnostics] = (joint.detach(), adv.detach(), [g for g in grads if g is not None], meta, adv_meta)
     on, off = results[True], results[False]
+    # The same computation (the switch only adds a diagnostic beside it), replayed: bit for bit.
     assert torch.equal(on[0], off[0]) and torch.equal(on[1], off[1])
     assert all(torch.equal(a, b) for a, b in zip(on[2], off[2]))
     b = loss._perturbations(loss.adversary_network_params, td)
     for g in MIXED:
         for meta_on, meta_off in ((on[3], off[3]), (on[4], off[4])):
             assert "perturbation_size" not in meta_off[g]
-            assert torch.equal(meta_on[g]["perturbation_size"], b[g].detach().abs().amax(-1).mean())
+            # recomputed here by another route: to float32 rounding
+            assert_close_f32(meta_on[g]["perturbation_size"], b[g].detach().abs().amax(-1).mean())
             assert {k: v for k, v in meta_on[g].items() if k != "perturbation_size"}.keys() == meta_off[g].keys()

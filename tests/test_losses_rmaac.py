@@ -10,6 +10,7 @@ from torchrl.data import Bounded
 from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import SoftUpdate
 
+from conftest import assert_close_f32
 from torchrl_mgspa.modules.actors import GroupSpec, make_actors
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.modules.critics import make_critics
@@ -281,6 +282,7 @@ def test_history_dependent_actor_gets_its_newest_frame_recomputed():
     assert all(p.grad is not None for p in loss.adversary_parameters())
 
 
+@pytest.mark.numerics
 def test_in_keys_leave_out_what_rmaac_recomputes_and_losses_do_not_need_it():
     """s̃ at s and s', and b and the actions at s', are recomputed by the loss: they are not among
     its in_keys (a replay buffer need not store them), and the losses are the same without them."""
@@ -299,7 +301,8 @@ def test_in_keys_leave_out_what_rmaac_recomputes_and_losses_do_not_need_it():
     full = loss(td.clone())
     lean = loss(td.select(*keys, strict=False))
     for name in ("loss_value", "loss_actor", "loss_adversary"):
-        assert torch.equal(full[name], lean[name]), name
+        # the second call may reuse the critics' cached first-layer products (another path): to float32 rounding
+        assert_close_f32(lean[name], full[name], msg=name)
     # a critic that reads the observation itself keeps it
     critics = make_critics(MIXED, with_perturbation=True, state_key="observation")
     own = RMAACLoss(make_actors(MIXED), critics, advs)

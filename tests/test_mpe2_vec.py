@@ -1,7 +1,12 @@
 """MPE2VecEnv against the path it replaces: torchrl's SerialEnv of PettingZooWrappers.
 
-Every comparison is entry by entry (``torch.equal``, so dtypes and exact floats), on the same seed and
-the same scripted actions; the off-by-one test shows these comparisons can fail.
+Every comparison is entry by entry, on the same seed and the same scripted actions; the off-by-one
+test shows these comparisons can fail. Both paths run mpe2's own physics, but the vectorised one
+collates (and for in-box actions steps) them by other code, so float entries are compared to float32
+rounding (``conftest.assert_close_f32``: relative 1e-5, absolute 1e-6 of the entry's magnitude; a
+step or a copy out of place moves an observation by ~1e-2 or more), dtypes, shapes, integer and
+boolean entries exactly. What must not be touched at all (the rows a partial reset or step leaves)
+and the same run replayed (seeding, resume) stay bit for bit.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
+from conftest import assert_close_f32, assert_tensordicts_close
 from torchrl_mgspa.envs import SCENARIOS, MPE2VecEnv, make_env
 from torchrl_mgspa.envs.scenarios import mpe2_module_name
 from torchrl_mgspa.training.trainer import _env_rngs
@@ -47,11 +53,7 @@ def scripted_policy(actions: dict[str, torch.Tensor]):
 
 
 def assert_same(a, b):
-    assert set(a.keys(True, True)) == set(b.keys(True, True))
-    assert a.batch_size == b.batch_size
-    for key in a.keys(True, True):
-        x, y = a.get(key), b.get(key)
-        assert x.dtype == y.dtype and torch.equal(x, y), key
+    assert_tensordicts_close(a, b)
 
 
 def rollout(env, actions, steps):
@@ -410,7 +412,8 @@ def test_out_of_box_actions_go_through_the_clip_wrapper_per_copy(monkeypatch):
     clipped[4, 2, 2, 0] = 0.0
     clipped[5, 0, 1, 4] = 1.0
     c = rollout(make_env("cn", num_envs=3, seed=5), {"agent": clipped}, 30)
-    assert torch.equal(c["next", "agent", "observation"], a["next", "agent", "observation"])
+    # (through the clip wrapper there, the direct step here: two paths)
+    assert_close_f32(c["next", "agent", "observation"], a["next", "agent", "observation"])
 
 
 def test_a_nan_action_is_refused_as_the_clip_wrapper_refuses_it():

@@ -31,6 +31,8 @@ def _buffer(storage_cls, size: int) -> TensorDictReplayBuffer:
 
 
 def _assert_same(a: TensorDict, b: TensorDict) -> None:
+    # Bit for bit on purpose: a storage only copies (no arithmetic, so no CPU rounds differently), and
+    # any lost bit (a cast through another dtype, a row read from the wrong place) is a bug.
     assert a.batch_size == b.batch_size
     assert set(a.keys(True, True)) == set(b.keys(True, True))
     for key in a.keys(True, True):

@@ -16,6 +16,7 @@ from torch import nn
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from conftest import assert_close_f32
 from torchrl_mgspa.cli import build_parser, main
 from torchrl_mgspa.cli.train import config_from_args
 from torchrl_mgspa.modules.actors import GroupSpec, make_actors
@@ -147,6 +148,7 @@ def test_joint_step_gives_actor_and_adversary_their_own_gradients(actor_reg, act
         assert all(p.grad is None for p in critic_p)
 
 
+@pytest.mark.numerics
 def test_critic_and_buffer_keys_hold_no_perturbation():
     """(c) the critics read no b, the loss's in_keys (what the Trainer's buffer keeps) hold none, and
     the losses are the same on a sample without b; the TD target is r + γ q'(s', π'(f(s', ρ'(s'))))."""
@@ -164,7 +166,9 @@ def test_critic_and_buffer_keys_hold_no_perturbation():
     assert ("agent", "perturbation") not in lean.keys(True)
     full_out, lean_out = loss(td.clone()), loss(lean)
     for name in ("loss_value", "loss_actor", "loss_adversary"):
-        assert torch.equal(full_out[name], lean_out[name]), name
+        # the second call may reuse the critics' cached first-layer products (another path); float64
+        # here, so float32's tolerance is generous and still far below any real difference
+        assert_close_f32(lean_out[name], full_out[name], msg=name)
     joint = loss.loss_actor_and_adversary(lean)
     assert torch.isfinite(joint[0])
     # the TD target, from the modules (the targets equal the live networks at construction)

@@ -12,6 +12,7 @@ import torch
 from torchrl.data import Bounded
 from torchrl.modules import MultiAgentMLP
 
+from conftest import assert_close_f32
 from torchrl_mgspa.modules.actors import FusedMultiAgentMLP, GroupSpec, make_actors
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.modules.critics import make_critics
@@ -229,6 +230,7 @@ def test_profile_mode_prints_the_hot_path():
     assert bad.returncode == 2 and "needs an algorithm with that loss" in bad.stderr
 
 
+@pytest.mark.numerics
 def test_shared_params_identical_rows_are_evaluated_once_with_the_same_values_and_gradients():
     from torchrl.modules import MultiAgentMLP
 
@@ -253,6 +255,7 @@ def test_shared_params_identical_rows_are_evaluated_once_with_the_same_values_an
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_fast, g_slow))
 
 
+@pytest.mark.numerics
 def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
     """The losses call target networks through a private copy holding the target tensors instead of
     swapping them in with ``to_module`` each call; it must always compute what the swap computes."""
@@ -289,9 +292,12 @@ def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
         out["q"] = loss._q(loss.target_value_network_params, "agent", batch, {})
         return out
 
-    def same():
+    def same():  # two paths (to_module and the module's call against the copy's): to float32 rounding
         a, b = by_swap(), by_copy()
-        return all(torch.equal(a[k], b[k]) for k in a)
+        assert a.keys() == b.keys()
+        for k in a:
+            assert_close_f32(b[k], a[k], msg=k)
+        return True
 
     assert same()
     with torch.no_grad():
@@ -299,7 +305,8 @@ def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
             p.add_(torch.randn_like(p))
     before = by_copy()
     updater.step()
-    assert same() and not torch.equal(before["q"], by_copy()["q"])  # the copy saw the update
+    # the copy saw the update: tau 0.5 of a unit-noise step moves q far beyond rounding
+    assert same() and (before["q"] - by_copy()["q"]).abs().max() > 1e-3
     loss.load_state_dict(build(1).state_dict())
     assert same()
     # Replace the target leaves (what loss.to(...) does): the copy is rebuilt, not left stale.
@@ -310,9 +317,10 @@ def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
     assert same()
     # and the live modules never hold target tensors
     live_q = loss._q(loss.value_network_params, "agent", batch, {})
-    assert not torch.equal(live_q, by_copy()["q"])
+    assert (live_q - by_copy()["q"]).abs().max() > 1e-3
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("other_actions, spied", [("buffer", "own_slot_static"), ("policy", "static_features")])
 @pytest.mark.parametrize("share", [False, True], ids=["per-agent", "shared"])
 def test_cached_critic_first_layer_is_reused_only_while_batch_and_critic_are_unchanged(share, other_actions, spied):
@@ -380,6 +388,7 @@ def test_cached_critic_first_layer_is_reused_only_while_batch_and_critic_are_unc
     assert len(calls) == 3 * n0
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("share", [False, True])
 def test_relu_pass_gives_autograds_value_and_input_gradient_and_a_sound_affine_certificate(share):
     torch.manual_seed(5)
@@ -413,6 +422,7 @@ def test_relu_pass_gives_autograds_value_and_input_gradient_and_a_sound_affine_c
             assert (moved - linear).abs().max() > 1e-2
 
 
+@pytest.mark.numerics
 def test_relu_pass_keeps_the_callers_pre_activation_and_takes_min_abs_before_the_relus():
     torch.manual_seed(6)
     net = FusedMultiAgentMLP(n_agent_inputs=12, n_agent_outputs=1, n_agents=3, centralized=False,
@@ -427,10 +437,13 @@ def test_relu_pass_keeps_the_callers_pre_activation_and_takes_min_abs_before_the
         w, b = net.params.get((name, "weight")), net.params.get((name, "bias"))
         h = torch.baddbmm(b.unsqueeze(-2), h.relu(), w.transpose(-1, -2))
         zs.append(h)
+    # (by hand here, by relu_pass there: two paths, compared to float32 rounding)
     for z, low, act in zip(zs[:-1], relu.min_abs, relu.activations):
-        assert torch.equal(low, z.abs().amin(-1)) and torch.equal(act, z.relu())
-    assert torch.equal(relu.value, zs[-1])
+        assert_close_f32(low, z.abs().amin(-1))
+        assert_close_f32(act, z.relu())
+    assert_close_f32(relu.value, zs[-1])
     bare = net.relu_pass(pre, with_min_abs=False)
+    # the same computation with one output fewer: bit for bit
     assert bare.min_abs is None and torch.equal(bare.grad_pre, relu.grad_pre)
     with pytest.raises(ValueError, match="with_min_abs=True"):
         net.certify_affine(bare, torch.tensor(1e-3), 4, 12)

@@ -1,4 +1,10 @@
-"""DirectVmasWrapper is torchrl's VmasWrapper entry by entry: steps, partial and full resets, infos, groups."""
+"""DirectVmasWrapper is torchrl's VmasWrapper entry by entry: steps, partial and full resets, infos, groups.
+
+Both wrap the same VMAS env, but they collate its outputs by other code, so float entries are compared
+to float32 rounding (``conftest.assert_close_f32``: relative 1e-5, absolute 1e-6 of the entry's
+magnitude; a step, an agent or an env out of place moves them by far more), dtypes, shapes, integer
+and boolean entries exactly. Random states are states, not results: compared exactly.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +19,7 @@ from torchrl.envs.transforms import Compose, StepCounter
 pytest.importorskip("vmas")
 import vmas  # noqa: E402
 
+from conftest import assert_close_f32  # noqa: E402
 from torchrl_mgspa.envs import DirectVmasWrapper, GroupDone, make_env  # noqa: E402
 
 
@@ -27,8 +34,7 @@ def _assert_same(a, b, where):
     assert set(a.keys(True, True)) == set(b.keys(True, True)), where
     for key in a.keys(True, True):
         x, y = a.get(key), b.get(key)
-        assert x.dtype == y.dtype and x.shape == y.shape, (where, key)
-        assert torch.equal(x, y), (where, key)
+        assert_close_f32(x, y, msg=(where, key))
 
 
 def _drive(env, steps: int, seed: int) -> list:
@@ -56,6 +62,7 @@ def _drive(env, steps: int, seed: int) -> list:
     ("simple_adversary", {}),           # MPE adversary (predator) group before the agent group
     ("navigation", {"n_agents": 2}),    # a scenario with infos
 ])
+@pytest.mark.numerics
 def test_direct_wrapper_matches_vmas_wrapper(scenario, kwargs):
     ref = _make(VmasWrapper, scenario, 4, **kwargs)
     ref_out = _drive(ref, 9, seed=0)
