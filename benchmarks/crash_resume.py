@@ -1,0 +1,325 @@
+"""Randomised kill-and-resume test of ``mgspa train`` (issue 18): every crash resumes to the same run.
+
+For each kill point a short ``mgspa train`` (checkpoints every ``--checkpoint-every`` episodes, the
+replay buffer saved, the MCAP log) is started in a fresh directory and sent a signal (SIGKILL, or
+SIGINT / SIGTERM, which the trainer turns into a clean stop) at a time drawn uniformly over the
+run's life from half its start-up on (measured by an uninterrupted reference run of the same
+config), so points fall in the start-up, between episodes, inside update rounds and inside checkpoint and log writes. The run is
+then continued with ``mgspa train --resume RUN`` (or, when the kill came before ``config.json`` was
+written, with the original command on the same ``--out``) until it finishes, and checked:
+
+* the resumed process exits 0 (or, when the signal came after the final checkpoint, refuses in one
+  line that the run is finished, exit 2) and the MCAP log reads back with torchrl_mgspa's reader, closed
+  cleanly, with every episode 0..N-1 logged exactly once;
+* the checkpoint loads (checksum, ``weights_only``) and its counters say N episodes;
+* its parameters are bit-identical to the uninterrupted reference run (the same computation
+  replayed: a resume must not change a number).
+
+A kill point whose run had already finished before the signal is not counted; more points are
+drawn until ``--kills`` have landed. The record (JSON) lists every point and the totals. A rerun with
+the same ``--seed`` draws the same algorithms, signals and fractions of the run's life; the seconds
+follow the reference runs' measured times.
+
+Example (the record in docs/records/2026-12-19/crash_resume.json)::
+
+    python benchmarks/crash_resume.py --kills 20 --seed 0 --out docs/records/2026-12-19/crash_resume.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+__all__ = ["main"]
+
+#: the short run: mpe2 CN, networks of 16 hidden units, an update round every 50 frames
+TRAIN_FLAGS = ["--scenario", "cn", "--warmup-frames", "50", "--batch-size", "32", "--iterations", "2",
+               "--hidden", "16", "--buffer-size", "2000", "--frames-per-update", "50", "--no-progress",
+               "--test-episodes", "0"]
+SIGNALS = {"KILL": signal.SIGKILL, "INT": signal.SIGINT, "TERM": signal.SIGTERM}
+
+
+def _train_argv(algo: str, episodes: int, checkpoint_every: int, out: Path) -> list[str]:
+    return ["train", *TRAIN_FLAGS, "--algo", algo, "--episodes", str(episodes),
+            "--checkpoint-every", str(checkpoint_every), "--out", str(out)]
+
+
+class _Process:
+    """``mgspa ARGV`` in its own process, its stdout and stderr in ``log``.
+
+    ``fork``: a child of this process, which has imported the training stack once, calls
+    ``torchrl_mgspa.cli.main(ARGV)`` and exits with its status (what the ``mgspa`` script does, less the
+    imports, which take most of a short run's life on a busy machine). ``exec``: a fresh interpreter.
+    """
+
+    def __init__(self, argv: list[str], log: Path, mode: str) -> None:
+        self.log = log
+        self.returncode: int | None = None
+        if mode == "exec":
+            with open(log, "w") as f:
+                self._popen = subprocess.Popen([sys.executable, "-m", "torchrl_mgspa.cli", *argv], stdout=f,
+                                               stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+            self.pid = self._popen.pid
+            return
+        self._popen = None
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:  # the child: never returns into the caller's code
+            rc = 1
+            try:
+                fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+                os.dup2(fd, 1)
+                os.dup2(fd, 2)
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+                from torchrl_mgspa.cli import main as cli_main
+
+                rc = int(cli_main(argv) or 0)
+            except SystemExit as err:
+                rc = err.code if isinstance(err.code, int) else 1
+            except BaseException:  # noqa: BLE001 - what a crashed CLI would print
+                import traceback
+
+                traceback.print_exc()
+                rc = 1
+            finally:
+                try:
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                finally:
+                    os._exit(rc)
+        self.pid = pid
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            if self._popen is not None:
+                self.returncode = self._popen.poll()
+            else:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+                if pid:
+                    self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None and (deadline is None or time.monotonic() < deadline):
+            time.sleep(0.01)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        os.kill(self.pid, sig)
+
+    def output_tail(self) -> str:
+        try:
+            lines = self.log.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return lines[-1][:300] if lines else ""
+
+
+def _params(run: Path) -> dict:
+    from torchrl_mgspa.training.checkpoint import load_checkpoint
+
+    return load_checkpoint(run / "checkpoint.pt")["loss"]
+
+
+def _state(run: Path) -> dict:
+    """What the killed run left: config, the checkpoint's episode count, the episodes its log holds."""
+    from torchrl_mgspa.loggers import read_mcap
+    from torchrl_mgspa.training.checkpoint import load_checkpoint
+
+    state: dict = {"config": (run / "config.json").is_file()}
+    try:
+        state["checkpoint_episodes"] = load_checkpoint(run / "checkpoint.pt")["counters"]["episodes"]
+    except ValueError as err:
+        state["checkpoint_episodes"] = None
+        state["checkpoint_note"] = str(err)[:200]
+    try:
+        state["logged_episodes"] = len(read_mcap(run).episodes) if any(run.glob("*.mcap")) else 0
+    except Exception as err:  # noqa: BLE001 - recorded: the resume must cope with what the kill left
+        state["logged_episodes"] = None
+        state["log_note"] = f"{type(err).__name__}: {err}"[:200]
+    return state
+
+
+def _check(run: Path, episodes: int, ref_params: dict) -> dict:
+    import torch
+
+    from torchrl_mgspa.loggers import read_mcap
+    from torchrl_mgspa.training.checkpoint import load_checkpoint
+
+    res: dict = {}
+    try:
+        log = read_mcap(run)
+        logged = [e["episode"] for e in log.episodes]
+        res["log_readable"] = True
+        res["log_clean_close"] = bool(log.clean_close)
+        res["episodes_exactly_once"] = logged == list(range(episodes))
+        if not res["episodes_exactly_once"]:
+            res["logged"] = logged
+    except Exception as err:  # noqa: BLE001
+        res.update(log_readable=False, log_note=f"{type(err).__name__}: {err}"[:300])
+    try:
+        ckpt = load_checkpoint(run / "checkpoint.pt")
+        res["checkpoint_loads"] = True
+        res["episodes_completed"] = ckpt["counters"]["episodes"]
+        p = ckpt["loss"]
+        res["params_bit_identical"] = p.keys() == ref_params.keys() and all(torch.equal(p[k], ref_params[k]) for k in p)
+    except ValueError as err:
+        res.update(checkpoint_loads=False, checkpoint_note=str(err)[:300])
+    res["ok"] = bool(res.get("log_readable") and res.get("log_clean_close") and res.get("episodes_exactly_once")
+                     and res.get("checkpoint_loads") and res.get("episodes_completed") == episodes
+                     and res.get("params_bit_identical"))
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--kills", type=int, default=20, help="kill points that must land inside a run")
+    ap.add_argument("--seed", type=int, default=0, help="seeds the kill times, algorithms and signals")
+    ap.add_argument("--algos", default="maddpg,rmaac", help="comma-separated; kill point i trains algos[i %% n]")
+    ap.add_argument("--signals", default="KILL,KILL,INT,TERM",
+                    help="comma-separated of KILL, INT, TERM; each point draws one (repeat one to weight it)")
+    ap.add_argument("--episodes", type=int, default=12, help="episodes of the short run")
+    ap.add_argument("--checkpoint-every", type=int, default=2, help="episodes between checkpoints")
+    ap.add_argument("--launch", choices=("fork", "exec"), default="fork",
+                    help="fork: each run is a child of this process, which imported the training stack once "
+                         "(the start-up is then the run's own: building envs and networks); exec: a fresh "
+                         "`python -m torchrl_mgspa.cli` per run (every point pays the imports)")
+    ap.add_argument("--workdir", default=None, help="where the runs go (default: a temporary directory, removed)")
+    ap.add_argument("--out", default=None, help="write the JSON record here (it is printed too)")
+    args = ap.parse_args(argv)
+    if args.kills < 1 or args.episodes < 2 or args.checkpoint_every < 1:
+        ap.error("--kills >= 1, --episodes >= 2 and --checkpoint-every >= 1")
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    sigs = [s.strip().upper() for s in args.signals.split(",") if s.strip()]
+    if not algos or any(s not in SIGNALS for s in sigs) or not sigs:
+        ap.error(f"--signals takes {', '.join(SIGNALS)}; --algos at least one algorithm")
+    if args.out:
+        from torchrl_mgspa.cli.paths import check_file
+
+        try:
+            check_file("--out", args.out)
+        except Exception as err:  # noqa: BLE001 - CLIError: one line, exit 2
+            print(f"crash_resume.py: error: {err}", file=sys.stderr)
+            return 2
+    rng = random.Random(args.seed)
+    own_tmp = args.workdir is None
+    work = Path(tempfile.mkdtemp(prefix="crash-resume-") if own_tmp else args.workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    if args.launch == "fork":  # imported once, here; every child starts from this state
+        os.environ["OMP_NUM_THREADS"] = "1"
+        import torch
+
+        import torchrl_mgspa.cli.train  # noqa: F401
+        import torchrl_mgspa.envs  # noqa: F401
+        import torchrl_mgspa.training.trainer  # noqa: F401
+    t_start = time.monotonic()
+    refs: dict[str, dict] = {}
+    try:
+        for algo in algos:  # the uninterrupted runs: their parameters and how long a run lives
+            ref = work / f"ref-{algo}"
+            t0 = time.monotonic()
+            proc = _Process(_train_argv(algo, args.episodes, args.checkpoint_every, ref), work / f"ref-{algo}.txt",
+                            args.launch)
+            t_config = None
+            while proc.poll() is None:  # when the run's directory appears: the end of the start-up
+                if t_config is None and (ref / "config.json").is_file():
+                    t_config = time.monotonic() - t0
+                time.sleep(0.02)
+            wall = time.monotonic() - t0
+            if proc.returncode != 0:
+                print(proc.log.read_text()[-3000:], file=sys.stderr)
+                raise SystemExit(f"the reference {algo} run failed (exit {proc.returncode})")
+            refs[algo] = {"wall_s": wall, "config_s": t_config or 0.0, "params": _params(ref)}
+        points = []
+        drawn = 0
+        while sum(p["landed"] for p in points) < args.kills and drawn < 3 * args.kills:
+            algo = algos[drawn % len(algos)]
+            sig = rng.choice(sigs)
+            # over the run's life from half its start-up (imports) on: some points before the run
+            # directory exists, most inside the training, its checkpoints and its log writes
+            t_kill = rng.uniform(0.5 * refs[algo]["config_s"], refs[algo]["wall_s"])
+            run = work / f"run-{drawn:02d}"
+            point = {"point": drawn, "algo": algo, "signal": f"SIG{sig}", "t_kill_s": round(t_kill, 3)}
+            drawn += 1
+            t0 = time.monotonic()
+            proc = _Process(_train_argv(algo, args.episodes, args.checkpoint_every, run), work / f"run-{drawn - 1:02d}.txt",
+                            args.launch)
+            if proc.wait(timeout=t_kill) is not None:  # finished before the signal: this point did not land
+                point.update(landed=False, first_rc=proc.returncode)
+                points.append(point)
+                shutil.rmtree(run, ignore_errors=True)
+                continue
+            proc.send_signal(SIGNALS[sig])
+            proc.wait()
+            point.update(landed=True, killed_rc=proc.returncode, at_kill=_state(run), killed_output_tail=proc.output_tail())
+            if (run / "config.json").is_file():
+                argv2 = ["train", "--resume", str(run), "--no-progress", "--test-episodes", "0"]
+                point["resumed_with"] = "--resume"
+            else:  # killed before the run existed: the same command again (the directory holds no run)
+                argv2 = _train_argv(algo, args.episodes, args.checkpoint_every, run)
+                point["resumed_with"] = "the original command"
+            again = _Process(argv2, work / f"run-{drawn - 1:02d}-resume.txt", args.launch)
+            point["resume_rc"] = again.wait()
+            tail = again.log.read_text(errors="replace")[-1000:]
+            if again.returncode != 0:
+                point["resume_output_tail"] = tail
+            # A signal in the last moments (after the final checkpoint) leaves a finished run: then the
+            # right answer to --resume is the one-line refusal "the run is finished", exit 2.
+            finished = point["at_kill"].get("checkpoint_episodes") == args.episodes
+            point["finished_at_kill"] = finished
+            resumed_ok = again.returncode == 0 or (finished and again.returncode == 2 and "the run is finished" in tail)
+            point.update(_check(run, args.episodes, refs[algo]["params"]))
+            point["ok"] = point["ok"] and resumed_ok
+            point["wall_s"] = round(time.monotonic() - t0, 2)
+            points.append(point)
+            print(f"point {point['point']:2d} {algo:7s} SIG{sig:4s} at {t_kill:6.2f} s: "
+                  f"{'ok' if point['ok'] else 'FAILED'} (at kill: {point['at_kill']})", file=sys.stderr, flush=True)
+            shutil.rmtree(run, ignore_errors=True)
+    finally:
+        if own_tmp:
+            shutil.rmtree(work, ignore_errors=True)
+    landed = [p for p in points if p["landed"]]
+    import torch
+
+    record = {
+        "command": "python benchmarks/crash_resume.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "train_command": "mgspa " + " ".join(_train_argv("ALGO", args.episodes, args.checkpoint_every, Path("RUN"))),
+        "args": vars(args),
+        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                    "python": platform.python_version(), "torch": torch.__version__},
+        "reference_wall_s": {a: round(r["wall_s"], 2) for a, r in refs.items()},
+        "reference_startup_s": {a: round(r["config_s"], 2) for a, r in refs.items()},
+        "kills": len(landed),
+        "drawn": len(points),
+        "missed_finished_before_signal": len(points) - len(landed),
+        "all_ok": bool(landed) and len(landed) >= args.kills and all(p["ok"] for p in landed),
+        "failed": [p["point"] for p in landed if not p["ok"]],
+        "by_signal": {s: sum(p["signal"] == s for p in landed) for s in sorted({p["signal"] for p in landed})},
+        "with_checkpoint_at_kill": sum(p["at_kill"].get("checkpoint_episodes") is not None for p in landed),
+        "before_config_at_kill": sum(not p["at_kill"]["config"] for p in landed),
+        "finished_at_kill": sum(p.get("finished_at_kill", False) for p in landed),
+        "wall_s": round(time.monotonic() - t_start, 1),
+        "points": points,
+    }
+    text = json.dumps(record, indent=2)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n")
+    print(json.dumps({k: v for k, v in record.items() if k != "points"}))
+    return 0 if record["all_ok"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
