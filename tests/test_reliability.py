@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import params, toy
 from torchrl_mgspa.cli import main
 from torchrl_mgspa.loggers import read_mcap
 from torchrl_mgspa.training import TrainConfig
@@ -28,19 +29,8 @@ from torchrl_mgspa.training.checkpoint import load_checkpoint
 from torchrl_mgspa.training.trainer import Trainer, TrainingStopped
 
 
-def toy(algo: str = "maddpg", **kw) -> TrainConfig:
-    base = dict(algo=algo, scenario="cn", episodes=8, warmup_frames=50, batch_size=32, iterations=2,
-                hidden=16, buffer_size=2000, checkpoint_every=4, frames_per_update=50)
-    base.update(kw)
-    return TrainConfig(**base)
-
-
 TOY_FLAGS = ["--scenario", "cn", "--warmup-frames", "50", "--batch-size", "32", "--iterations", "2",
              "--hidden", "16", "--buffer-size", "2000", "--frames-per-update", "50", "--no-progress"]
-
-
-def params(run_dir: Path) -> dict[str, torch.Tensor]:
-    return load_checkpoint(run_dir / "checkpoint.pt")["loss"]
 
 
 def same_params(a: Path, b: Path) -> bool:
@@ -303,8 +293,10 @@ def test_resume_refuses_any_other_changed_flag(tmp_path, capsys):
         rc = main(["train", "--resume", str(run), "--episodes", "8", *flags])
         one_line_error(capsys, rc, name)
     assert _tree_digest(run) == before
-    # giving the run's own value changes nothing, so it is accepted
-    assert main(["train", "--resume", str(run), "--episodes", "8", "--lr", str(toy().lr), "--no-progress"]) == 0
+    # giving the run's own value changes nothing, so it is accepted, and so are the flags that only
+    # drive the process (--test-episodes: the test after training, not part of the run's config)
+    assert main(["train", "--resume", str(run), "--episodes", "8", "--lr", str(toy().lr), "--no-progress",
+                 "--test-episodes", "0", "--threads", "1"]) == 0
 
 
 # ----------------------------------------------------------------------------- one run per directory

@@ -128,7 +128,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 _SWITCHES = {"no_reg": ("reg", False), "no_save_buffer": ("save_buffer", False), "share_params": ("share_params", True),
              "no_critic_perturbation": ("critic_perturbation", False)}
 #: flags that may go with --resume: they change how the run is driven, not what it trains
-_RUNTIME_FLAGS = {"resume", "json", "threads", "no_progress", "func", "episodes"}
+_RUNTIME_FLAGS = {"resume", "json", "threads", "no_progress", "func", "episodes", "test_episodes"}
 
 
 def _given_flags(args: argparse.Namespace) -> set[str]:
@@ -190,6 +190,9 @@ def _run(args: argparse.Namespace) -> int:
     check("train", args)  # the upper bounds (TrainConfig checked the rest), before any allocation
     if args.test_episodes < 0:
         raise ValueError(f"--test-episodes must be an integer >= 0; got {args.test_episodes}")
+    from torchrl_mgspa.cli.paths import check_dir
+
+    check_dir("--resume" if resume else "--out", run_dir)  # before the training stack is imported
     # Everything above is cheap and validated; only now pay for importing the training stack.
     import torch
 
