@@ -62,7 +62,6 @@ def _drive(env, steps: int, seed: int) -> list:
     ("simple_adversary", {}),           # MPE adversary (predator) group before the agent group
     ("navigation", {"n_agents": 2}),    # a scenario with infos
 ])
-@pytest.mark.numerics
 def test_direct_wrapper_matches_vmas_wrapper(scenario, kwargs):
     ref = _make(VmasWrapper, scenario, 4, **kwargs)
     ref_out = _drive(ref, 9, seed=0)
