@@ -4,7 +4,8 @@ For each kill point a short ``mgspa train`` (checkpoints every ``--checkpoint-ev
 replay buffer saved, the MCAP log) is started in a fresh directory and sent a signal (SIGKILL, or
 SIGINT / SIGTERM, which the trainer turns into a clean stop) at a time drawn uniformly over the
 run's life from half its start-up on (measured by an uninterrupted reference run of the same
-config), so points fall in the start-up, between episodes, inside update rounds and inside checkpoint and log writes. The run is
+config), so points can fall in the start-up, between episodes, inside update rounds or inside a
+checkpoint or log write; the record does not say which, and short writes are rarely hit. The run is
 then continued with ``mgspa train --resume RUN`` (or, when the kill came before ``config.json`` was
 written, with the original command on the same ``--out``) until it finishes, and checked:
 
