@@ -25,7 +25,7 @@ from conftest import params, toy
 from torchrl_mgspa.cli import main
 from torchrl_mgspa.loggers import read_mcap
 from torchrl_mgspa.training import TrainConfig
-from torchrl_mgspa.training.checkpoint import load_checkpoint
+from torchrl_mgspa.training.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save, load_checkpoint
 from torchrl_mgspa.training.trainer import Trainer, TrainingStopped
 
 
@@ -94,12 +94,15 @@ def rmaac_run(tmp_path_factory) -> Path:
 
 def _evil_copy(run: Path, dest: Path, marker: Path, *, snapshots: bool = False) -> Path:
     shutil.copytree(run, dest)
-    payload = {"format": 2, "config": json.loads((run / "config.json").read_text()), "x": _Evil(marker)}
+    payload = {"format": CHECKPOINT_FORMAT, "config": json.loads((run / "config.json").read_text()),
+               "x": _Evil(marker)}
+    # Sealed like the package's own files: the seal is a checksum, not a signature, so an attacker can
+    # seal a crafted file too, and weights_only is what must refuse it.
     if snapshots:
         for snap in (dest / "adversary_snapshots").glob("ep*.pt"):
-            torch.save({"agent": _Evil(marker)}, snap)
+            atomic_torch_save({"agent": _Evil(marker)}, snap)
     else:
-        torch.save(payload, dest / "checkpoint.pt")
+        atomic_torch_save(payload, dest / "checkpoint.pt")
     return dest
 
 
@@ -128,32 +131,31 @@ def test_no_route_runs_code_from_a_crafted_file(tmp_path, capsys, rmaac_run, rou
 
 
 def test_checkpoints_and_snapshots_load_with_weights_only(rmaac_run):
+    import zipfile
+
     ckpt = torch.load(rmaac_run / "checkpoint.pt", weights_only=True)
-    assert isinstance(ckpt["rng"]["numpy"], list) and ckpt["sha256"]
-    for snap in (rmaac_run / "adversary_snapshots").glob("ep*.pt"):
-        torch.load(snap, weights_only=True)
+    assert isinstance(ckpt["rng"]["numpy"], list)
+    for path in [rmaac_run / "checkpoint.pt", *(rmaac_run / "adversary_snapshots").glob("ep*.pt")]:
+        torch.load(path, weights_only=True)  # the seal leaves the file a plain torch file
+        comment = zipfile.ZipFile(path).comment
+        assert comment.startswith(b"torchrl_mgspa-sha256:") and len(comment) == 21 + 64
 
 
 # ----------------------------------------------------------------------------- corrupted files
-@pytest.mark.xfail(reason="known defect (issue 18, open): a flipped byte in some tensor records of checkpoint.pt "
-                          "is not refused; the content digest does not cover every stored byte", strict=False)
 def test_byte_flipped_checkpoint_is_refused(tmp_path, rmaac_run):
-    data = (rmaac_run / "checkpoint.pt").read_bytes()
-    # Bytes of the tensor records, which the content checksum covers. A torch file is a zip archive
-    # whose local headers, alignment padding and CRC fields torch's reader ignores, so a flip there
-    # changes nothing that is loaded and the content checksum cannot see it (issue 18 leaves open a
-    # digest of the file's bytes).
+    """A flipped byte anywhere in checkpoint.pt is refused: in a tensor record, in the zip headers and
+    alignment padding torch's reader ignores, in the pickle, in the seal itself."""
     import io
     import zipfile
 
-    spans = []
-    for info in zipfile.ZipFile(io.BytesIO(data)).infolist():
-        start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
-        if info.compress_size and "/data/" in info.filename:
-            spans.append((start, info.compress_size))
+    data = (rmaac_run / "checkpoint.pt").read_bytes()
+    infos = zipfile.ZipFile(io.BytesIO(data)).infolist()
     g = torch.Generator().manual_seed(0)
-    picks = torch.randint(len(spans), (8,), generator=g).tolist()
-    positions = [spans[i][0] + int(torch.randint(spans[i][1], (1,), generator=g)) for i in picks]
+    positions = torch.randint(len(data), (48,), generator=g).tolist()  # anywhere
+    for info in infos[:4]:  # a local header, its padding (the extra field) and its record's first byte
+        start = info.header_offset + 30 + len(info.filename.encode())
+        positions += [info.header_offset + 14, start, start + len(info.extra) - 1, start + len(info.extra)]
+    positions += [len(data) - 1, len(data) - 64 - 21 - 1, len(data) - 64 - 21 - 22]  # seal, its length, end record
     for pos in positions:
         flipped = bytearray(data)
         flipped[pos] ^= 0x5A
@@ -162,7 +164,29 @@ def test_byte_flipped_checkpoint_is_refused(tmp_path, rmaac_run):
         with pytest.raises(ValueError) as info:
             load_checkpoint(path)
         msg = str(info.value)
-        assert "\n" not in msg and ("corrupted" in msg or "truncated" in msg or "not a torchrl_mgspa" in msg), msg
+        assert "\n" not in msg and "corrupted" in msg, (pos, msg)
+
+
+def test_byte_flipped_snapshot_is_refused(tmp_path, rmaac_run):
+    from torchrl_mgspa.training.checkpoint import safe_torch_load
+
+    snap = sorted((rmaac_run / "adversary_snapshots").glob("ep*.pt"))[0]
+    data = bytearray(snap.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    (tmp_path / "ep0.pt").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="corrupted"):
+        safe_torch_load(tmp_path / "ep0.pt", "adversary snapshot")
+
+
+def test_unsealed_weights_file_still_loads(tmp_path):
+    """Weights written before the seal existed (the results store's older rows) load as before."""
+    from torchrl_mgspa.training.checkpoint import WEIGHTS_FORMAT, load_weights
+
+    torch.save({"format": WEIGHTS_FORMAT, "episodes_trained": 1, "loss": {"w": torch.ones(2)}}, tmp_path / "w.pt")
+    assert torch.equal(load_weights(tmp_path / "w.pt")["loss"]["w"], torch.ones(2))
+    torch.save({"x": 1}, tmp_path / "c.pt")
+    with pytest.raises(ValueError, match="carries no valid checksum"):
+        load_checkpoint(tmp_path / "c.pt")  # a checkpoint must be sealed
 
 
 @pytest.mark.parametrize("damage", ["flip", "truncate"])

@@ -18,7 +18,7 @@ from conftest import params, toy
 from torchrl_mgspa.cli import main
 from torchrl_mgspa.loggers import read_mcap
 from torchrl_mgspa.training import TrainConfig
-from torchrl_mgspa.training.checkpoint import load_checkpoint, write_checkpoint
+from torchrl_mgspa.training.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, write_checkpoint
 from torchrl_mgspa.training.trainer import Trainer, TrainingStopped
 
 ALGOS = ["maddpg", "m3ddpg", "rmaac"]
@@ -111,7 +111,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path, algo):
 
 def test_kill_during_checkpoint_write_keeps_previous(tmp_path):
     target = tmp_path / "checkpoint.pt"
-    write_checkpoint({"format": 2, "config": {"algo": "maddpg"}, "value": 1}, target)
+    write_checkpoint({"format": CHECKPOINT_FORMAT, "config": {"algo": "maddpg"}, "value": 1}, target)
     script = f"""
 import os, signal, torch
 import torchrl_mgspa.training.checkpoint as ck
@@ -126,7 +126,7 @@ def dying_fdopen(fd, mode):
         def __exit__(self, *a): f.close()
     return Half()
 ck.os.fdopen = dying_fdopen
-ck.write_checkpoint({{"format": 2, "config": {{"algo": "maddpg"}}, "value": 2, "big": torch.zeros(100000)}}, {str(target)!r})
+ck.write_checkpoint({{"format": ck.CHECKPOINT_FORMAT, "config": {{"algo": "maddpg"}}, "value": 2, "big": torch.zeros(100000)}}, {str(target)!r})
 """
     r = subprocess.run([sys.executable, "-c", script], capture_output=True)
     assert r.returncode == -signal.SIGKILL

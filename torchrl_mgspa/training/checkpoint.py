@@ -4,8 +4,15 @@ latest good checkpoint, a corrupted file is refused, and loading never unpickles
 A checkpoint is one ``torch.save`` file written to a temporary name in the same directory, fsynced,
 then ``os.replace``d over the target (atomic on POSIX). It holds only tensors and plain Python data
 (dicts, lists, tuples, strings, numbers: the RNG states are stored as lists), so it is read with
-``torch.load(weights_only=True)`` and a file that needs anything more is refused. Its ``"sha256"``
-entry is a digest of its content (:func:`content_digest`), checked at every load.
+``torch.load(weights_only=True)`` and a file that needs anything more is refused.
+
+Every file :func:`atomic_torch_save` writes is sealed with a sha256 of its own bytes, kept in the zip
+archive's comment field (a torch file is a zip archive; torch and :mod:`zipfile` read it as before).
+torch's reader ignores local headers, alignment padding and CRC fields, and a tensor's stored
+storage can hold bytes that no loaded view reads, so a digest of the loaded content would miss a
+flipped byte there; a digest of the file's bytes misses none. Checkpoints must carry the seal; a
+weights file or adversary snapshot is checked when it has one (those written before format 3 have
+none).
 
 The replay buffer, when saved, goes to its own directory ``buffer-G`` (a new generation G at every
 checkpoint, with the same write-then-rename discipline, ``meta.json`` giving its length, cursor and
@@ -40,7 +47,15 @@ __all__ = [
 
 #: bumped whenever the checkpoint layout changes; older files are refused with a clear message.
 #: 2: plain-data RNG states (weights_only), a content digest, buffer generations.
-CHECKPOINT_FORMAT = 2
+#: 3: the content digest replaced by a seal over the file's bytes.
+CHECKPOINT_FORMAT = 3
+
+# The seal: the zip end-of-central-directory record's comment, b"<_SEAL_PREFIX><64 hex digits>", where
+# the digits are the sha256 of every byte before the comment-length field. zipfile and torch locate
+# the end record by scanning back from the end, so a comment leaves the archive readable.
+_SEAL_PREFIX = b"torchrl_mgspa-sha256:"
+_SEAL_LEN = len(_SEAL_PREFIX) + 64
+_EOCD_SIG, _EOCD_SIZE = b"PK\x05\x06", 22
 
 
 def _digest_into(h, obj: Any) -> None:
@@ -85,17 +100,40 @@ def content_digest(obj: Any) -> str:
     return h.hexdigest()
 
 
-def safe_torch_load(path: str | Path, what: str) -> Any:
-    """``torch.load(path, weights_only=True)``; a ValueError in one line names a file it refuses.
+def _seal(data: bytes) -> bytes:
+    """``data`` (a torch file without a zip comment) with the seal as its comment."""
+    if data[-_EOCD_SIZE:-_EOCD_SIZE + 4] != _EOCD_SIG or data[-2:] != b"\0\0":
+        raise RuntimeError("torch.save wrote an archive whose end record is not last")  # torch's layout changed
+    body = data[:-2]
+    return body + struct.pack("<H", _SEAL_LEN) + _SEAL_PREFIX + hashlib.sha256(body).hexdigest().encode()
+
+
+def _check_seal(data: bytes, path: Path, what: str, *, required: bool) -> None:
+    """Refuses ``data`` whose seal does not match its bytes, or that has none when one is ``required``."""
+    body, comment_len, seal = data[:-_SEAL_LEN - 2], data[-_SEAL_LEN - 2:-_SEAL_LEN], data[-_SEAL_LEN:]
+    if not seal.startswith(_SEAL_PREFIX) or comment_len != struct.pack("<H", _SEAL_LEN):
+        if required or _SEAL_PREFIX in data[-2 * _SEAL_LEN:]:  # a damaged seal is never taken for none
+            raise ValueError(f"{what} {path} carries no valid checksum: it is corrupted, truncated or of an older format; refused")
+        return
+    if hashlib.sha256(body).hexdigest().encode() != seal[len(_SEAL_PREFIX):]:
+        raise ValueError(f"{what} {path} is corrupted (its bytes do not match its checksum); refused")
+
+
+def safe_torch_load(path: str | Path, what: str, *, require_seal: bool = False) -> Any:
+    """``torch.load(weights_only=True)`` of a file whose seal is checked first; a ValueError in one
+    line names a file it refuses.
 
     A file holding objects other than tensors and plain data (a crafted pickle, or a checkpoint of an
-    older format that pickled numpy objects) is refused without running any of it.
+    older format that pickled numpy objects) is refused without running any of it. The bytes checked
+    against the seal are the bytes loaded, so the file cannot change in between.
     """
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{what} {path} does not exist")
+    data = path.read_bytes()
+    _check_seal(data, path, what, required=require_seal)
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
         if "weights only" in str(err).lower() or "weights_only" in str(err).lower():
             raise ValueError(f"{what} {path} is not a torchrl_mgspa {what}: it holds objects other than tensors "
@@ -117,14 +155,16 @@ def _fsync_dir(path: Path) -> None:
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` to ``path`` atomically (temp file in the same directory + fsync + rename)."""
+    """``torch.save`` to ``path`` atomically (temp file in the same directory + fsync + rename),
+    sealed with the sha256 of its bytes (see the module docstring)."""
     path = Path(path)
     buf = io.BytesIO()
     torch.save(obj, buf)
+    sealed = _seal(buf.getvalue())
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(buf.getbuffer())
+            f.write(sealed)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -159,10 +199,7 @@ def check_finite(state: dict[str, Any], what: str) -> None:
 
 
 def write_checkpoint(state: dict[str, Any], path: str | Path) -> None:
-    """Writes a checkpoint dict atomically with its content digest (``state["sha256"]``)."""
-    state = dict(state)
-    state.pop("sha256", None)
-    state["sha256"] = content_digest(state)
+    """Writes a checkpoint dict atomically, sealed with the sha256 of the file's bytes."""
     atomic_torch_save(state, path)
 
 
@@ -171,7 +208,7 @@ def load_checkpoint(path: str | Path, *, expected: dict[str, Any] | None = None)
     mismatched files.
 
     The file is read with ``torch.load(weights_only=True)`` (no code can run from it) and its content
-    is checked against the digest it carries.
+    bytes are checked against the seal they carry first.
 
     Args:
         path: the checkpoint file.
@@ -183,18 +220,11 @@ def load_checkpoint(path: str | Path, *, expected: dict[str, Any] | None = None)
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist")
-    ckpt = safe_torch_load(path, "checkpoint")
+    ckpt = safe_torch_load(path, "checkpoint", require_seal=True)
     if not isinstance(ckpt, dict) or "config" not in ckpt or not isinstance(ckpt.get("format"), int):
         raise ValueError(f"checkpoint {path} is not a torchrl_mgspa checkpoint of format {CHECKPOINT_FORMAT}")
     if ckpt["format"] != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint {path} is of format {ckpt['format']}; this version reads format {CHECKPOINT_FORMAT}")
-    digest = ckpt.pop("sha256", None)
-    try:
-        ok = digest == content_digest(ckpt)
-    except TypeError:
-        ok = False
-    if not ok:
-        raise ValueError(f"checkpoint {path} is corrupted (its content does not match its checksum); refused")
     if not isinstance(ckpt["config"], dict):
         raise ValueError(f"checkpoint {path} is not a torchrl_mgspa checkpoint of format {CHECKPOINT_FORMAT}")
     for key, value in (expected or {}).items():
