@@ -5,8 +5,11 @@ replay buffer saved, the MCAP log) is started in a fresh directory and sent a si
 SIGINT / SIGTERM, which the trainer turns into a clean stop) at a time drawn uniformly over the
 run's life from half its start-up on (measured by an uninterrupted reference run of the same
 config), so points can fall in the start-up, between episodes, inside update rounds or inside a
-checkpoint or log write; the record does not say which, and short writes are rarely hit. The run is
-then continued with ``mgspa train --resume RUN`` (or, when the kill came before ``config.json`` was
+checkpoint or log write; the record does not say which, and short writes are rarely hit. With
+``--targeted``, further points are aimed INSIDE every write the trainer makes (:data:`WRITE_SITES`):
+for each write site and algorithm that makes it, one call of that site is drawn at random among the
+calls the reference run made, and the signal is sent from inside that call (halfway through the
+file's bytes where the site writes a file). The run is then continued with ``mgspa train --resume RUN`` (or, when the kill came before ``config.json`` was
 written, with the original command on the same ``--out``) until it finishes, and checked:
 
 * the resumed process exits 0 (or, when the signal came after the final checkpoint, refuses in one
@@ -21,9 +24,10 @@ drawn until ``--kills`` have landed. The record (JSON) lists every point and the
 the same ``--seed`` draws the same algorithms, signals and fractions of the run's life; the seconds
 follow the reference runs' measured times.
 
-Example (the record in docs/records/2026-12-19/crash_resume.json)::
+Examples (the records in docs/records/)::
 
     python benchmarks/crash_resume.py --kills 20 --seed 0 --out docs/records/2026-12-19/crash_resume.json
+    python benchmarks/crash_resume.py --kills 4 --targeted --seed 1 --out docs/records/2026-12-20/crash_resume_targeted.json
 """
 
 from __future__ import annotations
@@ -49,6 +53,159 @@ TRAIN_FLAGS = ["--scenario", "cn", "--warmup-frames", "50", "--batch-size", "32"
                "--test-episodes", "0"]
 SIGNALS = {"KILL": signal.SIGKILL, "INT": signal.SIGINT, "TERM": signal.SIGTERM}
 
+#: where ``--targeted`` aims: every write the trainer makes, and the moments between two writes that
+#: must agree (buffer generation / checkpoint / removal of the old generation)
+WRITE_SITES = {
+    "config-before-rename": "config.json's temporary file written, not yet renamed",
+    "buffer-data-before-meta": "a buffer generation's memmap data written, its meta.json not yet",
+    "buffer-before-checkpoint": "a buffer generation renamed into place, its checkpoint not yet written",
+    "checkpoint-half-written": "half of checkpoint.pt's temporary file written",
+    "checkpoint-before-rename": "checkpoint.pt's temporary file complete, not yet renamed",
+    "stale-buffers-before-removal": "a checkpoint written, the generation it replaces not yet removed",
+    "snapshot-half-written": "half of an adversary snapshot's temporary file written (RMAAC)",
+    "log-flush-half-written": "half of an MCAP chunk written to log.mcap",
+    "before-summary": "the final checkpoint written, the log's end and summary.json not yet",
+    "log-finished-before-summary": "the log's end written, summary.json (the mark of a finished run) not yet",
+}
+
+
+def _install_write_hooks(spec: dict) -> None:
+    """In a forked child, before ``cli_main``: counts the calls of every write site (``spec["mode"] ==
+    "count"``, written to ``spec["counts"]``) or sends ``spec["signal"]`` from inside call
+    ``spec["k"]`` of site ``spec["site"]``. The hooks wrap the package's own functions and change no
+    number the run computes."""
+    import tensordict
+
+    import torchrl_mgspa.loggers.mcap_logger as mcap_mod
+    import torchrl_mgspa.training.checkpoint as ck
+    import torchrl_mgspa.training.trainer as tr
+
+    counts = {site: 0 for site in WRITE_SITES}
+
+    def hit(site: str) -> bool:
+        """Counts a call of ``site``; True when it is the one to signal from."""
+        counts[site] += 1
+        if spec["mode"] == "count":  # at every call: the child ends in os._exit, which runs no atexit
+            Path(spec["counts"]).write_text(json.dumps(counts))
+        return spec["mode"] == "kill" and spec["site"] == site and counts[site] == spec["k"]
+
+    def fire() -> None:
+        Path(spec["fired"]).write_text(spec["site"])  # the record's proof that the point was reached
+        os.kill(os.getpid(), spec["signal"])  # SIGKILL ends here; SIGINT/SIGTERM reach the trainer's handler
+
+    if spec["mode"] == "count":
+        Path(spec["counts"]).write_text(json.dumps(counts))
+
+    real_replace = os.replace
+
+    def replace(src, dst, *a, **kw):
+        name = Path(dst).name
+        if name == "config.json" and hit("config-before-rename"):
+            fire()
+        if name == "checkpoint.pt" and hit("checkpoint-before-rename"):
+            fire()
+        real_replace(src, dst, *a, **kw)
+        if name.startswith("buffer-") and hit("buffer-before-checkpoint"):
+            fire()
+
+    os.replace = replace  # the trainer and the checkpoint module share the os module
+
+    real_fdopen = os.fdopen
+
+    def fdopen(fd, *a, **kw):
+        f = real_fdopen(fd, *a, **kw)
+        target = os.readlink(f"/proc/self/fd/{fd}") if os.path.exists(f"/proc/self/fd/{fd}") else ""
+        site = ("checkpoint-half-written" if "/.checkpoint.pt." in target else
+                "snapshot-half-written" if "/adversary_snapshots/.ep" in target else None)
+        if site is None or not hit(site):
+            return f
+
+        class Half:  # writes half, signals, then writes the rest (if still alive)
+            def write(self, data):
+                data = bytes(data)
+                f.write(data[: len(data) // 2])
+                f.flush()
+                fire()
+                return f.write(data[len(data) // 2:]) + len(data) // 2
+
+            def __getattr__(self, n):
+                return getattr(f, n)
+
+            def __enter__(self):
+                return self
+
+            def __exit__(self, *exc):
+                f.close()
+
+        return Half()
+
+    ck.os.fdopen = fdopen
+
+    real_memmap = tensordict.TensorDict.memmap
+
+    def memmap(self, prefix=None, *a, **kw):
+        out = real_memmap(self, prefix, *a, **kw)
+        if prefix is not None and Path(prefix).parent.name.startswith(".buffer-") and hit("buffer-data-before-meta"):
+            fire()
+        return out
+
+    tensordict.TensorDict.memmap = memmap
+
+    real_remove = tr.Trainer._remove_stale_buffers
+
+    def remove_stale(self, *a, **kw):
+        if hit("stale-buffers-before-removal"):
+            fire()
+        return real_remove(self, *a, **kw)
+
+    tr.Trainer._remove_stale_buffers = remove_stale
+
+    real_summary = tr.Trainer.summary
+
+    def summary(self, *a, **kw):
+        if hit("before-summary"):
+            fire()
+        return real_summary(self, *a, **kw)
+
+    tr.Trainer.summary = summary
+
+    real_finish = mcap_mod.MCAPLogger.finish
+
+    def finish(self, *a, **kw):
+        out = real_finish(self, *a, **kw)
+        if hit("log-finished-before-summary"):
+            fire()
+        return out
+
+    mcap_mod.MCAPLogger.finish = finish
+
+    class LogFile:  # the log's file, as the logger opens it; armed, its next write is cut in two
+        def __init__(self, f):
+            self._f, self.armed = f, False
+
+        def write(self, data):
+            if not self.armed:
+                return self._f.write(data)
+            self.armed = False
+            data = bytes(data)
+            n = self._f.write(data[: len(data) // 2])
+            self._f.flush()
+            fire()
+            return n + self._f.write(data[len(data) // 2:])
+
+        def __getattr__(self, n):
+            return getattr(self._f, n)
+
+    mcap_mod.open = lambda *a, **kw: LogFile(open(*a, **kw))  # shadows the builtin in that module only
+    real_flush = mcap_mod.MCAPLogger._flush_locked
+
+    def flush_locked(self):
+        if hit("log-flush-half-written"):
+            self._file.armed = True
+        return real_flush(self)
+
+    mcap_mod.MCAPLogger._flush_locked = flush_locked
+
 
 def _train_argv(algo: str, episodes: int, checkpoint_every: int, out: Path) -> list[str]:
     return ["train", *TRAIN_FLAGS, "--algo", algo, "--episodes", str(episodes),
@@ -63,7 +220,7 @@ class _Process:
     imports, which take most of a short run's life on a busy machine). ``exec``: a fresh interpreter.
     """
 
-    def __init__(self, argv: list[str], log: Path, mode: str) -> None:
+    def __init__(self, argv: list[str], log: Path, mode: str, hooks: dict | None = None) -> None:
         self.log = log
         self.returncode: int | None = None
         if mode == "exec":
@@ -83,6 +240,8 @@ class _Process:
                 os.dup2(fd, 1)
                 os.dup2(fd, 2)
                 signal.signal(signal.SIGINT, signal.default_int_handler)
+                if hooks is not None:
+                    _install_write_hooks(hooks)
                 from torchrl_mgspa.cli import main as cli_main
 
                 rc = int(cli_main(argv) or 0)
@@ -184,6 +343,36 @@ def _check(run: Path, episodes: int, ref_params: dict) -> dict:
     return res
 
 
+def _resume_and_check(point: dict, proc: _Process, run: Path, algo: str, args, ref_params: dict, work: Path) -> dict:
+    """After the signal: records what the killed run left, resumes it to the end and checks it."""
+    t0 = time.monotonic()
+    n = point["point"]
+    point.update(landed=True, killed_rc=proc.returncode, at_kill=_state(run), killed_output_tail=proc.output_tail())
+    if (run / "config.json").is_file():
+        argv2 = ["train", "--resume", str(run), "--no-progress", "--test-episodes", "0"]
+        point["resumed_with"] = "--resume"
+    else:  # killed before the run existed: the same command again (the directory holds no run)
+        argv2 = _train_argv(algo, args.episodes, args.checkpoint_every, run)
+        point["resumed_with"] = "the original command"
+    again = _Process(argv2, work / f"run-{n:02d}-resume.txt", args.launch)
+    point["resume_rc"] = again.wait()
+    tail = again.log.read_text(errors="replace")[-1000:]
+    if again.returncode != 0:
+        point["resume_output_tail"] = tail
+    # A signal in the last moments (after the final checkpoint) leaves a finished run: then the
+    # right answer to --resume is the one-line refusal "the run is finished", exit 2.
+    finished = point["at_kill"].get("checkpoint_episodes") == args.episodes
+    point["finished_at_kill"] = finished
+    resumed_ok = again.returncode == 0 or (finished and again.returncode == 2 and "the run is finished" in tail)
+    point.update(_check(run, args.episodes, ref_params))
+    point["ok"] = point["ok"] and resumed_ok
+    point["wall_s"] = round(time.monotonic() - t0, 2)
+    where = point.get("site", f"at {point.get('t_kill_s', 0):6.2f} s")
+    print(f"point {n:2d} {algo:7s} {point['signal']:7s} {where}: "
+          f"{'ok' if point['ok'] else 'FAILED'} (at kill: {point['at_kill']})", file=sys.stderr, flush=True)
+    return point
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--kills", type=int, default=20, help="kill points that must land inside a run")
@@ -197,11 +386,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="fork: each run is a child of this process, which imported the training stack once "
                          "(the start-up is then the run's own: building envs and networks); exec: a fresh "
                          "`python -m torchrl_mgspa.cli` per run (every point pays the imports)")
+    ap.add_argument("--targeted", action="store_true",
+                    help="also one point inside each write site of WRITE_SITES, per algorithm that makes it "
+                         "(needs --launch fork)")
     ap.add_argument("--workdir", default=None, help="where the runs go (default: a temporary directory, removed)")
     ap.add_argument("--out", default=None, help="write the JSON record here (it is printed too)")
     args = ap.parse_args(argv)
-    if args.kills < 1 or args.episodes < 2 or args.checkpoint_every < 1:
-        ap.error("--kills >= 1, --episodes >= 2 and --checkpoint-every >= 1")
+    if args.kills < (0 if args.targeted else 1) or args.episodes < 2 or args.checkpoint_every < 1:
+        ap.error("--kills >= 1 (>= 0 with --targeted), --episodes >= 2 and --checkpoint-every >= 1")
+    if args.targeted and args.launch != "fork":
+        ap.error("--targeted needs --launch fork (the write hooks are installed in the forked child)")
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     sigs = [s.strip().upper() for s in args.signals.split(",") if s.strip()]
     if not algos or any(s not in SIGNALS for s in sigs) or not sigs:
@@ -231,8 +425,9 @@ def main(argv: list[str] | None = None) -> int:
         for algo in algos:  # the uninterrupted runs: their parameters and how long a run lives
             ref = work / f"ref-{algo}"
             t0 = time.monotonic()
+            counts = work / f"ref-{algo}.calls.json"
             proc = _Process(_train_argv(algo, args.episodes, args.checkpoint_every, ref), work / f"ref-{algo}.txt",
-                            args.launch)
+                            args.launch, hooks={"mode": "count", "counts": str(counts)} if args.targeted else None)
             t_config = None
             while proc.poll() is None:  # when the run's directory appears: the end of the start-up
                 if t_config is None and (ref / "config.json").is_file():
@@ -242,7 +437,8 @@ def main(argv: list[str] | None = None) -> int:
             if proc.returncode != 0:
                 print(proc.log.read_text()[-3000:], file=sys.stderr)
                 raise SystemExit(f"the reference {algo} run failed (exit {proc.returncode})")
-            refs[algo] = {"wall_s": wall, "config_s": t_config or 0.0, "params": _params(ref)}
+            refs[algo] = {"wall_s": wall, "config_s": t_config or 0.0, "params": _params(ref),
+                          "write_calls": json.loads(counts.read_text()) if args.targeted else {}}
         points = []
         drawn = 0
         while sum(p["landed"] for p in points) < args.kills and drawn < 3 * args.kills:
@@ -264,30 +460,34 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             proc.send_signal(SIGNALS[sig])
             proc.wait()
-            point.update(landed=True, killed_rc=proc.returncode, at_kill=_state(run), killed_output_tail=proc.output_tail())
-            if (run / "config.json").is_file():
-                argv2 = ["train", "--resume", str(run), "--no-progress", "--test-episodes", "0"]
-                point["resumed_with"] = "--resume"
-            else:  # killed before the run existed: the same command again (the directory holds no run)
-                argv2 = _train_argv(algo, args.episodes, args.checkpoint_every, run)
-                point["resumed_with"] = "the original command"
-            again = _Process(argv2, work / f"run-{drawn - 1:02d}-resume.txt", args.launch)
-            point["resume_rc"] = again.wait()
-            tail = again.log.read_text(errors="replace")[-1000:]
-            if again.returncode != 0:
-                point["resume_output_tail"] = tail
-            # A signal in the last moments (after the final checkpoint) leaves a finished run: then the
-            # right answer to --resume is the one-line refusal "the run is finished", exit 2.
-            finished = point["at_kill"].get("checkpoint_episodes") == args.episodes
-            point["finished_at_kill"] = finished
-            resumed_ok = again.returncode == 0 or (finished and again.returncode == 2 and "the run is finished" in tail)
-            point.update(_check(run, args.episodes, refs[algo]["params"]))
-            point["ok"] = point["ok"] and resumed_ok
-            point["wall_s"] = round(time.monotonic() - t0, 2)
-            points.append(point)
-            print(f"point {point['point']:2d} {algo:7s} SIG{sig:4s} at {t_kill:6.2f} s: "
-                  f"{'ok' if point['ok'] else 'FAILED'} (at kill: {point['at_kill']})", file=sys.stderr, flush=True)
+            points.append(_resume_and_check(point, proc, run, algo, args, refs[algo]["params"], work))
             shutil.rmtree(run, ignore_errors=True)
+        if args.targeted:  # one point inside each write site, at a call drawn among the reference's
+            for site in WRITE_SITES:
+                for algo in algos:
+                    calls = refs[algo]["write_calls"].get(site, 0)
+                    if not calls:
+                        continue  # e.g. adversary snapshots in MADDPG
+                    sig = rng.choice(sigs)
+                    k = rng.randint(1, calls)
+                    run = work / f"run-{drawn:02d}"
+                    fired = work / f"run-{drawn:02d}.fired"
+                    point = {"point": drawn, "algo": algo, "signal": f"SIG{sig}", "site": site, "call": k,
+                             "calls_in_reference": calls}
+                    proc = _Process(_train_argv(algo, args.episodes, args.checkpoint_every, run),
+                                    work / f"run-{drawn:02d}.txt", args.launch,
+                                    hooks={"mode": "kill", "site": site, "k": k, "signal": SIGNALS[sig],
+                                           "fired": str(fired)})
+                    drawn += 1
+                    t0 = time.monotonic()
+                    proc.wait()
+                    if not fired.is_file():  # the call was not reached: not counted
+                        point.update(landed=False, first_rc=proc.returncode)
+                        points.append(point)
+                    else:
+                        points.append(_resume_and_check(point, proc, run, algo, args, refs[algo]["params"], work))
+                    points[-1]["wall_s"] = round(time.monotonic() - t0, 2)
+                    shutil.rmtree(run, ignore_errors=True)
     finally:
         if own_tmp:
             shutil.rmtree(work, ignore_errors=True)
@@ -302,10 +502,15 @@ def main(argv: list[str] | None = None) -> int:
                     "python": platform.python_version(), "torch": torch.__version__},
         "reference_wall_s": {a: round(r["wall_s"], 2) for a, r in refs.items()},
         "reference_startup_s": {a: round(r["config_s"], 2) for a, r in refs.items()},
+        "reference_write_calls": {a: r["write_calls"] for a, r in refs.items()} if args.targeted else None,
+        "write_sites": WRITE_SITES if args.targeted else None,
+        "by_site": ({site: [p["ok"] for p in points if p.get("site") == site and p["landed"]] for site in WRITE_SITES}
+                    if args.targeted else None),
         "kills": len(landed),
         "drawn": len(points),
         "missed_finished_before_signal": len(points) - len(landed),
-        "all_ok": bool(landed) and len(landed) >= args.kills and all(p["ok"] for p in landed),
+        "all_ok": (bool(landed) and sum("site" not in p for p in landed) >= args.kills and all(p["ok"] for p in landed)
+                   and (not args.targeted or all(any(p.get("site") == site for p in landed) for site in WRITE_SITES))),
         "failed": [p["point"] for p in landed if not p["ok"]],
         "by_signal": {s: sum(p["signal"] == s for p in landed) for s in sorted({p["signal"] for p in landed})},
         "with_checkpoint_at_kill": sum(p["at_kill"].get("checkpoint_episodes") is not None for p in landed),

@@ -256,6 +256,41 @@ def test_kill_between_buffer_and_checkpoint_resumes_bit_for_bit(tmp_path, algo, 
     assert len(list(run.glob("buffer-*"))) == 1
 
 
+_KILL_AT_END_SCRIPT = """
+import os, signal, sys
+import torchrl_mgspa.training.trainer as T
+import torchrl_mgspa.loggers.mcap_logger as L
+real = {target}
+def hook(*a, **kw):
+    out = real(*a, **kw) if {after} else None
+    os.kill(os.getpid(), signal.SIGKILL)
+{target} = hook
+from torchrl_mgspa.cli import main
+sys.exit(main({argv!r}))
+"""
+
+
+@pytest.mark.parametrize("target,after", [("T.Trainer.summary", False), ("L.MCAPLogger.finish", True)],
+                         ids=["before-log-end", "before-summary"])
+def test_kill_after_the_final_checkpoint_is_closed_by_resume(tmp_path, target, after):
+    """Killed once every episode is trained and checkpointed, before summary.json: --resume closes the
+    run (log end, summary) instead of refusing it as finished."""
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    Trainer(toy("maddpg", episodes=8, checkpoint_every=4), ref).run()
+    argv = ["train", "--algo", "maddpg", *TOY_FLAGS, "--episodes", "8", "--checkpoint-every", "4", "--out", str(run)]
+    r = subprocess.run([sys.executable, "-c", _KILL_AT_END_SCRIPT.format(target=target, after=after, argv=argv)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    assert load_checkpoint(run / "checkpoint.pt")["counters"]["episodes"] == 8
+    assert not (run / "summary.json").exists()
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert json.loads((run / "summary.json").read_text())["status"] == "finished"
+    assert same_params(ref, run)
+    assert logged_episodes(run) == list(range(8))
+    assert read_mcap(run).clean_close
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2  # now it is finished
+
+
 # ----------------------------------------------------------------------------- Ctrl-C, killed before the first checkpoint
 def test_ctrl_c_before_the_first_checkpoint_saves_and_resumes(tmp_path):
     ref, run = tmp_path / "ref", tmp_path / "run"

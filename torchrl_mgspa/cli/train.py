@@ -228,7 +228,9 @@ def _run(args: argparse.Namespace) -> int:
 
         summary["test"] = compare_to_untrained(run_dir, episodes=args.test_episodes,
                                                progress=not (args.no_progress or args.json) and sys.stderr.isatty())
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        from torchrl_mgspa.training.checkpoint import atomic_write_text
+
+        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     if args.json:
         print(json.dumps(summary))
     else:

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "atomic_replace_dir", "atomic_torch_save", "capture_rng", "check_finite", "content_digest", "dump_buffer",
+    "CHECKPOINT_FORMAT", "atomic_replace_dir", "atomic_torch_save", "atomic_write_text", "capture_rng", "check_finite", "content_digest", "dump_buffer",
     "load_buffer", "load_checkpoint", "load_weights", "restore_rng", "safe_torch_load", "save_weights",
     "write_checkpoint", "WEIGHTS_FILE",
 ]
@@ -175,6 +175,15 @@ def atomic_torch_save(obj: Any, path: str | Path) -> None:
             pass
         raise
     _fsync_dir(path.parent)
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Writes ``text`` to ``path`` through a temporary file and a rename: a crash leaves the old file
+    or the new one, never a torn one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def atomic_replace_dir(tmp_dir: Path, final_dir: Path) -> None:

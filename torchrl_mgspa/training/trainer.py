@@ -38,6 +38,7 @@ from torchrl_mgspa.training.checkpoint import (
     CHECKPOINT_FORMAT,
     _fsync_dir,
     atomic_torch_save,
+    atomic_write_text,
     capture_rng,
     check_finite,
     dump_buffer,
@@ -378,12 +379,20 @@ class Trainer:
             raise ValueError(f"--resume {self.out_dir}: checkpoint.pt belongs to another run than config.json")
         done = ckpt["counters"]["episodes"]
         if done >= self.config.episodes:
+            if self.config.episodes == saved.episodes and not self._summary_says_finished():
+                return ckpt  # killed after its final checkpoint, before its summary: the resume closes it
             if self.config.episodes == saved.episodes:
                 raise ValueError(f"--resume {self.out_dir}: the run is finished ({done} episodes); give "
                                  f"--episodes N with N > {done} to extend it")
             raise ValueError(f"--resume {self.out_dir}: --episodes {self.config.episodes} is not more than the "
                              f"{done} episodes the run has trained; give a larger --episodes to extend it")
         return ckpt
+
+    def _summary_says_finished(self) -> bool:
+        try:
+            return json.loads((self.out_dir / SUMMARY_FILE).read_text()).get("status") == "finished"
+        except (OSError, ValueError, AttributeError):
+            return False
 
     def _load(self, ckpt: dict[str, Any]) -> None:
         p = self.parts
@@ -474,7 +483,9 @@ class Trainer:
 
                 bar = tqdm(total=cfg.episodes, initial=self.episodes, unit="ep", dynamic_ncols=True)
             every = cfg.checkpoint_every
-            for batch in collector:
+            # A resumed run that had trained all its episodes (killed before its summary) collects no
+            # more: its final checkpoint, summary and log end are written as the uninterrupted run's.
+            for batch in (collector if self.episodes < cfg.episodes else ()):
                 # A signal that came while this batch was collected stops training after it: the
                 # checkpoint must follow the batch whose random numbers were drawn.
                 if self.episodes >= cfg.episodes:
@@ -501,9 +512,11 @@ class Trainer:
             summary["status"] = status
             if status == "interrupted":
                 summary["signal"] = signal.Signals(self._stop_signal).name
-            (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
             self._restore_stop_handlers(handlers)
             self.logger.finish(status if status == "finished" else f"signal {summary['signal']}")
+            # Last, and atomically: a finished summary.json is what marks the run finished, so a run
+            # killed before it is closed by a resume (see _read_checkpoint).
+            atomic_write_text(self.out_dir / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
             return summary
         except NonFiniteError as err:
             status = "non-finite"
