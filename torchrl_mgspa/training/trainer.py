@@ -240,7 +240,12 @@ class Trainer:
                 pass
 
     def __del__(self) -> None:
-        self._release_lock()
+        # At interpreter exit the os module may be torn down before this runs; the kernel drops the
+        # lock with the process anyway, so nothing is left to release then.
+        try:
+            self._release_lock()
+        except (AttributeError, TypeError):
+            pass
 
     def _write_config(self) -> None:
         tmp = self.out_dir / f".{CONFIG_FILE}.tmp"
