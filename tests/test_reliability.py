@@ -532,3 +532,24 @@ def test_non_finite_weights_are_refused_at_load(tmp_path, capsys):
     one_line_error(capsys, main(["eval", str(run), "--episodes", "1"]), "holds non-finite weights")
     one_line_error(capsys, main(["train", "--resume", str(run), "--episodes", "4", "--no-progress"]),
                    "holds non-finite weights")
+
+
+def test_weights_file_keeps_networks_only_and_loads_across_estimator_layouts(tmp_path):
+    """A weights file holds the networks; the value estimator's buffers (gamma) come from the config,
+    so a file written under another estimator layout loads, and a missing network entry is refused."""
+    from torchrl_mgspa.evaluation.protocol import LoadedRun
+    from torchrl_mgspa.training.checkpoint import WEIGHTS_FILE, save_weights
+    from torchrl_mgspa.training.build import build_components
+
+    cfg = toy("rmaac")
+    loss = build_components(cfg).loss
+    save_weights(loss, tmp_path / "w", config=cfg, episodes_trained=0)
+    data = torch.load(tmp_path / "w" / WEIGHTS_FILE, weights_only=True)
+    assert not [k for k in data["loss"] if k.startswith(("target_", "_value_estimator."))]
+    data["loss"]["_value_estimator.agent.gamma"] = torch.tensor(0.95)  # an older layout's entry
+    atomic_torch_save(data, tmp_path / "w" / WEIGHTS_FILE)
+    assert LoadedRun(tmp_path / "w").episodes_trained == 0
+    del data["loss"][next(k for k in data["loss"] if "actor" in k)]
+    atomic_torch_save(data, tmp_path / "w" / WEIGHTS_FILE)
+    with pytest.raises(ValueError, match="does not fit the run's config.json"):
+        LoadedRun(tmp_path / "w")

@@ -33,7 +33,9 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_mgspa.training.build import build_components, build_env, build_psets
-from torchrl_mgspa.training.checkpoint import WEIGHTS_FILE, check_finite, load_checkpoint, load_weights, safe_torch_load
+from torchrl_mgspa.training.checkpoint import (
+    WEIGHTS_FILE, check_finite, is_network_entry, load_checkpoint, load_weights, safe_torch_load,
+)
 from torchrl_mgspa.training.config import TrainConfig
 
 __all__ = ["ATTACK_CHOICES", "LoadedRun", "PAPER_ATTACKS", "WORST_CASE_ATTACKS", "evaluate", "load_run"]
@@ -67,11 +69,16 @@ class LoadedRun:
             # A weights directory (save_weights: the benchmark store) holds the online networks only.
             data = load_weights(self.run_dir / WEIGHTS_FILE)
             check_finite(data["loss"], f"weights file {self.run_dir / WEIGHTS_FILE}")
-            missing, unexpected = self.parts.loss.load_state_dict(data["loss"], strict=False)
-            wrong = [k for k in missing if not k.startswith("target_")] + list(unexpected)
+            # Compared by key here: load_state_dict(strict=False) does not list the missing entries
+            # of TensorDictParams. Value-estimator buffers (gamma, ...) come from the config, under
+            # whichever layout wrote them.
+            want = {k for k in self.parts.loss.state_dict() if is_network_entry(k)}
+            have = {k for k in data["loss"] if is_network_entry(k)}
+            wrong = sorted(want ^ have)
             if wrong:
                 raise ValueError(f"{self.run_dir / WEIGHTS_FILE} does not fit the run's config.json "
                                  f"({len(wrong)} entries differ, e.g. {wrong[0]})")
+            self.parts.loss.load_state_dict({k: data["loss"][k] for k in have}, strict=False)
             self.episodes_trained = int(data["episodes_trained"])
 
     @property

@@ -41,7 +41,7 @@ import torch
 
 __all__ = [
     "CHECKPOINT_FORMAT", "atomic_replace_dir", "atomic_torch_save", "atomic_write_text", "capture_rng", "check_finite", "content_digest", "dump_buffer",
-    "load_buffer", "load_checkpoint", "load_weights", "restore_rng", "safe_torch_load", "save_weights",
+    "is_network_entry", "load_buffer", "load_checkpoint", "load_weights", "restore_rng", "safe_torch_load", "save_weights",
     "write_checkpoint", "WEIGHTS_FILE",
 ]
 
@@ -330,6 +330,13 @@ WEIGHTS_FILE = "weights.pt"
 WEIGHTS_FORMAT = "torchrl_mgspa.weights/1"
 
 
+def is_network_entry(key: str) -> bool:
+    """Whether a loss's state-dict entry is part of a trained network that a weights file keeps: not
+    a target copy (rebuilt from the online networks) and not a value estimator's hyperparameter
+    buffer such as ``_value_estimator.estimators.<group>.gamma`` (rebuilt from the config)."""
+    return not key.startswith(("target_", "_value_estimator."))
+
+
 def save_weights(loss: torch.nn.Module, directory: str | Path, *, config: Any, episodes_trained: int) -> Path:
     """Writes a trained run's networks as plain tensors: ``directory/weights.pt`` and ``config.json``.
 
@@ -342,7 +349,7 @@ def save_weights(loss: torch.nn.Module, directory: str | Path, *, config: Any, e
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().clone() for k, v in loss.state_dict().items()
-             if torch.is_tensor(v) and not k.startswith("target_")}
+             if torch.is_tensor(v) and is_network_entry(k)}
     atomic_torch_save({"format": WEIGHTS_FORMAT, "episodes_trained": int(episodes_trained), "loss": state},
                       directory / WEIGHTS_FILE)
     tmp = directory / ".config.json.tmp"
