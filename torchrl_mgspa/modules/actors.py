@@ -12,9 +12,7 @@ Exploration is separate (torchrl's :class:`~torchrl.modules.AdditiveGaussianModu
 
 from __future__ import annotations
 
-import contextlib
-import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,40 +35,24 @@ __all__ = [
 ]
 
 
-def _activate(act: nn.Module, h: torch.Tensor, owned: bool) -> torch.Tensor:
-    """``act(h)``, in place where that is safe: ``h`` is the layer's own fresh output (``owned``:
-    not the caller's input, read by nothing else, and not a view, whose in-place update autograd
-    would have to copy back into its base) and ``act`` is a ReLU or a Tanh.
-
-    Why: at a gradient step's sizes ((3, 1024, 64) floats, larger than the core's L2 cache) an
-    out-of-place activation writes a second tensor that must first be fetched, in place it rewrites
-    one that is still in the cache (docs/performance.md has the measured gain). ReLU's and
-    Tanh's backward read their output, which autograd keeps for relu_/tanh_ as for relu/tanh: the
-    same numbers either way.
-    """
-    if owned and h._base is None:
-        if type(act) is nn.ReLU:
-            return torch.relu_(h)
-        if type(act) is nn.Tanh:
-            return torch.tanh_(h)
-    return act(h)
-
-
 class FusedMultiAgentMLP(MultiAgentMLP):
-    """A :class:`~torchrl.modules.MultiAgentMLP` whose per-agent (unshared, decentralised) forward is
-    one batched matmul per layer instead of ``torch.vmap`` over a functional call.
+    """A :class:`~torchrl.modules.MultiAgentMLP` whose decentralised forward is one batched matmul per
+    layer instead of ``torch.vmap`` over a functional call.
 
-    Same parameters, same layout (``params`` stacked ``(n_agents, out, in)``), same state dict and
-    same maths as its parent, so checkpoints and functional parameter swaps (``to_module``) work
-    unchanged. vmap re-enters the functional machinery for every call, which on a 2×64 network
-    costs more than the arithmetic; ``baddbmm`` over the agent dimension does the same products
-    in one kernel per layer. An input that is the SAME for
-    every agent (an ``expand`` along the agent dimension, stride 0 — a centralised critic's joint
-    vector) runs the first layer as a single ``(B, D) @ (D, n·out)`` matmul.
+    Same parameters, same layout (``params`` stacked ``(n_agents, out, in)``, or ``(out, in)`` when
+    shared), same state dict and same maths as its parent, so checkpoints and functional parameter
+    swaps (``to_module``) work unchanged. vmap re-enters the functional machinery on every call,
+    which for networks as small as the paper's costs more than the arithmetic.
 
-    With shared parameters, an input whose rows are identical (stride 0) is evaluated once and the
-    output expanded to every agent. Anything else (other shared-parameter inputs, centralised input,
-    several inputs) falls back to the parent.
+    The layers run AGENT-MAJOR: a hidden activation is ``(n_agents, prod(B), hidden)``, the layout of
+    ``baddbmm`` over the agent dimension (:meth:`first_layer`, :meth:`from_first_layer`; the
+    centralised critics and :mod:`~torchrl_mgspa.modules.mlp_grad` build on them). With shared
+    parameters, an input whose rows are identical (a stride-0 ``expand`` along the agent dimension,
+    as a centralised critic's joint vector) is evaluated as one row and the output expanded to every
+    agent; its backward then sums the agents' gradients, as n identical rows would.
+
+    A centralised network (or one with layers other than Linear and parameter-free activations)
+    runs its parent's forward.
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -79,395 +61,89 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         for name, child in self._empty_net.named_children():
             if isinstance(child, nn.Linear):
                 plan.append(("linear", name))
-            elif isinstance(child, (nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Sigmoid, nn.GELU, nn.SiLU)):
-                plan.append(("act", child))  # stateless, elementwise: any layout will do
+            elif type(child).__module__ == "torch.nn.modules.activation" and not list(child.parameters()):
+                plan.append(("act", child))  # stateless, on the feature dimension: any layout will do
             else:
                 plan = []
                 break
-        # Only the plain Linear/activation stack of torchrl's MLP is fused.
-        fusable = bool(plan) and not self.centralized and self.agent_dim == -2
-        self._plan = plan if fusable and not self.share_params else None
-        self._shared_plan = plan if fusable and self.share_params else None
+        fused = bool(plan) and plan[0][0] == "linear" and not self.centralized and self.agent_dim == -2
+        self._plan = plan if fused else None
 
-    def _shared_layers(self, h: torch.Tensor, plan, *, owned: bool = False) -> torch.Tensor:
-        # The parent runs the shared net under ``params.to_module(...)`` on every call; its
-        # tensordict bookkeeping costs about as much as a 2x64 layer, so read the (possibly
-        # swapped-in target) parameters directly. ``owned``: the caller hands over ``h`` (see _activate).
-        params = self.params
-        for kind, item in plan:
-            if kind == "act":
-                h = _activate(item, h, owned)
-                self._record(h, "batch_major")
-            else:
-                h = torch.nn.functional.linear(h, params.get((item, "weight")), params.get((item, "bias")))
-                owned = True
-        return h
-
-    def _record(self, h: torch.Tensor, layout: str) -> None:
-        recorded = self.__dict__.get("_recorded")
-        if recorded is not None:
-            recorded.append((layout, h.detach()))
-
-    @contextlib.contextmanager
-    def recording(self) -> Iterator[list]:
-        """Within it, :meth:`forward` keeps every activation's output (detached) in the yielded list,
-        for :meth:`input_vjp` to reuse instead of recomputing the forward."""
-        recorded: list = []
-        self.__dict__["_recorded"] = recorded
-        try:
-            yield recorded
-        finally:
-            self.__dict__.pop("_recorded", None)
-
-    def _shared_forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self._shared_layers(x, self._shared_plan)
-
-    def forward_shared_row(self, row: torch.Tensor) -> torch.Tensor:
-        """The shared network on ONE ``(*B, in)`` input that every agent reads, ``(*B, out)``: what
-        :meth:`forward` computes for each agent of an input whose rows are that input."""
-        if self._shared_plan is None:
-            raise ValueError("forward_shared_row needs a fused network with shared parameters")
-        return self._shared_forward(row)
-
-    # ------------------------------------------------------------ first layer in column blocks
     @property
-    def supports_split(self) -> bool:
-        """Whether :meth:`first_layer_block` / :meth:`forward_from_first_layer` are available (the
-        fused plain Linear/activation stacks)."""
-        plan = self._plan if self._plan is not None else self._shared_plan
-        return plan is not None and plan[0][0] == "linear"
+    def fused(self) -> bool:
+        """Whether the batched-matmul layers (:meth:`first_layer`, :meth:`from_first_layer`) are used."""
+        return self._plan is not None
 
-    def first_layer_block(self, x: torch.Tensor, start: int, stop: int, *, bias: bool,
-                          agent_major: bool = False) -> torch.Tensor:
-        """The first layer's product with input columns ``start:stop`` only: ``x @ W[:, start:stop]ᵀ``
-        (``+ b`` if ``bias``), shape ``(*B, n_agents, hidden)``.
+    @property
+    def layer_plan(self) -> list[tuple[str, Any]]:
+        """``("linear", name)`` and ``("act", module)`` entries in order (empty when not :attr:`fused`)."""
+        return list(self._plan or [])
 
-        The first layer is linear, so the pre-activation of a joint vector ``[x_A, x_B]`` is the sum
-        of its column blocks' products; a block that stays fixed over many calls (a centralised
-        critic's state part during the actor steps) is multiplied once. ``x`` is ``(*B, n, stop -
-        start)``; identical rows (stride 0) are multiplied once. ``agent_major=True`` returns the
-        product as ``(n, prod(B), hidden)`` (the layout of :meth:`relu_pass`).
-        """
-        plan = self._plan if self._plan is not None else self._shared_plan
-        name = plan[0][1]
-        weight = self.params.get((name, "weight"))[..., start:stop]  # (n, H, k) or (H, k)
+    def _linear(self, h: torch.Tensor, name: str, *, bias: bool = True, columns: slice | None = None) -> torch.Tensor:
+        """Layer ``name`` on the agent-major ``h`` (``columns``: those input columns of its weight only)."""
+        w = self.params.get((name, "weight"))
+        if columns is not None:
+            w = w[..., columns]
         b = self.params.get((name, "bias")) if bias else None
-        n = self.n_agents
-        batch = x.shape[:-2]
-        if agent_major and self._shared_plan is None and x.stride(-2) == 0:
-            # one input for every agent: (B, k) against each agent's weight, straight into (n, B, H)
-            flat = x.reshape(-1, *x.shape[-2:]).select(-2, 0)
-            if b is None:
-                return torch.matmul(flat, weight.transpose(-1, -2))
-            # the bias in the product (one (n, B, H) temporary fewer than matmul + add)
-            return torch.baddbmm(b.unsqueeze(-2), flat.expand(weight.shape[0], *flat.shape), weight.transpose(-1, -2))
-        if agent_major and self._shared_plan is not None:
-            flat = x.reshape(-1, *x.shape[-2:])
-            return self.first_layer_block(flat, start, stop, bias=bias).transpose(0, 1).contiguous()
-        if self._shared_plan is not None:
-            if x.stride(-2) == 0:
-                out = torch.nn.functional.linear(x.select(-2, 0), weight, b)
-                return out.unsqueeze(-2).expand(*batch, n, out.shape[-1])
-            return torch.nn.functional.linear(x, weight, b)
-        if x.stride(-2) == 0:
-            flat = x.select(-2, 0).reshape(-1, x.shape[-1])
-            out = torch.nn.functional.linear(flat, weight.reshape(-1, weight.shape[-1]),
-                                             None if b is None else b.reshape(-1))
-            return out.view(*batch, n, weight.shape[-2])
-        rows = x.reshape(-1, n, x.shape[-1]).transpose(0, 1)  # (n, B, k)
-        h = torch.bmm(rows, weight.transpose(-1, -2)) if b is None else torch.baddbmm(b.unsqueeze(-2), rows, weight.transpose(-1, -2))
-        return h if agent_major else h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+        if w.ndim == 2:  # shared parameters: one weight for every agent
+            return torch.nn.functional.linear(h, w, b)
+        if b is None:
+            return torch.bmm(h, w.transpose(-1, -2))
+        return torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
 
-    def first_layer_own_slots(self, x: torch.Tensor, start: int, *, agent_major: bool = False,
-                              add_to: torch.Tensor | None = None, inplace: bool = False) -> torch.Tensor:
-        """Row i times the first-layer columns of ITS OWN slot of a per-agent block: the block starts
-        at input column ``start`` and holds ``n_agents`` slots of ``d = x.shape[-1]`` columns; row i
-        (agent i) is multiplied by slot i's columns only (no bias). ``x``: ``(*B, n, d)``, result
-        ``(*B, n, hidden)``: the part of the pre-activation that agent i's own entry contributes
-        (``agent_major=True``: ``(n, prod(B), hidden)``). ``add_to`` (agent-major only): a tensor
-        of the result's shape that the product is added to, in the same kernel (``baddbmm``: no
-        temporary for the product); ``inplace=True``: ``add_to`` is a temporary of the caller's that
-        the product is added INTO (``baddbmm_``: no copy of it either).
+    def agent_major(self, x: torch.Tensor) -> torch.Tensor:
+        """``(*B, n_agents, d)`` -> ``(n_agents, prod(B), d)``; with shared parameters, identical rows
+        (stride 0 along the agent dimension) give ``(1, prod(B), d)``."""
+        rows = x.reshape(-1, self.n_agents, x.shape[-1])
+        if self.share_params and x.stride(-2) == 0:
+            rows = rows[:, :1]
+        return rows.transpose(0, 1)
+
+    def batch_major(self, h: torch.Tensor, batch: Sequence[int]) -> torch.Tensor:
+        """The inverse of :meth:`agent_major`: ``(n or 1, prod(B), d)`` -> ``(*B, n_agents, d)``."""
+        out = h.transpose(0, 1).reshape(*batch, h.shape[0], h.shape[-1])
+        return out.expand(*batch, self.n_agents, h.shape[-1])
+
+    def first_layer(self, x: torch.Tensor, start: int = 0, stop: int | None = None, *, bias: bool = True) -> torch.Tensor:
+        """The first layer's product with input columns ``start:stop`` only, agent-major: ``x`` is
+        ``(*B, n_agents, stop - start)``, the result ``(n_agents, prod(B), hidden)`` (``(1, ...)`` for
+        identical rows with shared parameters), the bias added if ``bias``.
+
+        The first layer is linear, so the pre-activation of a joint vector ``[x_A, x_B]`` is the sum of
+        its column blocks' products: a block that stays fixed over many calls (a centralised critic's
+        state part during the actor steps of a round) can be multiplied once.
         """
-        if add_to is not None and not agent_major:
-            raise ValueError("first_layer_own_slots(add_to=...) needs agent_major=True")
-        if inplace and add_to is None:
-            raise ValueError("first_layer_own_slots(inplace=True) needs add_to")
-        plan = self._plan if self._plan is not None else self._shared_plan
-        weight = self.params.get((plan[0][1], "weight"))
+        stop = self.n_agent_inputs if stop is None else stop
+        return self._linear(self.agent_major(x), self._plan[0][1], bias=bias, columns=slice(start, stop))
+
+    def own_slot_products(self, x: torch.Tensor, start: int) -> torch.Tensor:
+        """Row i times the first-layer columns of ITS OWN slot of a per-agent block, agent-major.
+
+        The block starts at input column ``start`` and holds ``n_agents`` slots of ``d = x.shape[-1]``
+        columns; row i (agent i) is multiplied by slot i's columns only, no bias. ``x``: ``(*B, n, d)``,
+        result ``(n, prod(B), hidden)``: the part of the pre-activation that agent i's own entry makes.
+        """
         n, d = self.n_agents, x.shape[-1]
+        weight = self.params.get((self._plan[0][1], "weight"))
         block = weight[..., start:start + n * d].unflatten(-1, (n, d))
-        if self._shared_plan is not None:
+        if self.share_params:
             per_row = block.permute(1, 0, 2)  # (n, H, d): the same weight, slot i for row i
         else:
             per_row = torch.diagonal(block, dim1=0, dim2=2).permute(2, 0, 1)  # (n, H, d): W_i's slot i
-        batch = x.shape[:-2]
-        rows = x.reshape(-1, n, d).transpose(0, 1)  # (n, B, d)
-        if add_to is not None:
-            if inplace:
-                return add_to.baddbmm_(rows, per_row.transpose(-1, -2))
-            return torch.baddbmm(add_to, rows, per_row.transpose(-1, -2))
-        h = torch.bmm(rows, per_row.transpose(-1, -2))
-        return h if agent_major else h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
+        return torch.bmm(x.reshape(-1, n, d).transpose(0, 1), per_row.transpose(-1, -2))
 
-    def forward_from_first_layer(self, pre: torch.Tensor, *, agent_major: bool = False,
-                                 consume: bool = False) -> torch.Tensor:
-        """The rest of the network from the first layer's pre-activation ``pre`` ``(*B, n, hidden)``
-        (the sum of :meth:`first_layer_block` over all column blocks, one of them with the bias).
-        ``agent_major=True`` (per-agent parameters only): ``pre`` is ``(n, prod(B), hidden)`` and
-        the result ``(prod(B), n, out)``. ``consume=True``: ``pre`` is a temporary the caller
-        never reads again, so the first activation may overwrite it (one tensor fewer written)."""
-        n = self.n_agents
-        if agent_major:
-            if self._plan is None:
-                raise ValueError("forward_from_first_layer(agent_major=True) needs per-agent parameters")
-            return self._agent_major_layers(pre, owned=consume).transpose(0, 1)
-        batch = pre.shape[:-2]
-        if self._shared_plan is not None:
-            if pre.stride(-2) == 0:  # identical rows: run one
-                h = self._shared_layers(pre.select(-2, 0), self._shared_plan[1:])
-                return h.unsqueeze(-2).expand(*batch, n, h.shape[-1])
-            return self._shared_layers(pre, self._shared_plan[1:], owned=consume)
-        h = self._agent_major_layers(pre.reshape(-1, n, pre.shape[-1]).transpose(0, 1))  # (n, B, H) in
-        return h.transpose(0, 1).reshape(*batch, n, h.shape[-1])
-
-    def _agent_major_layers(self, h: torch.Tensor, *, owned: bool = False) -> torch.Tensor:
-        """The per-agent layers after the first one, on ``(n, B, hidden)`` (``owned``: see _activate)."""
-        params = self.params
+    def from_first_layer(self, pre: torch.Tensor) -> torch.Tensor:
+        """The rest of the network from the first layer's (agent-major) pre-activation ``pre``."""
+        h = pre
         for kind, item in self._plan[1:]:
-            if kind == "act":
-                h = _activate(item, h, owned)
-                self._record(h, "agent_major")
-            else:
-                w, b = params.get((item, "weight")), params.get((item, "bias"))
-                h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
-                owned = True
+            h = item(h) if kind == "act" else self._linear(h, item)
         return h
 
-    # ------------------------------------------------------------ piecewise-linear pass, no autograd
-    def _relu_linears(self) -> list[str] | None:
-        """Names of the Linear layers if the net is ``Linear (ReLU Linear)*`` with one output, else None.
-
-        Read from the layer plan and the output layer's shape, both fixed at construction, so it is
-        worked out once (M3DDPG's closed form asks for it about ten times per update round)."""
-        cached = self.__dict__.get("_relu_linears_cache", False)
-        if cached is not False:
-            return cached
-        plan = self._plan if self._plan is not None else self._shared_plan
-        names = None
-        if plan is not None and len(plan) % 2 == 1 and all(
-                (kind == "linear") if idx % 2 == 0 else (kind == "act" and type(item) is nn.ReLU)
-                for idx, (kind, item) in enumerate(plan)):
-            names = [item for kind, item in plan if kind == "linear"]
-            if self.params.get((names[-1], "weight")).shape[-2] != 1:
-                names = None
-        self.__dict__["_relu_linears_cache"] = names
-        return names
-
-    @property
-    def is_piecewise_linear(self) -> bool:
-        """Whether :meth:`relu_pass` applies: a fused ``Linear (ReLU Linear)*`` stack with one output."""
-        return self._relu_linears() is not None
-
-    def relu_pass(self, pre: torch.Tensor, *, with_grad: bool = True, with_min_abs: bool = True) -> ReluPass:
-        """Output and input gradient of the network from its first layer's pre-activation, by hand.
-
-        Everything here is AGENT-MAJOR: ``pre`` is ``(n_agents, B, H)`` (as
-        :meth:`first_layer_block` gives with ``agent_major=True``), the output ``(n, B, 1)``,
-        ``∂output/∂pre`` ``(n, B, H)``. Written out instead of ``torch.autograd.grad`` because
-        M3DDPG needs this gradient at every actor step without a graph: a ReLU net is affine
-        between its activation boundaries, so the loss evaluates the attacked point from it in
-        closed form (:class:`~torchrl_mgspa.objectives.M3DDPGLoss`). Runs under ``no_grad``; only
-        kernels that are fast on CPU here (``threshold_backward`` is ReLU's own backward; a bool
-        mask or ``torch.where`` with a scalar is 5-15× slower at these sizes). ``with_grad=False``
-        leaves ``grad_pre`` None (the forward only); ``with_min_abs=False`` leaves ``min_abs`` None
-        (no :meth:`certify_affine` on it).
-
-        Each hidden pre-activation's ``min_k |z_k|`` (all :meth:`certify_affine` needs of it) is
-        taken the moment it is made, while it is still in the cache, and then every ReLU after the
-        first overwrites its own fresh pre-activation (the first one's is the caller's ``pre``);
-        the backward's masks come from the activations, positive exactly where their inputs are.
-        """
-        names = self._relu_linears()
-        if names is None:
-            raise ValueError("relu_pass needs a fused Linear/ReLU stack with one output (see is_piecewise_linear)")
-        params = self.params
-        with torch.no_grad():
-            z, activations, min_abs, weights = pre, [], [] if with_min_abs else None, []
-            for name in names[1:]:
-                w, b = params.get((name, "weight")), params.get((name, "bias"))
-                weights.append(w)
-                if with_min_abs:
-                    min_abs.append(z.abs().amin(-1))
-                h = torch.relu(z) if z is pre else z.relu_()
-                activations.append(h)
-                z = (torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2)) if w.ndim == 3
-                     else torch.nn.functional.linear(h, w, b))
-            value = z
-            if not with_grad:
-                return ReluPass(value=value, grad_pre=None, activations=activations, min_abs=min_abs)
-            weights.insert(0, params.get((names[0], "weight")))
-            # ReLU's derivative from the sign of its input, 0 at 0 as autograd's. The output is one
-            # unit, so the cotangent 1 times the last weight is that weight in every row: an expand,
-            # not a (n, B, 1) @ (n, 1, H) product (a K=1 matmul costs ~2.5x the expand's consumer).
-            last = weights[-1]
-            first = last.expand(*value.shape[:-1], last.shape[-1]) if last.ndim == 2 else last.expand(-1, value.shape[-2], -1)
-            delta = _hidden_backward(None, weights, [nn.ReLU] * len(activations), activations, first_product=first)
-        return ReluPass(value=value, grad_pre=delta, activations=activations, min_abs=min_abs)
-
-    def input_gradient(self, grad_pre: torch.Tensor, start: int, stop: int) -> torch.Tensor:
-        """``∂output/∂x[..., start:stop]``, agent-major ``(n, B, stop - start)``, from :meth:`relu_pass`'s ``grad_pre``."""
-        w = self.params.get((self._relu_linears()[0], "weight"))[..., start:stop]  # (n, H, k) or (H, k)
-        with torch.no_grad():
-            return torch.matmul(grad_pre, w)
-
-    def input_vjp(self, x: torch.Tensor, v: torch.Tensor, recorded: list | None = None) -> torch.Tensor | None:
-        """``vᵀ ∂out/∂x`` for the input ``x`` ``(*B, n, in)`` and a cotangent ``v`` ``(*B, n, out)``, by
-        hand and without a graph; None if the net is not a fused Linear/ReLU/Tanh stack.
-
-        ``recorded``: what :meth:`recording` kept from the forward on ``x``; without it (or if it
-        does not fit) the forward is recomputed. RMAAC's joint step needs this for its actor
-        regulariser's share of the input gradient only; ``torch.autograd.grad`` through the actor
-        graph costs several times these few matmuls here.
-        """
-        plan = self._plan if self._plan is not None else self._shared_plan
-        if plan is None or plan[0][0] != "linear" or plan[-1][0] != "linear":
-            return None
-        acts = [item for kind, item in plan if kind == "act"]
-        if any(type(act) not in (nn.ReLU, nn.Tanh) for act in acts):
-            return None
-        n, batch, params = self.n_agents, x.shape[:-2], self.params
-        per_agent = self._plan is not None
-        layout = "agent_major" if per_agent else "batch_major"
-        rows = math.prod(batch)
-        weights = [params.get((item, "weight")) for kind, item in plan if kind == "linear"]
-        with torch.no_grad():
-            outs = None
-            if recorded is not None and len(recorded) == len(acts):
-                outs = [h for tag, h in recorded]
-                shape = (n, rows) if per_agent else (*batch, n)
-                if any(tag != layout or tuple(h.shape[:-1]) != shape for tag, h in recorded):
-                    outs = None
-            if outs is None:  # recompute the activations' outputs
-                h = x.reshape(-1, n, x.shape[-1]).transpose(0, 1) if per_agent else x
-                outs = []
-                for kind, item in plan[:-1]:  # the last layer's output is not needed, only its weight
-                    if kind == "act":
-                        h = item(h)
-                        outs.append(h)
-                    else:
-                        w, b = params.get((item, "weight")), params.get((item, "bias"))
-                        h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2)) if per_agent else torch.nn.functional.linear(h, w, b)
-            g = v.reshape(-1, n, v.shape[-1]).transpose(0, 1) if per_agent else v
-            g = torch.matmul(_hidden_backward(g, weights, [type(a) for a in acts], outs), weights[0])
-        return g.transpose(0, 1).reshape(*batch, n, g.shape[-1]) if per_agent else g
-
-    def certify_affine(self, relu: ReluPass, step_norm: torch.Tensor, start: int, stop: int) -> torch.Tensor:
-        """Whether the net is affine on the whole segment from the input of ``relu`` to that input
-        plus any change of Euclidean norm ≤ ``step_norm`` in columns ``start:stop``, per agent and sample.
-
-        True where no ReLU unit can change sign along it: a hidden unit k of layer l moves by at most
-        ``‖W_l[k]‖₂ · ‖Δh_{l-1}‖₂`` (Cauchy–Schwarz, with ``‖Δh_0‖ ≤ step_norm`` and the first
-        layer's columns ``start:stop``), and ``‖Δh_l‖₂ ≤ ‖W_l‖_F ‖Δh_{l-1}‖₂``; so ``min_k |z_{l,k}|``
-        above that bound in every hidden layer certifies it. Then ``out(x + Δ) = out(x) + ∇out · Δ``
-        and the gradient is unchanged, exactly. ``step_norm`` broadcasts to ``(n, B)`` (e.g. ``(n,
-        1)``). Returns a bool ``(n, B)``; False is conservative, never wrong.
-        """
-        if relu.min_abs is None:
-            raise ValueError("certify_affine needs a relu_pass made with with_min_abs=True")
-        with torch.no_grad():
-            ok = None
-            for low, reach in zip(relu.min_abs, self._affine_reach(start, stop)):
-                good = low > step_norm * reach  # (n, B)
-                ok = good if ok is None else ok & good
-        return ok
-
-    def _affine_reach(self, start: int, stop: int) -> list[torch.Tensor]:
-        """Per hidden layer, how far its units can move per unit norm of input change in columns
-        ``start:stop`` (the constants of :meth:`certify_affine`); ``(n, 1)`` or ``()`` each. Kept
-        while the weights are unchanged (their version counters), as during an update round."""
-        names = self._relu_linears()[:-1]
-        weights = [self.params.get((name, "weight")) for name in names]
-        stamp = (start, stop, tuple(id(w) for w in weights), tuple(w._version for w in weights))
-        cached = self.__dict__.get("_affine_reach_cache")
-        if cached is not None and cached[0] == stamp:
-            return cached[1]
-        out, scale = [], None
-        with torch.no_grad():
-            for idx, w in enumerate(weights):
-                w = w[..., start:stop] if idx == 0 else w
-                row_max = w.norm(dim=-1).amax(-1)  # (n,) or ()
-                if w.ndim == 3:
-                    row_max = row_max.unsqueeze(-1)
-                out.append(row_max if scale is None else scale * row_max)
-                if idx + 1 < len(weights):  # (the last hidden layer's gain would bound nothing)
-                    # ‖Δh_l‖ ≤ ‖W_l‖_F ‖Δh_{l-1}‖ (ReLU only shrinks it). The spectral norm would be
-                    # tighter but costs an SVD per critic update; a looser bound only sends a few more
-                    # samples through the exact re-evaluation, whose cost is mostly fixed.
-                    gain = w.flatten(1).norm(dim=-1).unsqueeze(-1) if w.ndim == 3 else w.norm()
-                    scale = gain if scale is None else scale * gain
-        self.__dict__["_affine_reach_cache"] = (stamp, out)
-        return out
-
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        if self._shared_plan is not None and len(inputs) == 1:
-            x = inputs[0]
-            if x.ndim >= 2 and x.shape[-2] == self.n_agents:
-                if x.stride(-2) == 0:
-                    # Identical rows (a centralised critic's joint vector): every agent's output is
-                    # the same, so compute one row and expand it. The expand's backward sums the
-                    # agents' gradients, as n identical rows would.
-                    out = self._shared_forward(x.select(-2, 0))
-                    return out.unsqueeze(-2).expand(*x.shape[:-2], self.n_agents, out.shape[-1])
-                return self._shared_forward(x)
-        if self._plan is None or len(inputs) != 1 or not self.supports_split:
+        x = inputs[0] if len(inputs) == 1 else None
+        if self._plan is None or x is None or x.ndim < 2 or x.shape[-2] != self.n_agents:
             return super().forward(*inputs)
-        x = inputs[0]
-        if x.ndim < 2 or x.shape[-2] != self.n_agents:
-            return super().forward(*inputs)
-        # The whole input as one column block (identical rows: one matmul against every agent's
-        # first layer at once), then the remaining layers as one baddbmm each.
-        if x.stride(-2) == 0:
-            return self.forward_from_first_layer(self.first_layer_block(x, 0, x.shape[-1], bias=True))
-        # Agent-major from the first product on (the same products as above, whose first layer
-        # hands over a transposed view of this one), so the first activation can overwrite it.
-        h = self._agent_major_layers(self.first_layer_block(x, 0, x.shape[-1], bias=True, agent_major=True), owned=True)
-        return h.transpose(0, 1).reshape(*x.shape[:-2], self.n_agents, h.shape[-1])
-
-
-def _hidden_backward(g: torch.Tensor | None, weights: list[torch.Tensor], acts: list[type], outs: list[torch.Tensor],
-                     *, first_product: torch.Tensor | None = None) -> torch.Tensor:
-    """The cotangent ``g`` at a fused MLP's output carried back to its FIRST layer's pre-activation,
-    by hand: through ``weights[-1]``, the last activation, ..., ``weights[1]``, the first activation.
-
-    ``acts[l]`` is the l-th activation's class (ReLU or Tanh) and ``outs[l]`` its output — for ReLU
-    its input serves as well: either is positive exactly where the input is. ``first_product``, if
-    given, is ``g @ weights[-1]`` already (``g`` is then not used). Shared by
-    :meth:`FusedMultiAgentMLP.relu_pass` and :meth:`FusedMultiAgentMLP.input_vjp`.
-    """
-    for idx in range(len(weights) - 1, 0, -1):
-        if first_product is not None and idx == len(weights) - 1:
-            g = first_product
-        else:
-            g = torch.matmul(g, weights[idx])
-        out = outs[idx - 1]
-        # ReLU's derivative is 0 at 0, as autograd's; tanh's is 1 − out².
-        g = torch.ops.aten.threshold_backward(g, out, 0) if acts[idx - 1] is nn.ReLU else torch.ops.aten.tanh_backward(g, out)
-    return g
-
-
-@dataclass(frozen=True)
-class ReluPass:
-    """What :meth:`FusedMultiAgentMLP.relu_pass` returns, agent-major: ``value`` ``(n, B, 1)``,
-    ``grad_pre`` (``∂value/∂pre``, ``(n, B, H)``; None from ``relu_pass(..., with_grad=False)``),
-    ``activations`` (the hidden layers' ReLU outputs, ``(n, B, H_l)`` each) and ``min_abs`` (per
-    hidden layer, ``min_k |z_k|`` of its pre-activation z, ``(n, B)``; None from
-    ``relu_pass(..., with_min_abs=False)``)."""
-
-    value: torch.Tensor
-    grad_pre: torch.Tensor | None
-    activations: list[torch.Tensor]
-    min_abs: list[torch.Tensor] | None
+        return self.batch_major(self.from_first_layer(self.first_layer(x)), x.shape[:-2])
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ torchrl's own multi-agent critics see one group only; an MADDPG critic of agent 
 group's observations and actions (and, for RMAAC, every state adversary's action b). A
 :class:`CentralisedCritic` of group g flattens all its inputs into one joint vector of size D and
 feeds agent i's copy of it to agent i's network: a decentralised :class:`~torchrl.modules.MultiAgentMLP`
-over the group's ``n_g`` agents (vmapped, no Python loop), giving ``(g, "state_action_value")`` of
+over the group's ``n_g`` agents (batched matmuls, no Python loop), giving ``(g, "state_action_value")`` of
 shape ``(*B, n_g, 1)``.
 
 Per-agent joint inputs: an input may also come with one row per critic agent, shape
@@ -113,13 +113,15 @@ class CentralisedCritic(TensorDictModuleBase):
             activation_class=activation_class,
             device=device,
         )
+        if not self.net.fused:
+            raise ValueError(f"activation_class must be a parameter-free torch.nn activation, got {activation_class!r}")
 
     def joint_input(self, tensordict: TensorDictBase, keys: Sequence[NestedKey] | None = None) -> torch.Tensor:
         """The ``(*B, n_agents, D)`` input of the per-agent networks (``keys``: only these inputs'
         columns, in layout order).
 
         When every input is shared by all rows (the critic loss) the result is a stride-0 ``expand``
-        of one ``(*B, D)`` vector, which :class:`FusedMultiAgentMLP` multiplies once for all agents.
+        of one ``(*B, D)`` vector, which a shared-parameter :class:`FusedMultiAgentMLP` evaluates once.
         """
         row, parts, width = self._joint_row(tensordict, keys)
         batch = tuple(tensordict.batch_size)
@@ -154,20 +156,20 @@ class CentralisedCritic(TensorDictModuleBase):
         return torch.cat(parts, dim=-1), parts, width
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.net.share_params and self.net.supports_split:
-            row, _, _ = self._joint_row(tensordict)
-            if row is not None:
-                # One joint vector for every agent and one network: evaluate it once. (Handing the
-                # network an expand of it computes the same, but its backward goes through a select
-                # of the expand, which materialises (*B, n_agents, D) zeros and sums them again.)
-                out = self.net.forward_shared_row(row.squeeze(-2))
-                batch = tuple(tensordict.batch_size)
-                tensordict.set(self.out_keys[0], out.unsqueeze(-2).expand(*batch, self.n_agents, out.shape[-1]))
-                return tensordict
         tensordict.set(self.out_keys[0], self.net(self.joint_input(tensordict)))
         return tensordict
 
-    # ------------------------------------------------------------ own-slot inputs
+    def _set_output(self, tensordict: TensorDictBase, pre: torch.Tensor) -> TensorDictBase:
+        """Writes the value from the first layer's agent-major pre-activation ``pre``."""
+        out = self.net.from_first_layer(pre)
+        tensordict.set(self.out_keys[0], self.net.batch_major(out, tensordict.batch_size))
+        return tensordict
+
+    # ------------------------------------------------------------ first-layer products kept over a round
+    # The first layer is linear, so its product with the joint vector is the sum of its products with
+    # the vector's column blocks. During the actor (and state-adversary) steps of an update round the
+    # critic is fixed and some blocks are the minibatch's in every step; the losses multiply those
+    # once per round (MultiGroupLoss.frozen_critic) and only the changing blocks per step.
     def column_offset(self, key: NestedKey) -> int:
         """First column of ``key``'s block in the joint vector."""
         offset = 0
@@ -177,86 +179,38 @@ class CentralisedCritic(TensorDictModuleBase):
             offset += n * d
         raise KeyError(f"{key} is not an input of the critic of group {self.group!r}")
 
-    def supports_own_slots(self, keys) -> bool:
-        """Whether :meth:`own_slot_static` / :meth:`forward_with_own_slots` apply to these inputs:
-        per-agent blocks of this critic's own group (``n_agents`` slots each)."""
-        return self.net.supports_split and all(k in self.in_shapes and self.in_shapes[k][0] == self.n_agents
-                                               for k in keys)
-
-    def own_slot_static(self, tensordict: TensorDictBase, keys) -> torch.Tensor:
+    def own_slot_static(self, tensordict: TensorDictBase, keys: Sequence[NestedKey]) -> torch.Tensor:
         """Pre-activation of every row for the inputs in ``tensordict`` (shared by all rows) with row
-        i's OWN slot of each ``keys`` block taken out: ``(*B, n_agents, hidden)``, or agent-major
-        ``(n_agents, prod(B), hidden)`` for per-agent parameters (the layout their batched matmuls
-        use, so that :meth:`forward_with_own_slots` adds the own slots without a transpose).
+        i's OWN slot of each ``keys`` block taken out, agent-major ``(n_agents, prod(B), hidden)``.
 
         The MADDPG and RMAAC actor losses give every row the buffer's joint vector except agent i's own
-        action (and perturbation) in row i. That is the buffer vector's product, minus the own slot's
-        buffer entry, plus the own slot's new entry: the first two are fixed for the actor steps of
-        an update round (computed once), the third is a ``d``-column product per agent
-        (:meth:`forward_with_own_slots`), so neither the forward nor the input gradient multiplies
-        the whole joint vector per row.
+        action (and perturbation) in row i: that is this, plus the own slot's new entry
+        (:meth:`forward_with_own_slots`), a ``d``-column product per agent. ``keys`` must be blocks of
+        this critic's own group (``n_agents`` slots each).
         """
-        pre = self.net.first_layer_block(self.joint_input(tensordict), 0, self.joint_dim, bias=True)
+        pre = self.net.first_layer(self.joint_input(tensordict))
         for key in keys:
-            pre = pre - self.net.first_layer_own_slots(tensordict.get(key), self.column_offset(key))
-        if self.net.share_params:
-            return pre
-        return pre.reshape(-1, self.n_agents, pre.shape[-1]).transpose(0, 1).contiguous()
+            pre = pre - self.net.own_slot_products(tensordict.get(key), self.column_offset(key))
+        return pre
 
     def forward_with_own_slots(self, tensordict: TensorDictBase, static: torch.Tensor,
                                owns: Mapping[NestedKey, torch.Tensor]) -> TensorDictBase:
         """:meth:`forward` where row i's own slot of each ``owns`` block holds ``owns[key][..., i, :]``
-        and everything else is what :meth:`own_slot_static` (``static``, in its layout) was computed from."""
-        agent_major = not self.net.share_params
+        and everything else is what :meth:`own_slot_static` (``static``) was computed from."""
         pre = static
         for key, own in owns.items():
-            if agent_major:
-                # the own slot's product added inside its batched matmul (no temporary, one pass
-                # fewer); after the first slot ``pre`` is our own fresh sum, so the next ones are
-                # added into it (no copy of it: RMAAC's perturbation slot after the action slot)
-                pre = self.net.first_layer_own_slots(own, self.column_offset(key), agent_major=True, add_to=pre,
-                                                     inplace=pre is not static)
-            else:
-                pre = pre + self.net.first_layer_own_slots(own, self.column_offset(key))
-        # a fresh sum unless there was nothing to add (then it is the caller's static part)
-        fresh = bool(owns)
-        if agent_major:
-            out = self.net.forward_from_first_layer(pre, agent_major=True, consume=fresh)
-            tensordict.set(self.out_keys[0], out.reshape(*tensordict.batch_size, self.n_agents, out.shape[-1]))
-        else:
-            tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre, consume=fresh))
-        return tensordict
-
-    # ------------------------------------------------------------ the static part, computed once
-    @property
-    def supports_static(self) -> bool:
-        """Whether :meth:`static_features` / :meth:`forward_with_static` can be used."""
-        return bool(self.static_keys) and self.static_dim < self.joint_dim and self.net.supports_split
+            pre = pre + self.net.own_slot_products(own, self.column_offset(key))
+        return self._set_output(tensordict, pre)
 
     def static_features(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The first layer's pre-activation contribution of the ``static_keys`` inputs (with the bias),
-        ``(*B, n_agents, hidden)``.
-
-        During the actor (and state-adversary) steps of one update round the critic is fixed and the
-        state part of its input is the minibatch's, so this product is the same in every step; the
-        losses compute it once (see ``MultiGroupLoss._cached_first_layer``) and pass it to
-        :meth:`forward_with_static`, which then multiplies only the action (and perturbation)
-        columns, forward and backward.
-        """
-        return self.net.first_layer_block(self.joint_input(tensordict, self.static_keys), 0, self.static_dim, bias=True)
+        """The first layer's product with the ``static_keys`` inputs (with the bias), agent-major."""
+        return self.net.first_layer(self.joint_input(tensordict, self.static_keys), 0, self.static_dim)
 
     def forward_with_static(self, tensordict: TensorDictBase, static: torch.Tensor) -> TensorDictBase:
         """:meth:`forward` given :meth:`static_features` of the same static inputs (same values)."""
         dynamic = self.in_keys[len(self.static_keys):]
-        dyn = self.net.first_layer_block(self.joint_input(tensordict, dynamic), self.static_dim,
-                                         self.joint_dim, bias=False)
-        if static.stride(-2) == 0 and dyn.stride(-2) == 0:
-            # identical rows stay one row (shared parameters run it once, see FusedMultiAgentMLP)
-            pre = (static.select(-2, 0) + dyn.select(-2, 0)).unsqueeze(-2).expand(dyn.shape)
-            tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(pre))
-        else:
-            tensordict.set(self.out_keys[0], self.net.forward_from_first_layer(static + dyn, consume=True))
-        return tensordict
+        dyn = self.net.first_layer(self.joint_input(tensordict, dynamic), self.static_dim, self.joint_dim, bias=False)
+        return self._set_output(tensordict, static + dyn)
 
 
 def make_critics(

@@ -13,7 +13,7 @@ import contextlib
 import copy
 import math
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
@@ -26,6 +26,7 @@ from torchrl.objectives.utils import ValueEstimators, _cache_values, default_val
 from torchrl.objectives.value import TD0Estimator, TD1Estimator, TDLambdaEstimator
 
 from torchrl_mgspa.modules.actors import direct_actor_call, direct_actor_keys
+from torchrl_mgspa.modules.critics import CentralisedCritic
 
 __all__ = ["GroupValueEstimator", "MissingEntryError", "MultiGroupLoss", "OwnSlot"]
 
@@ -169,10 +170,11 @@ class OwnSlot:
     """A per-row critic input given lazily: row i is ``base`` with agent i's entry replaced by
     ``own[..., i, :]`` (``replace_own(as_rows(base, n), own)``, which :meth:`rows` builds).
 
-    The MADDPG and RMAAC actor losses pass their own group's action (and perturbation) this way, so
-    that a critic supporting it (:meth:`CentralisedCritic.forward_with_own_slots
-    <torchrl_mgspa.modules.critics.CentralisedCritic.forward_with_own_slots>`) multiplies only the
-    own entries per row; any other critic gets the materialised rows.
+    The MADDPG and RMAAC actor losses pass their own group's action (and perturbation) this way,
+    ``base`` being the sample's entry. Inside :meth:`MultiGroupLoss.frozen_critic` a
+    :class:`~torchrl_mgspa.modules.critics.CentralisedCritic` then multiplies only the own entries
+    per step (:meth:`~torchrl_mgspa.modules.critics.CentralisedCritic.forward_with_own_slots`);
+    otherwise the critic gets the materialised rows.
     """
 
     base: torch.Tensor
@@ -180,6 +182,15 @@ class OwnSlot:
 
     def rows(self) -> torch.Tensor:
         return replace_own(as_rows(self.base, self.own.shape[-2]), self.own)
+
+
+@dataclass
+class _FrozenRound:
+    """What :meth:`MultiGroupLoss.frozen_critic` holds while open: its minibatch, and the critics'
+    first-layer products on it, by ``(group, kind, keys)``, made at their first use."""
+
+    batch: TensorDictBase
+    products: dict = field(default_factory=dict)
 
 
 class _ScaleGrad(torch.autograd.Function):
@@ -203,20 +214,10 @@ def as_rows(x: torch.Tensor, n_rows: int) -> torch.Tensor:
     return x.unsqueeze(-3).expand(*x.shape[:-2], n_rows, *x.shape[-2:])
 
 
-def _grad_leaves(params: TensorDictParams) -> tuple[list[NestedKey], list[torch.Tensor]]:
-    """Keys and tensors of the leaves of ``params`` that require grad, in one walk."""
-    keys, leaves = [], []
-    for key, p in params.items(True, True):
-        if isinstance(p, torch.Tensor) and p.requires_grad:
-            keys.append(key)
-            leaves.append(p)
-    return keys, leaves
-
-
 @contextlib.contextmanager
-def _frozen(params: TensorDictParams, leaves: list[torch.Tensor] | None = None) -> Iterator[None]:
-    """The live parameters with ``requires_grad`` off: the same values as ``params.detach()``."""
-    leaves = _grad_leaves(params)[1] if leaves is None else leaves
+def _frozen(module: nn.Module) -> Iterator[None]:
+    """The module's parameters with ``requires_grad`` off: the same values as its detached parameters."""
+    leaves = [p for p in module.parameters() if p.requires_grad]
     for p in leaves:
         p.requires_grad_(False)
     try:
@@ -336,6 +337,9 @@ class MultiGroupLoss(LossModule):
         self.convert_to_functional(
             nn.ModuleDict({g: critics[g] for g in self.groups}), "value_network", create_target_params=True
         )
+        self._build_target_modules()
+        #: the open frozen_critic round, if any
+        self._frozen: _FrozenRound | None = None
         #: name -> {group: full key} for the groups given a full key by set_keys
         self._group_keys: dict[str, dict[str, NestedKey]] = {}
         self._layout_checked = False
@@ -589,12 +593,12 @@ class MultiGroupLoss(LossModule):
 
     # ------------------------------------------------------------------ functional calls
     def _params_context(self, params: TensorDictParams):
-        """Runs the modules with ``params``.
+        """A context that runs the live modules with ``params``, or None if ``params`` is not the live set.
 
         The modules already hold the live parameters (``convert_to_functional`` wraps the very same
-        ``nn.Parameter`` objects), so the live set needs no swap, and a detached live set is the live
-        one with ``requires_grad`` off. Only other sets (the targets) go through ``to_module``, whose
-        tensordict bookkeeping costs more than the forward of networks as small as the paper's (2×64).
+        ``nn.Parameter`` objects), so the live set needs no swap, and a detached live set (torchrl's
+        ``_cached_detached_*``) is the live one with ``requires_grad`` off for the call: a swap
+        with ``to_module`` costs more than the forward of networks as small as the paper's.
         """
         cache = self.__dict__.get("_cache", {})
         for name, detached in self._DETACHED_CACHE.items():
@@ -604,56 +608,42 @@ class MultiGroupLoss(LossModule):
             if params is live:
                 return contextlib.nullcontext()
             if detached is not None and params is cache.get(detached):
-                # The leaf list is taken once per parameter set rather than by walking the
-                # tensordict on every call: it is the set of trainable tensors, fixed at construction.
-                leaves = self.__dict__.setdefault("_frozen_leaves", {})
-                cached = leaves.get(name)
-                # Retaken when empty (taken while already frozen) or when the live leaves were
-                # replaced (e.g. a device move): the first key's tensor is checked.
-                if not cached or live.get(cached[0]) is not cached[1][0]:
-                    keys, grad_leaves = _grad_leaves(live)
-                    cached = (keys[0], grad_leaves) if keys else None
-                    if cached is None:
-                        return _frozen(live, [])
-                    leaves[name] = cached
-                return _frozen(live, cached[1])
+                return _frozen(getattr(self, name))
         return None
 
-    def _target_modules(self, params: TensorDictParams) -> nn.ModuleDict | None:
-        """A private copy of the modules that HOLDS the target parameters ``params``, or None if
-        ``params`` is no target set.
+    def _build_target_modules(self) -> None:
+        """Copies of the modules that HOLD the target parameters, one per target set.
 
-        ``params.to_module(...)`` around every target call swaps every parameter in and out, which
-        costs more than the forward of a small (2×64) network on a small batch. The copy is made once: its
-        tensors are the target set's own leaves, so SoftUpdate's and ``load_state_dict``'s in-place
-        writes reach it. If the leaves are ever replaced (``loss.to(...)``), the copy is rebuilt.
-        It lives in ``__dict__``, so it is neither a submodule nor part of the state dict.
+        Calling a copy runs the target networks without swapping the target parameters in and out
+        with ``to_module`` around every call. Its tensors are the target set's own leaves, so
+        SoftUpdate's and ``load_state_dict``'s in-place writes reach it; a conversion of the loss
+        (``.to()``, ``.double()``), which replaces the leaves, rebuilds it (:meth:`_apply`). The copies
+        are taken when the loss is built: a hook registered on a module afterwards is not on them.
+        They are a plain dict attribute, so neither submodules nor part of the state dict.
         """
+        copies = {}
         for name in self._DETACHED_CACHE:
             target = self._modules.get(f"target_{name}_params")
-            if target is None or params is not target:
+            if target is None:
                 continue
-            cache = self.__dict__.setdefault("_target_copies", {})
-            entry = cache.get(name)
-            if entry is not None:
-                modules, probe_key, probe = entry
-                if target.get(probe_key) is probe:
-                    return modules
             modules = copy.deepcopy(getattr(self, name))
             target.to_module(modules, return_swap=False)
-            probe_key = next(iter(target.keys(True, True)))
-            cache[name] = (modules, probe_key, target.get(probe_key))
-            return modules
-        return None
+            copies[name] = modules
+        self._target_copies = copies
+
+    def _apply(self, fn):
+        out = super()._apply(fn)
+        self._build_target_modules()
+        return out
 
     def _resolve(self, modules: nn.ModuleDict, params: TensorDictParams):
         """``(modules to call, context)`` that run ``modules`` with ``params``."""
         ctx = self._params_context(params)
         if ctx is not None:
             return modules, ctx
-        copies = self._target_modules(params)
-        if copies is not None:
-            return copies, contextlib.nullcontext()
+        for name in self._DETACHED_CACHE:
+            if params is self._modules.get(f"target_{name}_params"):
+                return self._target_copies[name], contextlib.nullcontext()
         return modules, params.to_module(modules, preserve_module_state=False)
 
     #: module name -> the ``_cache_values`` key of its detached parameters (torchrl's naming)
@@ -741,75 +731,85 @@ class MultiGroupLoss(LossModule):
         return self.actor_reg * total
 
     def _q(self, params: TensorDictParams, g: str, src: TensorDictBase, overrides: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
-        """q_g with ``params``: critic inputs from ``overrides`` (shared or per-row), else from ``src``."""
+        """q_g with ``params``: critic inputs from ``overrides`` (shared or per-row), else from ``src``.
+
+        Inside :meth:`frozen_critic` on ``src``, the live critic reuses the round's first-layer
+        products: with the buffer's joint vector less the own slots when every override is an
+        :class:`OwnSlot`, else with the states when none of them is overridden.
+        """
         modules, ctx = self._resolve(self.value_network, params)
         critic = modules[g]
-        # The actor steps evaluate the frozen live critic: parts of its first layer that stay fixed
-        # over an update round's steps are computed once (see _cached_first_layer).
-        frozen = params is self.__dict__.get("_cache", {}).get("_cached_detached_value_params")
-        slots = {unravel_key(k): v for k, v in overrides.items() if isinstance(v, OwnSlot)}
-        use_slots = bool(slots) and frozen and hasattr(critic, "supports_own_slots") and critic.supports_own_slots(list(slots))
+        reuse = self._in_frozen_round(src, params) and isinstance(critic, CentralisedCritic)
+        overrides = {unravel_key(k): v for k, v in overrides.items()}
+        slots = {k: v for k, v in overrides.items() if isinstance(v, OwnSlot)}
+        own_slots = reuse and bool(slots) and len(slots) == len(overrides)
         td = TensorDict({}, batch_size=src.batch_size, device=src.device)
         for key in critic.in_keys:
             key = unravel_key(key)
             value = overrides[key] if key in overrides else self._entry(src, key, f"the critic of group {g!r}")
             if isinstance(value, OwnSlot):
-                value = value.base if use_slots else value.rows()
+                value = value.base if own_slots else value.rows()
             td.set(key, value)
         with ctx:
-            if use_slots:
-                keys = [unravel_key(k) for k in critic.in_keys]
-                static = self._cached_first_layer(g, "own_slots", td, keys, lambda: critic.own_slot_static(td, list(slots)))
-                if static is not None:
-                    critic.forward_with_own_slots(td, static, {k: v.own for k, v in slots.items()})
-                    return td.get(self._gk(g, "state_action_value"))
-                for key, v in slots.items():  # (first sight of this batch, or a base with a gradient)
-                    td.set(key, v.rows())
-            static = None
-            if frozen and getattr(critic, "supports_static", False):
-                keys = [unravel_key(k) for k in critic.static_keys]
-                if not any(k in overrides for k in keys):
-                    static = self._cached_first_layer(g, "static", td, keys, lambda: critic.static_features(td))
-            if static is None:
-                critic(td)
-            else:
+            if own_slots:
+                keys = tuple(slots)
+                static = self._round_product(src, params, (g, "own_slots", keys),
+                                             lambda: critic.own_slot_static(td, list(keys)))
+                critic.forward_with_own_slots(td, static, {k: v.own for k, v in slots.items()})
+            elif reuse and 0 < critic.static_dim < critic.joint_dim and \
+                    not any(unravel_key(k) in overrides for k in critic.static_keys):
+                static = self._round_product(src, params, (g, "static"), lambda: critic.static_features(td))
                 critic.forward_with_static(td, static)
+            else:
+                critic(td)
         return td.get(self._gk(g, "state_action_value"))
 
-    def _cached_first_layer(self, g: str, kind: str, td: TensorDictBase, keys, compute) -> torch.Tensor | None:
-        """``compute()`` (a first-layer product of critic g over the inputs ``keys`` of ``td``), reused
-        while those inputs and the critic are unchanged; None (evaluate the plain way) the first time
-        inputs are seen, or if one carries a gradient.
+    # ------------------------------------------------------------------ the critics' products within a round
+    @contextlib.contextmanager
+    def frozen_critic(self, batch: TensorDictBase) -> Iterator[None]:
+        """Within it, the actor (and state-adversary) losses on ``batch`` reuse the critics' first-layer
+        products with the parts of their input that the update round does not change.
 
-        In an update round the critic is stepped first and then frozen for the ``iterations`` actor
-        (and state-adversary) steps on the SAME minibatch, so the products of its first layer with
-        the minibatch's entries are the same in every one of them. The reuse is keyed on the input
-        tensors themselves and on the version counters of those tensors and of every critic
-        parameter (an optimiser step, ``load_state_dict`` or any in-place write bumps them), so a
-        changed critic or a new minibatch recomputes it.
+        After the critic step of a round the critics are fixed for its actor (and state-adversary)
+        steps, all on the same minibatch, so the first layer's products with the minibatch's
+        entries are the same in every step: the product with the states and, where a loss replaces
+        only agent i's own action (and perturbation) in row i, the product with the buffer's joint
+        vector less the own slots. Inside the context they are made at their first use and reused;
+        each step multiplies only the columns that change. The values equal the plain computation's
+        to float32 rounding (the first layer's sums are grouped differently). Outside the context,
+        or on another tensordict than ``batch``, the plain computation runs.
+
+        The critics must not change while it is open (no critic step, no ``load_state_dict``): the
+        products would then be stale. The Trainer opens it after each round's critic step.
+
+        Examples:
+            >>> value, _ = loss.loss_value(batch)  # doctest: +SKIP
+            >>> with loss.frozen_critic(batch):  # doctest: +SKIP
+            ...     for _ in range(iterations):
+            ...         actor, _ = loss.loss_actor(batch)
         """
-        inputs = tuple(td.get(k) for k in keys)
-        if any(t.requires_grad for t in inputs):
-            return None
-        frozen = self.__dict__.get("_frozen_leaves", {}).get("value_network")
-        if not frozen:
-            return None
-        stamp = (tuple(t._version for t in inputs), tuple(p._version for p in frozen[1]))
-        cache = self.__dict__.setdefault("_first_layer_cache", {})
-        hit = cache.get((g, kind))
-        same = hit is not None and hit[0] == stamp and hit[2] is frozen[1] and all(a is b for a, b in zip(hit[1], inputs))
-        if same and hit[3] is not None:
-            return hit[3]
-        if not same:
-            # First sight of these inputs: plain evaluation. Only a SECOND call on the same inputs
-            # (the second actor step of a round) pays for the product, so schedules with a single
-            # actor step per round do no extra work.
-            cache[(g, kind)] = (stamp, inputs, frozen[1], None)
-            return None
-        with torch.no_grad():
-            value = compute()
-        cache[(g, kind)] = (stamp, inputs, frozen[1], value)
-        return value
+        if self._frozen is not None:
+            raise RuntimeError("frozen_critic is already open on this loss")
+        self._frozen = _FrozenRound(batch)
+        try:
+            yield
+        finally:
+            self._frozen = None
+
+    def _in_frozen_round(self, src: TensorDictBase, params: TensorDictParams) -> bool:
+        """Whether a critic call on ``src`` with ``params`` is one of the open round's (the live critic, detached)."""
+        return self._frozen is not None and src is self._frozen.batch and params is self._cached_detached_value_params
+
+    def _round_product(self, src: TensorDictBase, params: TensorDictParams, key: tuple, compute) -> torch.Tensor:
+        """``compute()``, a first-layer product of a critic on ``src`` (no grad); in the open round, made once."""
+        if not self._in_frozen_round(src, params):
+            with torch.no_grad():
+                return compute()
+        products = self._frozen.products
+        if key not in products:
+            with torch.no_grad():
+                products[key] = compute()
+        return products[key]
 
     def _done_flags(self, tensordict: TensorDictBase, next_values: Mapping[str, torch.Tensor]) -> TensorDict:
         """Every group's ``("next", reward/done/terminated key)`` for the value estimator; a group

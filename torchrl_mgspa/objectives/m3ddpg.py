@@ -11,6 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 
 from torchrl_mgspa.modules.critics import CentralisedCritic
+from torchrl_mgspa.modules.mlp_grad import certify_affine, input_gradient, is_piecewise_linear, relu_pass
 from torchrl_mgspa.objectives.common import as_rows, replace_own
 from torchrl_mgspa.objectives.maddpg import MADDPGLoss
 
@@ -66,7 +67,7 @@ class M3DDPGLoss(MADDPGLoss):
             between its activation boundaries: with ∇ the input gradient at a and Δ the attack,
             q(a + Δ) = q(a) + ∇·Δ and ∇q(a + Δ) = ∇ whenever no unit changes sign on the segment
             from a to a + Δ. That is certified per sample and row
-            (:meth:`~torchrl_mgspa.modules.actors.FusedMultiAgentMLP.certify_affine`); the samples
+            (:func:`~torchrl_mgspa.modules.mlp_grad.certify_affine`); the samples
             it does not certify are evaluated at a + Δ directly. So the minimax step costs one
             hand-written input gradient instead of a critic forward and backward, with the same
             values and gradients up to float rounding (tests/test_losses_m3ddpg.py). Critics that
@@ -170,8 +171,8 @@ class M3DDPGLoss(MADDPGLoss):
     def _attack_step(self, g: str, h: str, grad: torch.Tensor) -> torch.Tensor:
         """Δ = ε_j · normalize_L2(−∇_{a_j} q_i) for every critic row i of group g and agent j of group
         h; ``grad`` is ``∇_{a_h} q`` ``(*B, n_g, n_h, d)`` (Δ is 0 where j is i)."""
-        neg_step = self._neg_step(g, h, grad.shape[-3], grad.shape[-2], grad)
-        return grad * (neg_step / grad.norm(dim=-1, keepdim=True).clamp_min(1e-12))
+        step = self.step_sizes(g, h, grad.shape[-3], grad.shape[-2], like=grad)
+        return grad * (-step / grad.norm(dim=-1, keepdim=True).clamp_min(1e-12))
 
     def _closed_form_attack(
         self,
@@ -197,52 +198,42 @@ class M3DDPGLoss(MADDPGLoss):
         params = self.target_value_network_params if target else self._cached_detached_value_params
         modules, ctx = self._resolve(self.value_network, params)
         critic = modules[g]
-        net = getattr(critic, "net", None)
-        if not (isinstance(critic, CentralisedCritic) and critic.supports_static and net.is_piecewise_linear):
+        if not (isinstance(critic, CentralisedCritic) and is_piecewise_linear(critic.net)):
             return None
         groups_of = {unravel_key(k): h for k, h in self._action_key_groups().items()}
         keys = list(groups_of)
         if [unravel_key(k) for k in critic.in_keys[len(critic.static_keys):]] != keys:
             return None
         own_key = unravel_key(self._gk(g, "action"))
-        if own is not None and not critic.supports_own_slots([own_key]):
-            return None
-        batch, n_g = tuple(src.batch_size), critic.n_agents
+        net, batch, n_g = critic.net, tuple(src.batch_size), critic.n_agents
         start, stop = critic.static_dim, critic.joint_dim
-        shapes = {k: critic.in_shapes[k] for k in keys}
         with ctx, torch.no_grad():
-            # Agent-major (n_g, B, ·) throughout: the layout of the per-agent matmuls (FusedMultiAgentMLP.relu_pass).
-            td = TensorDict({k: self._entry(src, k, f"the critic of group {g!r}") for k in critic.static_keys}, batch_size=src.batch_size, device=src.device)
+            # Agent-major (n_g, B, ·) throughout: the layout of the critic's batched matmuls.
+            td = TensorDict({k: self._entry(src, k, f"the critic of group {g!r}") for k in critic.static_keys},
+                            batch_size=src.batch_size, device=src.device)
             for k in keys:
                 td.set(k, actions[k])
-
-            # The buffer's (target: the target policies') joint vector, the same for every row.
-            in_keys = [unravel_key(k) for k in critic.in_keys]
-
-            def shared() -> torch.Tensor:
-                return net.first_layer_block(critic.joint_input(td), 0, stop, bias=True, agent_major=True)
-
-            # Actor steps: the round's frozen critic on its minibatch, so that product is made once per round.
-            pre = None if own is None else self._cached_first_layer(g, "joint_agent_major", td, in_keys, shared)
-            pre = shared() if pre is None else pre
-            if own is not None:  # row i's own slot: π_i(o_i) instead of the buffer's a_i
-                # (added inside the batched matmul: no temporary for the product; pre may be the cache's)
-                pre = net.first_layer_own_slots(own - actions[own_key], critic.column_offset(own_key),
-                                                agent_major=True, add_to=pre)
-            relu = net.relu_pass(pre)
-            grad = net.input_gradient(relu.grad_pre, start, stop).transpose(0, 1).contiguous()  # (B, n_g, A)
+            if own is None:  # the same joint vector (the target policies') for every row
+                pre = net.first_layer(critic.joint_input(td))
+                pre = pre.expand(n_g, *pre.shape[1:])
+            else:  # the buffer's joint vector with row i's own slot π_i(o_i) (a fixed part made once per round)
+                static = self._round_product(src, params, (g, "own_slots", (own_key,)),
+                                             lambda: critic.own_slot_static(td, [own_key]))
+                pre = static + net.own_slot_products(own, critic.column_offset(own_key))
+            relu = relu_pass(net, pre)
+            grad = input_gradient(net, relu.grad_pre, start, stop).transpose(0, 1)  # (B, n_g, A)
             # The attack of minimax_actions, per action block: a_j += ε_j · normalize(−∇_{a_j} q_i).
             deltas, offset, own_at, step_sq = [], 0, None, 0.0
             for k in keys:
-                n_h, d = shapes[k]
+                n_h, d = critic.in_shapes[k]
                 g_k = grad[..., offset:offset + n_h * d].unflatten(-1, (n_h, d))
                 deltas.append(self._attack_step(g, groups_of[k], g_k).flatten(-2))
-                # (n_g,): the bound Σ_j ε_j² on ‖Δ‖² of each row's attack (a constant of the loss)
-                step_sq = step_sq + self._step_sq(g, groups_of[k], n_g, n_h, g_k)
+                # (n_g,): Σ_j ε_j², the bound on ‖Δ‖² of each row's attack (a constant of the loss)
+                step_sq = step_sq + self.step_sizes(g, groups_of[k], n_g, n_h, like=g_k).square().sum((-2, -1))
                 if k == own_key:
                     own_at = (offset, d)
                 offset += n_h * d
-            delta = deltas[0] if len(deltas) == 1 else torch.cat(deltas, -1)  # (B, n_g, A)
+            delta = torch.cat(deltas, -1)  # (B, n_g, A)
             q = relu.value.transpose(0, 1) + (grad * delta).sum(-1, keepdim=True)  # (B, n_g, 1)
 
             def own_slots(g_cols: torch.Tensor) -> torch.Tensor:  # row i's gradient in ITS slot, (B, n_g, d)
@@ -251,39 +242,22 @@ class M3DDPGLoss(MADDPGLoss):
 
             g_own = own_slots(grad) if own is not None else None
             # ‖Δ‖ of row i is at most √Σ_j ε_j² (each block is a unit direction times ε_j, or 0).
-            certified = net.certify_affine(relu, step_sq.sqrt().unsqueeze(-1), start, stop).all(0)  # (B,)
+            certified = certify_affine(net, relu, step_sq.sqrt().unsqueeze(-1), start, stop).all(0)  # (B,)
             counts = {"closed_form_samples": certified.numel(), "closed_form_recomputed": 0}
             if not bool(certified.all()):
                 # Near an activation boundary: evaluate those samples at the attacked point itself.
                 idx = (~certified).nonzero().squeeze(-1)
                 counts["closed_form_recomputed"] = idx.numel()
-                moved = net.first_layer_block(delta.index_select(0, idx), start, stop, bias=False, agent_major=True)
-                exact = net.relu_pass(pre.index_select(1, idx) + moved, with_grad=own is not None, with_min_abs=False)
+                moved = net.first_layer(delta.index_select(0, idx), start, stop, bias=False)
+                exact = relu_pass(net, pre.index_select(1, idx) + moved, with_grad=own is not None)
                 q = q.index_copy(0, idx, exact.value.transpose(0, 1))
                 if own is not None:
-                    g_exact = net.input_gradient(exact.grad_pre, start, stop).transpose(0, 1)
+                    g_exact = input_gradient(net, exact.grad_pre, start, stop).transpose(0, 1)
                     g_own = g_own.index_copy(0, idx, own_slots(g_exact))
             q = q.reshape(*batch, n_g, 1)
             if g_own is not None:
                 g_own = g_own.reshape(*batch, n_g, g_own.shape[-1])
         return q, g_own, counts
-
-    def _step_sq(self, g: str, h: str, n_g: int, n_h: int, like: torch.Tensor) -> torch.Tensor:
-        """``Σ_j ε_j²`` over group h's agents j for every critic row of group g, ``(n_g,)``; cached as
-        :meth:`_neg_step` is."""
-        key = ("sq", g, h, n_g, n_h, like.dtype, like.device, self.epsilon_team, self.epsilon_opponent)
-        cache = self.__dict__.setdefault("_neg_steps", {})
-        if key not in cache:
-            cache[key] = self._neg_step(g, h, n_g, n_h, like).square().sum((-2, -1))
-        return cache[key]
-
-    def _neg_step(self, g: str, h: str, n_g: int, n_h: int, like: torch.Tensor) -> torch.Tensor:
-        """``-step_sizes(g, h, n_g, n_h)``, made once per layout (it is a constant of the loss)."""
-        key = (g, h, n_g, n_h, like.dtype, like.device, self.epsilon_team, self.epsilon_opponent)
-        cache = self.__dict__.setdefault("_neg_steps", {})
-        if key not in cache:
-            cache[key] = -self.step_sizes(g, h, n_g, n_h, like=like)
-        return cache[key]
 
     def _next_value(self, g, nxt, joint):
         keys = self._action_key_groups()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -15,7 +14,8 @@ from torch import nn
 
 from torchrl_mgspa.modules.actors import FusedMultiAgentMLP, _no_hooks
 from torchrl_mgspa.modules.adversary import StateAdversary
-from torchrl_mgspa.objectives.common import MultiGroupLoss, OwnSlot, as_rows, replace_own
+from torchrl_mgspa.modules.mlp_grad import input_vjp
+from torchrl_mgspa.objectives.common import MultiGroupLoss, OwnSlot
 from torchrl_mgspa.perturbations import PERTURBATION_FORMATS, gaussian, linear, validate_sigma
 
 __all__ = ["RMAACLoss"]
@@ -212,6 +212,7 @@ class RMAACLoss(MultiGroupLoss):
         self.convert_to_functional(
             nn.ModuleDict({g: adversaries[g] for g in self.groups}), "adversary_network", create_target_params=True
         )
+        self._build_target_modules()  # (now with the state adversaries' targets)
 
     # ------------------------------------------------------------------ layout
     def critic_reads_perturbation(self) -> dict[str, bool]:
@@ -219,13 +220,7 @@ class RMAACLoss(MultiGroupLoss):
         ``make_critics(..., with_perturbation=True)``) or q_i(s, a) (the ablation). A critic reading
         any group's b must read every group's (checked on the first call)."""
         b_keys = {self._gk(h, "perturbation") for h in self.groups}
-        key = tuple(sorted(b_keys, key=str))
-        cached = self.__dict__.get("_critic_reads_b")
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        reads = {g: any(unravel_key(i) in b_keys for i in self.value_network[g].in_keys) for g in self.groups}
-        self.__dict__["_critic_reads_b"] = (key, reads)
-        return reads
+        return {g: any(unravel_key(i) in b_keys for i in self.value_network[g].in_keys) for g in self.groups}
 
     def _required_critic_inputs(self, g: str) -> list[NestedKey]:
         actions = [self._gk(h, "action") for h in self.groups]
@@ -426,17 +421,17 @@ class RMAACLoss(MultiGroupLoss):
             return None
         return net
 
-    def _penalty_input_grad(self, net: FusedMultiAgentMLP, param: torch.Tensor | None, x: torch.Tensor, nb: int,
-                            recorded: list | None) -> torch.Tensor | None:
+    def _penalty_input_grad(self, net: FusedMultiAgentMLP, param: torch.Tensor | None, x: torch.Tensor,
+                            nb: int) -> torch.Tensor | None:
         """∂(actor regulariser)/∂x for a group's actor input ``x`` (its one input, see
-        :meth:`_plain_actor_net`) and pre-squash output ``param``, by hand from the forward's
-        ``recorded`` activations; None where ``net`` has no hand-written derivative."""
+        :meth:`_plain_actor_net`) and pre-squash output ``param``, by hand
+        (:func:`~torchrl_mgspa.modules.mlp_grad.input_vjp`); None where ``net`` has no hand-written derivative."""
         if param is None:
             return None
         # _actor_penalty: actor_reg · Σ_agents reduce_batch mean_d(u²)  ⇒  ∂/∂u = actor_reg · 2u / (d · batch
         # size) for the mean over the batch, actor_reg · 2u / d for the sum
         count = param.shape[-1] * (math.prod(param.shape[:nb]) if self.reduction == "mean" else 1)
-        return net.input_vjp(x.detach(), param.detach() * (2.0 * self.actor_reg / count), recorded)
+        return input_vjp(net, x.detach(), param.detach() * (2.0 * self.actor_reg / count))
 
     def loss_actor_and_adversary(self, tensordict: TensorDictBase, *,
                                  diagnostics: bool = True) -> tuple[torch.Tensor, dict]:
@@ -489,9 +484,7 @@ class RMAACLoss(MultiGroupLoss):
             holders = {(g, k): {} for g, d in inputs.items() for k in d}
             inputs = {g: {k: _SubtractGrad.apply(v, holders[g, k]) for k, v in d.items()} for g, d in inputs.items()}
             nets = {g: self._plain_actor_net(g) for g in inputs}
-            with contextlib.ExitStack() as stack:
-                recorded = {g: stack.enter_context(net.recording()) for g, net in nets.items() if net is not None}
-                a, a_params = self._actions(self.actor_network_params, tensordict, inputs)
+            a, a_params = self._actions(self.actor_network_params, tensordict, inputs)
             penalty = self._actor_penalty(a_params, nb)
             leaves = []
             for g, d in inputs.items():
@@ -499,7 +492,7 @@ class RMAACLoss(MultiGroupLoss):
                     if not v.requires_grad:
                         continue
                     net = nets[g]
-                    by_hand = None if net is None else self._penalty_input_grad(net, a_params[g], v, nb, recorded.get(g))
+                    by_hand = None if net is None else self._penalty_input_grad(net, a_params[g], v, nb)
                     if by_hand is not None:
                         holders[g, k]["correction"] = by_hand
                     else:

@@ -690,20 +690,23 @@ class Trainer:
             losses["loss_value"] = float(value.detach())
         has_adversary = "adversary" in self.parts.optimizers
         simultaneous = has_adversary and cfg.adversary_update == "simultaneous"
-        for _ in range(cfg.iterations):
-            if simultaneous:
-                actor, joint_meta = loss.loss_actor_and_adversary(batch, diagnostics=False)
-                grad_norms["actor"], grad_norms["adversary"] = self._joint_step(
-                    "loss_actor", actor, ("actor", "adversary"))
-                losses["loss_actor"], losses["loss_adversary"] = float(actor.detach()), float(joint_meta["loss_adversary"])
-                continue
-            actor, _ = loss.loss_actor(batch)
-            grad_norms["actor"] = self._step("loss_actor", actor, "actor")
-            losses["loss_actor"] = float(actor.detach())
-            if has_adversary:
-                adv, _ = loss.loss_adversary(batch, diagnostics=False)
-                grad_norms["adversary"] = self._step("loss_adversary", adv, "adversary")
-                losses["loss_adversary"] = float(adv.detach())
+        # The critics stay fixed for the actor steps on this minibatch: their products with its
+        # fixed entries are made once for the round (MultiGroupLoss.frozen_critic).
+        with loss.frozen_critic(batch):
+            for _ in range(cfg.iterations):
+                if simultaneous:
+                    actor, joint_meta = loss.loss_actor_and_adversary(batch, diagnostics=False)
+                    grad_norms["actor"], grad_norms["adversary"] = self._joint_step(
+                        "loss_actor", actor, ("actor", "adversary"))
+                    losses["loss_actor"], losses["loss_adversary"] = float(actor.detach()), float(joint_meta["loss_adversary"])
+                    continue
+                actor, _ = loss.loss_actor(batch)
+                grad_norms["actor"] = self._step("loss_actor", actor, "actor")
+                losses["loss_actor"] = float(actor.detach())
+                if has_adversary:
+                    adv, _ = loss.loss_adversary(batch, diagnostics=False)
+                    grad_norms["adversary"] = self._step("loss_adversary", adv, "adversary")
+                    losses["loss_adversary"] = float(adv.detach())
         self.parts.updater.step()
         return losses, grad_norms, meta
 
