@@ -5,11 +5,14 @@ directly (``direct_actor_call``); any other actor goes through the modules. A no
 on the actor is enough to force the module path, so every loss value and gradient is compared
 between the two, and the direct path is checked to have been taken. Two paths run other kernels in
 another order, so they are compared to float32 rounding (``conftest.assert_close_f32``: relative
-1e-5, absolute 1e-6 of the tensor's magnitude), not bit for bit; only the diagnostics switch, which
-replays the same computation, is compared bit for bit.
+1e-5, absolute 1e-6 of the tensor's magnitude), not bit for bit; so are a round inside
+``frozen_critic`` and the plain computation. Only what replays the same computation (the
+diagnostics switch, a plain round run twice) is compared bit for bit.
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import pytest
 import torch
@@ -32,9 +35,12 @@ MIXED = {
 }
 
 
-def _build(algo: str, share_params: bool):
+def _build(algo: str, share_params: bool, *, hooked: bool = False):
     torch.manual_seed(0)
     actors = make_actors(MIXED, num_cells=(16, 16), share_params=share_params)
+    if hooked:  # before the loss is built, so that its target copies have the hook too
+        for a in actors.values():
+            a.register_forward_hook(lambda *args: None)
     if algo == "rmaac":
         critics = make_critics(MIXED, num_cells=(16, 16), with_perturbation=True)
         advs = {g: StateAdversary(PerturbationSet(0.3), group=g, n_agents=s.n_agents, obs_dim=s.obs_dim)
@@ -84,9 +90,7 @@ def _assert_same_results(direct, modules):
 @pytest.mark.parametrize("share_params", [False, True])
 def test_direct_actor_path_equals_the_module_path(algo, share_params, monkeypatch):
     loss, actors = _build(algo, share_params)
-    hooked_loss, hooked_actors = _build(algo, share_params)  # the same parameters (same seed)
-    for a in hooked_actors.values():  # before the first call, so the loss's target copies have it too
-        a.register_forward_hook(lambda *args: None)
+    hooked_loss, hooked_actors = _build(algo, share_params, hooked=True)  # the same parameters (same seed)
     assert all(direct_actor_keys(a) is not None for a in actors.values())
     assert all(direct_actor_keys(a) is None for a in hooked_actors.values())
     td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(1))
@@ -124,10 +128,10 @@ def test_renamed_action_key_takes_the_module_path(monkeypatch):
 
 
 @pytest.mark.parametrize("shared_inputs", [True, False])
-def test_shared_critic_on_one_joint_vector_equals_the_expanded_input(shared_inputs):
-    """A shared-parameter critic whose rows all read one joint vector evaluates it once
-    (``CentralisedCritic.forward``'s row path): value and input gradients those (to float32 rounding) of the
-    network on the expanded joint input; per-row inputs keep the network's own path."""
+def test_shared_critic_on_one_joint_vector_equals_the_materialised_rows(shared_inputs):
+    """A shared-parameter critic whose rows all read one joint vector (a stride-0 expand) evaluates
+    it once: value and input gradients those (to float32 rounding) of the network on materialised
+    copies of the rows; per-row inputs take every row."""
     from tensordict import TensorDict
 
     torch.manual_seed(1)
@@ -139,14 +143,15 @@ def test_shared_critic_on_one_joint_vector_equals_the_expanded_input(shared_inpu
         shape = (7, n_h, d) if shared_inputs or key != ("agent", "action") else (7, n, n_h, d)
         leaves[key] = torch.randn(shape, requires_grad=True)
         td.set(key, leaves[key])
-    calls = []
-    row_forward = critic.net.forward_shared_row
-    critic.net.forward_shared_row = lambda row: calls.append(row.shape) or row_forward(row)
+    rows = []
+    rest = critic.net.from_first_layer
+    critic.net.from_first_layer = lambda pre: rows.append(pre.shape[0]) or rest(pre)
     out = critic(td.clone(False)).get(critic.out_keys[0])
-    assert calls == ([torch.Size([7, critic.joint_dim])] if shared_inputs else [])
-    ref = critic.net(critic.joint_input(td))
+    assert rows == [1 if shared_inputs else n]
+    ref = critic.net(critic.joint_input(td).contiguous())  # every row materialised
+    assert rows[-1] == n
     assert out.shape == ref.shape == (7, n, 1)
-    assert_close_f32(out, ref)  # one row evaluated once against the expanded input: two paths
+    assert_close_f32(out, ref)  # one row evaluated once against the materialised rows: two paths
     weights = torch.randn(7, n, 1)
     got = torch.autograd.grad((out * weights).sum(), list(leaves.values()))
     want = torch.autograd.grad((ref * weights).sum(), list(leaves.values()))
@@ -181,102 +186,71 @@ def test_direct_state_adversary_equals_the_module_path(monkeypatch):
     _assert_same_results(direct, modules)
 
 
-@pytest.mark.parametrize("algo", ["maddpg", "m3ddpg", "rmaac"])
+def _round(loss, td, frozen: bool):
+    """A round's actor-side losses and gradients (three times over, on the same batch and
+    parameters), inside ``loss.frozen_critic(td)`` or not."""
+    ctx = loss.frozen_critic(td) if frozen else contextlib.nullcontext()
+    with ctx:
+        return [_losses_and_grads(loss, td) for _ in range(3)]
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "maddpg-policy", "m3ddpg", "m3ddpg-generic", "rmaac"])
 @pytest.mark.parametrize("share_params", [False, True])
-def test_in_place_activations_compute_what_out_of_place_ones_do(algo, share_params, monkeypatch):
-    """The fused networks overwrite their own fresh layer outputs with the ReLU (actors._activate);
-    every loss, gradient and target, in a first and a second step on the same batch (the second
-    reuses the critics' cached first-layer products, own slots added in place), equals what the
-    out-of-place activations give (to float32 rounding: in-place and out-of-place kernels)."""
-    import torchrl_mgspa.modules.actors as actors_mod
+def test_frozen_critic_round_equals_the_plain_computation(algo, share_params, monkeypatch):
+    """Inside ``frozen_critic`` the actor-side losses reuse the critics' first-layer products with
+    the round's fixed entries, made once at their first use; every loss, gradient and target equals
+    the plain computation's outside it (to float32 rounding: the first layer's sums are grouped
+    differently), in every step. After it, the plain computation runs again (bit for bit: replayed)."""
+    from torchrl_mgspa.modules.critics import CentralisedCritic
 
     td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(3))
-    in_place_loss, _ = _build(algo, share_params)
-    in_place = [_losses_and_grads(in_place_loss, td) for _ in range(2)]
-    calls = []
-    real = actors_mod._activate
-    monkeypatch.setattr(actors_mod, "_activate", lambda act, h, owned: calls.append(owned) or act(h))
-    plain_loss, _ = _build(algo, share_params)
-    plain = [_losses_and_grads(plain_loss, td) for _ in range(2)]
-    assert any(calls), "no activation was offered to be done in place"
-    assert real is not actors_mod._activate
-    for a, b in zip(in_place, plain):
+    loss, _ = _build(algo.split("-")[0], share_params)
+    if algo == "maddpg-policy":
+        loss.other_actions = "policy"
+    if algo == "m3ddpg-generic":
+        loss.closed_form = False
+    made = []
+    for name in ("own_slot_static", "static_features"):
+        real = getattr(CentralisedCritic, name)
+        monkeypatch.setattr(CentralisedCritic, name,
+                            (lambda f, n: lambda self, *a: made.append((self.group, n)) or f(self, *a))(real, name))
+    plain = _round(loss, td, frozen=False)
+    n_plain = len(made)  # (M3DDPG's closed form makes its fixed part on every call outside a round)
+    frozen = _round(loss, td, frozen=True)
+    reused = made[n_plain:]
+    assert reused, "no first-layer product was reused"
+    assert len(reused) == len(set(reused)), reused  # each made once in the round
+    for a, b in zip(frozen, plain):
         _assert_same_results(a, b)
+    assert loss._frozen is None  # closed with its context
+    again = _round(loss, td, frozen=False)
+    for a, b in zip(again, plain):
+        for name in a:
+            if name != "targets":
+                assert torch.equal(a[name][0], b[name][0]), name
+                assert all(torch.equal(x, y) for x, y in zip(a[name][1], b[name][1])), name
 
 
-@pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh, torch.nn.ELU])
-def test_the_callers_pre_activation_is_only_overwritten_when_handed_over(activation):
-    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
-
-    net = FusedMultiAgentMLP(n_agent_inputs=6, n_agent_outputs=2, n_agents=3, centralized=False, share_params=False,
-                             depth=2, num_cells=[8, 8], activation_class=activation)
-    pre = torch.randn(3, 5, 8)
-    kept = pre.clone()
-    out = net.forward_from_first_layer(pre, agent_major=True)
-    assert torch.equal(pre, kept)  # not handed over: read only (not one bit written)
-    again = net.forward_from_first_layer(pre.clone(), agent_major=True, consume=True)
-    assert_close_f32(again, out)  # in place against out of place: two kernels
-    # the own slots added inside the batched matmul: the product plus the tensor added to, unchanged
-    x = torch.randn(5, 3, 2)
-    base = torch.randn(3, 5, 8)
-    base_kept = base.clone()
-    summed = net.first_layer_own_slots(x, 0, agent_major=True, add_to=base)
-    assert torch.equal(base, base_kept)  # not one bit written
-    assert_close_f32(summed, base + net.first_layer_own_slots(x, 0, agent_major=True))
-    with pytest.raises(ValueError, match="agent_major=True"):
-        net.first_layer_own_slots(x, 0, add_to=base)
-    # inplace=True adds INTO the tensor handed over (what adding into a copy of it gives; baddbmm_
-    # against baddbmm: compared to float32 rounding)
-    into = base.clone()
-    assert net.first_layer_own_slots(x, 0, agent_major=True, add_to=into, inplace=True) is into
-    assert_close_f32(into, summed)
-    with pytest.raises(ValueError, match="inplace=True"):
-        net.first_layer_own_slots(x, 0, agent_major=True, inplace=True)
-
-
-@pytest.mark.parametrize("share_params", [False, True])  # (the actors'; the critics are per-agent)
-def test_rmaac_second_own_slot_in_place_equals_into_a_copy(share_params, monkeypatch):
-    """RMAAC's critics take two own slots (action, perturbation); the second is added into the first's
-    fresh sum. Two steps on one batch (the second on the cached static part) equal, to float32
-    rounding, the same steps with every slot added into a copy; the cached static part is never
-    written (bit for bit)."""
-    from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
-
-    td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(4))
-    real = FusedMultiAgentMLP.first_layer_own_slots
-    seen = []
-
-    def spy(self, x, start, *, agent_major=False, add_to=None, inplace=False):
-        seen.append(inplace)
-        return real(self, x, start, agent_major=agent_major, add_to=add_to, inplace=inplace)
-
-    monkeypatch.setattr(FusedMultiAgentMLP, "first_layer_own_slots", spy)
-    loss, _ = _build("rmaac", share_params)
-    package = [_losses_and_grads(loss, td) for _ in range(2)]
-    statics = [hit[3] for hit in loss.__dict__.get("_first_layer_cache", {}).values() if hit[3] is not None]
-    kept = [s.clone() for s in statics]
-    _losses_and_grads(loss, td)
-    assert statics and all(torch.equal(s, k) for s, k in zip(statics, kept))
-    assert any(seen)  # the (per-agent, agent-major) critics took the in-place path
-
-    monkeypatch.setattr(FusedMultiAgentMLP, "first_layer_own_slots",
-                        lambda self, x, start, *, agent_major=False, add_to=None, inplace=False:
-                        real(self, x, start, agent_major=agent_major, add_to=add_to))
-    copy_loss, _ = _build("rmaac", share_params)
-    copies = [_losses_and_grads(copy_loss, td) for _ in range(2)]
-    for a, b in zip(package, copies):
-        _assert_same_results(a, b)
+def test_frozen_critic_is_for_its_own_batch_only_and_opens_once():
+    td = random_batch(MIXED, 16, generator=torch.Generator().manual_seed(4))
+    other = random_batch(MIXED, 16, generator=torch.Generator().manual_seed(5))
+    loss, _ = _build("maddpg", False)
+    plain = loss.loss_actor(other)[0]
+    with loss.frozen_critic(td):
+        loss.loss_actor(td)
+        assert loss._frozen.products
+        # another tensordict inside the round: the plain computation (bit for bit: the same one)
+        assert torch.equal(loss.loss_actor(other)[0], plain)
+        with pytest.raises(RuntimeError, match="already open"):
+            with loss.frozen_critic(td):
+                pass
+    assert loss._frozen is None
 
 
 def test_rmaac_diagnostics_off_changes_only_the_metadata():
     td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(5))
     loss, _ = _build("rmaac", False)
     params = [p for p in loss.parameters() if p.requires_grad]
-    # The first call on a minibatch takes the plain path and fills the critics' first-layer cache; later
-    # calls read the cache, which rounds differently on some CPUs (AMD EPYC). One call first, so both
-    # calls compared below take the same path and the comparison is of the same computation.
-    loss.loss_actor_and_adversary(td, diagnostics=False)
-    loss.loss_adversary(td, diagnostics=False)
     results = {}
     for diagnostics in (True, False):
         joint, meta = loss.loss_actor_and_adversary(td, diagnostics=diagnostics)

@@ -141,10 +141,8 @@ def test_every_loss_method_returns_loss_and_metadata(kind):
 
 # ---------------------------------------------------------------------------------------------- 4. no side channels
 #: what a call may leave on the loss: memos of values that do not depend on the batch (the layout
-#: check, the target copies, constant step sizes, the critics' key layout), torchrl's detached
-#: parameter cache, and the critics' first-layer reuse keyed on the batch's tensors
-ALLOWED_STATE = {"_cache", "_layout_checked", "_in_keys", "_target_copies", "_frozen_leaves", "_neg_steps",
-                 "_critic_reads_b", "_first_layer_cache"}
+#: check, the in_keys) and torchrl's detached parameter cache
+ALLOWED_STATE = {"_cache", "_layout_checked", "_in_keys"}
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -63,19 +63,20 @@ def test_policy_actions_give_each_agent_only_its_own_gradient(specs, share):
 def test_shared_critic_runs_once_per_sample_in_the_actor_loss():
     fast, _ = _pair(CN, share=True)
     net = fast.value_network["agent"].net
-    seen, strides = [], []
-    plain, split = net._shared_forward, net.forward_from_first_layer
-    net._shared_forward = lambda x: (seen.append(tuple(x.shape)), plain(x))[1]
-    net.forward_from_first_layer = lambda pre: (strides.append(pre.stride(-2)), split(pre))[1]
+    rows = []  # the agent-major pre-activation's rows: 1 where one joint vector serves every agent
+    rest = net.from_first_layer
+    net.from_first_layer = lambda pre: (rows.append(tuple(pre.shape)), rest(pre))[1]
     batch = random_batch(CN, 32)
-    fast.loss_actor(batch)  # first step on a batch: the plain forward, one joint row per sample
-    assert seen == [(32, 3 * (18 + 5))] and strides == []
-    fast.loss_actor(batch)  # later steps: the reused state part, still one row (stride 0) per sample
-    assert strides == [0]
+    fast.loss_actor(batch)  # the plain forward: one joint row per sample
+    assert rows == [(1, 32, 16)]
+    with fast.frozen_critic(batch):  # the round's reused state part: still one row per sample
+        fast.loss_actor(batch)
+        fast.loss_actor(batch)
+    assert rows[1:] == [(1, 32, 16)] * 2
     buffer_mode = MADDPGLoss(dict(fast.actor_network), dict(fast.value_network), other_actions="buffer")
-    seen.clear()
+    rows.clear()
     buffer_mode.loss_actor(random_batch(CN, 32))
-    assert seen == [(32, 3, 3 * (18 + 5))]  # one row per agent
+    assert rows == [(3, 32, 16)]  # one row per agent
 
 
 def test_policy_mode_reads_no_buffer_action_and_buffer_mode_does():

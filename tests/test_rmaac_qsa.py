@@ -86,20 +86,23 @@ def _reference_adversary_objective(actors, critics, advs, td, noise=None):
 @pytest.mark.parametrize("specs", [MIXED, SMALL], ids=["mixed", "small"])
 def test_adversary_gradient_is_the_path_through_the_policy(specs, share_params):
     """(a) ω's gradient of loss_adversary is that of Σ_i mean q_i(s, a_{-i}, π_i(f(s_i, ρ_i(s_i)))), nonzero;
-    the same on repeated calls (the calls after the first take the cached first-layer products)."""
+    the same outside and inside ``frozen_critic`` (the round's reused first-layer products)."""
     loss, actors, critics, advs = _qsa(specs, share_params=share_params)
     td = random_batch(specs, 24, epsilon=EPS, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     params = loss.adversary_parameters()
     want = torch.autograd.grad(_reference_adversary_objective(actors, critics, advs, td), params)
     assert torch.cat([w.flatten() for w in want]).norm() > 1e-6  # nonzero (untrained networks: small)
-    for _ in range(3):
-        la, _ = loss.loss_adversary(td)
-        got = torch.autograd.grad(la, params)
-        for g_, w_ in zip(got, want):
-            torch.testing.assert_close(g_, w_, rtol=1e-7, atol=1e-10)
-    # the own-slot fast path (the action slot alone) was taken
-    cache = loss.__dict__.get("_first_layer_cache", {})
-    assert any(kind == "own_slots" and hit[3] is not None for (_, kind), hit in cache.items())
+    la, _ = loss.loss_adversary(td)
+    for g_, w_ in zip(torch.autograd.grad(la, params), want):
+        torch.testing.assert_close(g_, w_, rtol=1e-7, atol=1e-10)
+    with loss.frozen_critic(td):
+        for _ in range(2):
+            la, _ = loss.loss_adversary(td)
+            got = torch.autograd.grad(la, params)
+            for g_, w_ in zip(got, want):
+                torch.testing.assert_close(g_, w_, rtol=1e-7, atol=1e-10)
+        # the own-slot products (the action slot alone) were reused
+        assert set(loss._frozen.products) == {(g, "own_slots", ((g, "action"),)) for g in specs}
     # no gradient reaches the critics or the actors
     la, _ = loss.loss_adversary(td)
     la.backward()

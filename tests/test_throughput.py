@@ -16,6 +16,7 @@ from conftest import assert_close_f32
 from torchrl_mgspa.modules.actors import FusedMultiAgentMLP, GroupSpec, make_actors
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.modules.critics import make_critics
+from torchrl_mgspa.modules.mlp_grad import certify_affine, input_gradient, input_vjp, is_piecewise_linear, relu_pass
 from torchrl_mgspa.objectives import RMAACLoss
 from torchrl_mgspa.objectives.synthetic import random_batch
 from torchrl_mgspa.perturbations import PerturbationSet
@@ -241,13 +242,13 @@ def test_shared_params_identical_rows_are_evaluated_once_with_the_same_values_an
                              share_params=True, depth=2, num_cells=16)
     row = torch.randn(5, 7, requires_grad=True)
     seen = []
-    inner = net._shared_forward
-    net._shared_forward = lambda x: (seen.append(tuple(x.shape)), inner(x))[1]
-    fast = net(row.unsqueeze(-2).expand(5, 3, 7))  # stride 0: the one-row path
-    rows = net(row.unsqueeze(-2).repeat(1, 3, 1))  # materialised copies: the direct shared path
-    del net._shared_forward
+    inner = net.from_first_layer
+    net.from_first_layer = lambda pre: (seen.append(tuple(pre.shape)), inner(pre))[1]
+    fast = net(row.unsqueeze(-2).expand(5, 3, 7))  # stride 0: one row
+    rows = net(row.unsqueeze(-2).repeat(1, 3, 1))  # materialised copies: every row
+    del net.from_first_layer
     slow = MultiAgentMLP.forward(net, row.unsqueeze(-2).repeat(1, 3, 1))  # torchrl's own shared path
-    assert seen == [(5, 7), (5, 3, 7)]  # the identical rows were evaluated once
+    assert seen == [(1, 5, 16), (3, 5, 16)]  # the identical rows were evaluated once (agent-major)
     assert fast.shape == slow.shape == rows.shape == (5, 3, 1)
     assert torch.allclose(fast, slow, atol=1e-6) and torch.allclose(rows, slow, atol=1e-6)
     g_fast = torch.autograd.grad((fast * torch.arange(1.0, 4.0).view(1, 3, 1)).sum(), [row, *net.parameters()])
@@ -256,9 +257,10 @@ def test_shared_params_identical_rows_are_evaluated_once_with_the_same_values_an
 
 
 @pytest.mark.numerics
-def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
-    """The losses call target networks through a private copy holding the target tensors instead of
-    swapping them in with ``to_module`` each call; it must always compute what the swap computes."""
+def test_target_module_copies_follow_soft_update_load_and_a_conversion():
+    """The losses call target networks through copies of the modules holding the target tensors
+    (built with the loss) instead of swapping them in with ``to_module`` each call; they must always
+    compute what the swap computes."""
     from torchrl.data import Bounded
 
     from torchrl_mgspa.modules.actors import GroupSpec, make_actors
@@ -309,11 +311,11 @@ def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
     assert same() and (before["q"] - by_copy()["q"]).abs().max() > 1e-3
     loss.load_state_dict(build(1).state_dict())
     assert same()
-    # Replace the target leaves (what loss.to(...) does): the copy is rebuilt, not left stale.
-    target = loss.target_value_network_params
-    for key, leaf in list(target.items(True, True)):
-        target.set(key, leaf.clone() + 1.0, inplace=False)
-        assert target.get(key) is not leaf
+    # A conversion of the loss replaces the target leaves: the copies are rebuilt, not left stale.
+    leaf = next(iter(loss.target_value_network_params.values(True, True)))
+    loss.double()
+    assert next(iter(loss.target_value_network_params.values(True, True))) is not leaf
+    batch = batch.double()
     assert same()
     # and the live modules never hold target tensors
     live_q = loss._q(loss.value_network_params, "agent", batch, {})
@@ -323,10 +325,11 @@ def test_target_module_copies_follow_soft_update_load_and_replaced_leaves():
 @pytest.mark.numerics
 @pytest.mark.parametrize("other_actions, spied", [("buffer", "own_slot_static"), ("policy", "static_features")])
 @pytest.mark.parametrize("share", [False, True], ids=["per-agent", "shared"])
-def test_cached_critic_first_layer_is_reused_only_while_batch_and_critic_are_unchanged(share, other_actions, spied):
-    """The actor losses reuse fixed first-layer products of the critic within an update round (the
-    buffer joint vector less the own slots, or the state part); the results must equal the uncached
-    loss's values and gradients, and be recomputed after a critic step or for a new batch."""
+def test_frozen_critic_makes_the_fixed_first_layer_product_once_per_round(share, other_actions, spied):
+    """Inside ``frozen_critic(batch)`` the actor losses on ``batch`` make the critics' fixed
+    first-layer products (the buffer joint vector less the own slots, or the state part) once and
+    reuse them; the values and gradients equal the plain loss's. A new round (after a critic step)
+    makes them again, from the changed critic."""
     from torchrl.data import Bounded
 
     from torchrl_mgspa.modules.actors import GroupSpec, make_actors
@@ -337,55 +340,36 @@ def test_cached_critic_first_layer_is_reused_only_while_batch_and_critic_are_unc
     specs = {"adversary": GroupSpec(1, 8, Bounded(0.0, 1.0, (1, 5))), "agent": GroupSpec(2, 10, Bounded(0.0, 1.0, (2, 5)))}
     torch.manual_seed(0)
     actors = make_actors(specs, num_cells=(16,), share_params=share)
-    cached = MADDPGLoss(actors, make_critics(specs, num_cells=(16,), share_params=share, state_key="observation"),
-                        other_actions=other_actions)
-    critics = dict(cached.value_network.items())
+    loss = MADDPGLoss(actors, make_critics(specs, num_cells=(16,), share_params=share, state_key="observation"),
+                      other_actions=other_actions)
     calls = []
-    for c in critics.values():
-        assert c.supports_static
+    for c in loss.value_network.values():
         inner = getattr(c, spied)
         setattr(c, spied, (lambda f: lambda *a: (calls.append(1), f(*a))[1])(inner))
 
-    def reference(batch):  # the same loss with both cached paths switched off
-        saved = {g: c.static_keys for g, c in critics.items()}
-        for c in critics.values():
-            c.static_keys = []
-            c.supports_own_slots = lambda keys: False
-        try:
-            return cached.loss_actor(batch)[0]
-        finally:
-            for g, c in critics.items():
-                c.static_keys = saved[g]
-                del c.supports_own_slots
-
     batch = random_batch(specs, 16)
-    first = cached.loss_actor(batch)[0]
-    assert calls == []  # first sight of the batch: the plain evaluation (a one-step round pays nothing)
-    second = cached.loss_actor(batch)[0]
-    n0 = len(calls)
-    assert n0 >= 1  # the second step on the same batch computes the fixed product ...
-    third = cached.loss_actor(batch)[0]
-    assert len(calls) == n0  # ... and later steps reuse it
-    torch.testing.assert_close(first, reference(batch))
-    torch.testing.assert_close(second, first)
-    torch.testing.assert_close(third, first)
-    g1 = torch.autograd.grad(cached.loss_actor(batch)[0], cached.actor_parameters())
-    g2 = torch.autograd.grad(reference(batch), cached.actor_parameters())
-    for a, b in zip(g1, g2):
-        torch.testing.assert_close(a, b)
-    # a critic optimiser step changes the critic: recomputed (at its second use), equal to the uncached loss
-    opt = torch.optim.Adam(cached.critic_parameters(), lr=0.1)
-    value, _ = cached.loss_value(batch)
+    plain = loss.loss_actor(batch)[0]
+    g_plain = torch.autograd.grad(loss.loss_actor(batch)[0], loss.actor_parameters())
+    assert calls == []  # outside a round: the plain evaluation
+    with loss.frozen_critic(batch):
+        values = [loss.loss_actor(batch)[0] for _ in range(3)]
+        assert len(calls) == len(specs)  # one product per critic, made at its first use
+        g_round = torch.autograd.grad(loss.loss_actor(batch)[0], loss.actor_parameters())
+    assert len(calls) == len(specs)
+    for v in values:
+        assert_close_f32(v.detach(), plain.detach())
+    for a, b in zip(g_round, g_plain):
+        assert_close_f32(a, b)
+    # a critic optimiser step, then a new round: the products are made again, from the new critic
+    opt = torch.optim.Adam(loss.critic_parameters(), lr=0.1)
+    value, _ = loss.loss_value(batch)
     opt.zero_grad(); value.backward(); opt.step()
-    after = [cached.loss_actor(batch)[0] for _ in range(2)]
-    assert len(calls) == 2 * n0 and not torch.allclose(after[1], first)
+    after_plain = loss.loss_actor(batch)[0]
+    with loss.frozen_critic(batch):
+        after = [loss.loss_actor(batch)[0] for _ in range(2)]
+    assert len(calls) == 2 * len(specs) and not torch.allclose(after[1], plain)
     for a in after:
-        torch.testing.assert_close(a, reference(batch))
-    # a new minibatch: recomputed
-    other = random_batch(specs, 16)
-    for _ in range(2):
-        torch.testing.assert_close(cached.loss_actor(other)[0], reference(other))
-    assert len(calls) == 3 * n0
+        assert_close_f32(a.detach(), after_plain.detach())
 
 
 @pytest.mark.numerics
@@ -394,21 +378,21 @@ def test_relu_pass_gives_autograds_value_and_input_gradient_and_a_sound_affine_c
     torch.manual_seed(5)
     net = FusedMultiAgentMLP(n_agent_inputs=12, n_agent_outputs=1, n_agents=3, centralized=False,
                              share_params=share, depth=3, num_cells=[16, 16, 8], activation_class=torch.nn.ReLU)
-    assert net.is_piecewise_linear
+    assert is_piecewise_linear(net)
     x = torch.randn(40, 3, 12, requires_grad=True)
     out = net(x)
     grad, = torch.autograd.grad(out.sum(), x)
-    pre = net.first_layer_block(x.detach(), 0, 12, bias=True, agent_major=True)  # (n, B, H)
-    relu = net.relu_pass(pre)
+    pre = net.first_layer(x.detach())  # (n, B, H)
+    relu = relu_pass(net, pre)
     torch.testing.assert_close(relu.value.transpose(0, 1), out.detach())
-    cols = net.input_gradient(relu.grad_pre, 4, 12).transpose(0, 1)
+    cols = input_gradient(net, relu.grad_pre, 4, 12).transpose(0, 1)
     torch.testing.assert_close(cols, grad[..., 4:12])
     # Moves of norm <= r in columns 4:12: where certified, the net is exactly affine along them.
     for r, expect_some in ((1e-3, True), (3.0, False)):
         direction = torch.zeros(40, 3, 12)
         direction[..., 4:12] = torch.randn(40, 3, 8)
         delta = r * direction / direction.norm(dim=-1, keepdim=True)
-        ok = net.certify_affine(relu, torch.tensor(r), 4, 12).transpose(0, 1)  # (B, n)
+        ok = certify_affine(net, relu, torch.tensor(r), 4, 12).transpose(0, 1)  # (B, n)
         moved_x = (x.detach() + delta).requires_grad_(True)
         moved = net(moved_x)
         moved_grad, = torch.autograd.grad(moved.sum(), moved_x)
@@ -427,13 +411,13 @@ def test_relu_pass_keeps_the_callers_pre_activation_and_takes_min_abs_before_the
     torch.manual_seed(6)
     net = FusedMultiAgentMLP(n_agent_inputs=12, n_agent_outputs=1, n_agents=3, centralized=False,
                              share_params=False, depth=3, num_cells=[16, 16, 8], activation_class=torch.nn.ReLU)
-    pre = net.first_layer_block(torch.randn(40, 3, 12), 0, 12, bias=True, agent_major=True)
+    pre = net.first_layer(torch.randn(40, 3, 12))
     kept = pre.clone()
-    relu = net.relu_pass(pre)
-    assert torch.equal(pre, kept)  # the caller's: its ReLU is out of place
+    relu = relu_pass(net, pre)
+    assert torch.equal(pre, kept)  # the caller's: read only
     # the pre-activations by hand, for their min |z| and the activations
     zs, h = [kept], kept
-    for idx, name in enumerate(net._relu_linears()[1:]):
+    for kind, name in net.layer_plan[2::2]:
         w, b = net.params.get((name, "weight")), net.params.get((name, "bias"))
         h = torch.baddbmm(b.unsqueeze(-2), h.relu(), w.transpose(-1, -2))
         zs.append(h)
@@ -442,39 +426,32 @@ def test_relu_pass_keeps_the_callers_pre_activation_and_takes_min_abs_before_the
         assert_close_f32(low, z.abs().amin(-1))
         assert_close_f32(act, z.relu())
     assert_close_f32(relu.value, zs[-1])
-    bare = net.relu_pass(pre, with_min_abs=False)
+    bare = relu_pass(net, pre, with_grad=False)
     # the same computation with one output fewer: bit for bit
-    assert bare.min_abs is None and torch.equal(bare.grad_pre, relu.grad_pre)
-    with pytest.raises(ValueError, match="with_min_abs=True"):
-        net.certify_affine(bare, torch.tensor(1e-3), 4, 12)
+    assert bare.grad_pre is None and torch.equal(bare.value, relu.value)
 
 
 def test_relu_pass_refuses_a_net_that_is_not_piecewise_linear():
     net = FusedMultiAgentMLP(n_agent_inputs=4, n_agent_outputs=1, n_agents=2, centralized=False,
                              share_params=False, depth=2, num_cells=[8, 8], activation_class=torch.nn.Tanh)
-    assert not net.is_piecewise_linear
+    assert not is_piecewise_linear(net)
     with pytest.raises(ValueError, match="Linear/ReLU"):
-        net.relu_pass(torch.zeros(2, 3, 8))
+        relu_pass(net, torch.zeros(2, 3, 8))
 
 
 @pytest.mark.parametrize("share", [False, True])
 @pytest.mark.parametrize("act", [torch.nn.ReLU, torch.nn.Tanh])
-def test_input_vjp_equals_autograd_with_and_without_the_recorded_forward(share, act):
+def test_input_vjp_equals_autograd(share, act):
     torch.manual_seed(6)
     net = FusedMultiAgentMLP(n_agent_inputs=7, n_agent_outputs=4, n_agents=3, centralized=False,
                              share_params=share, depth=2, num_cells=[16, 16], activation_class=act)
     x = torch.randn(9, 3, 7, requires_grad=True)
     v = torch.randn(9, 3, 4)
-    with net.recording() as recorded:
-        out = net(x)
-    expected, = torch.autograd.grad(out, x, v)
-    assert len(recorded) == 2
-    torch.testing.assert_close(net.input_vjp(x.detach(), v, recorded), expected)
-    torch.testing.assert_close(net.input_vjp(x.detach(), v), expected)
-    assert not net.__dict__.get("_recorded")  # recording ends with its context
+    expected, = torch.autograd.grad(net(x), x, v)
+    torch.testing.assert_close(input_vjp(net, x.detach(), v), expected)
 
 
 def test_input_vjp_declines_an_activation_without_a_hand_written_derivative():
     net = FusedMultiAgentMLP(n_agent_inputs=4, n_agent_outputs=2, n_agents=2, centralized=False,
                              share_params=False, depth=2, num_cells=[8, 8], activation_class=torch.nn.ELU)
-    assert net.input_vjp(torch.zeros(3, 2, 4), torch.zeros(3, 2, 2)) is None
+    assert input_vjp(net, torch.zeros(3, 2, 4), torch.zeros(3, 2, 2)) is None
