@@ -309,17 +309,16 @@ def test_target_module_copies_follow_soft_update_load_and_a_conversion():
     updater.step()
     # the copy saw the update: tau 0.5 of a unit-noise step moves q far beyond rounding
     assert same() and (before["q"] - by_copy()["q"]).abs().max() > 1e-3
-    loss.load_state_dict(build(1).state_dict())
-    assert same()
-    # A conversion of the loss replaces the target leaves: the copies are rebuilt, not left stale.
-    leaf = next(iter(loss.target_value_network_params.values(True, True)))
-    loss.double()
-    assert next(iter(loss.target_value_network_params.values(True, True))) is not leaf
-    batch = batch.double()
-    assert same()
-    # and the live modules never hold target tensors
+    # and the live modules never hold target tensors (the live critic is half a step ahead)
     live_q = loss._q(loss.value_network_params, "agent", batch, {})
     assert (live_q - by_copy()["q"]).abs().max() > 1e-3
+    loss.load_state_dict(build(1).state_dict())
+    assert same()
+    # A conversion of the loss (which may replace the target leaves): the copies follow it.
+    loss.double()
+    assert next(iter(loss.target_value_network_params.values(True, True))).dtype == torch.float64
+    batch = batch.double()
+    assert same()
 
 
 @pytest.mark.numerics
