@@ -713,13 +713,15 @@ def profile_steps(workload: str, algo: str, part: str, *, steps: int = 20, batch
             loss, _ = getattr(p.loss, fn)(sample)
             trainer._step(fn, loss, opt)
 
-        for _ in range(3):
-            step()
-        prof = cProfile.Profile()
-        prof.enable()
-        for _ in range(steps):
-            step()
-        prof.disable()
+        # Actor and state-adversary steps run as in a round of the Trainer, whose critic is fixed for them.
+        with contextlib.nullcontext() if part == "value" else p.loss.frozen_critic(sample):
+            for _ in range(3):
+                step()
+            prof = cProfile.Profile()
+            prof.enable()
+            for _ in range(steps):
+                step()
+            prof.disable()
         trainer.logger.finish()
     out = io.StringIO()
     pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(top)

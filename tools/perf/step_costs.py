@@ -9,8 +9,9 @@ then times, each ``--repeats`` times after a warm-up, and prints the medians in 
 * ``sample``: one ``buffer.sample()``;
 * ``critic_step``: ``loss_value`` + backward + optimiser step;
 * ``actor_step``: one actor step (RMAAC: the joint actor + state-adversary step when
-  ``adversary_update="simultaneous"``), repeated on the SAME minibatch as in an update round, so it
-  includes the reuse of the critic's fixed first-layer products across a round's steps;
+  ``adversary_update="simultaneous"``), repeated on the SAME minibatch inside
+  ``loss.frozen_critic`` as in an update round, so it includes the reuse of the critic's fixed
+  first-layer products across a round's steps;
 * ``actor_step_fresh``: one actor step on a minibatch seen for the first time (W1/W2's one actor
   step per round);
 * ``soft_update``: the target update;
@@ -108,7 +109,8 @@ def step_costs(workload: str, algo: str, *, share_params: bool = False, other_ac
                 trainer._step("loss_actor", actor, "actor")
 
         out["critic_step"] = _median_ms(critic_step, repeats=repeats, warmup=5)
-        out["actor_step"] = _median_ms(actor_step, repeats=repeats, warmup=5)
+        with p.loss.frozen_critic(sample):  # as in the Trainer's rounds: the critic is fixed for the actor steps
+            out["actor_step"] = _median_ms(actor_step, repeats=repeats, warmup=5)
         fresh = [trainer.buffer.sample() for _ in range(repeats + 5)]
         out["actor_step_fresh"] = _median_ms(lambda: actor_step(fresh.pop()), repeats=repeats, warmup=5)
         out["soft_update"] = _median_ms(p.updater.step, repeats=repeats, warmup=5)
