@@ -600,14 +600,13 @@ class MultiGroupLoss(LossModule):
         ``_cached_detached_*``) is the live one with ``requires_grad`` off for the call: a swap
         with ``to_module`` costs more than the forward of networks as small as the paper's.
         """
-        cache = self.__dict__.get("_cache", {})
         for name, detached in self._DETACHED_CACHE.items():
             live = self._modules.get(name + "_params")  # registered TensorDictParams
             if live is None:
                 continue
             if params is live:
                 return contextlib.nullcontext()
-            if detached is not None and params is cache.get(detached):
+            if detached is not None and params is getattr(self, detached):
                 return _frozen(getattr(self, name))
         return None
 
