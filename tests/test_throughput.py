@@ -143,6 +143,11 @@ def test_fused_multiagent_mlp_equals_torchrl_vmap(shared_rows):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_critic_refuses_an_activation_the_batched_layers_cannot_apply():
+    with pytest.raises(ValueError, match="elementwise torch.nn activation"):
+        make_critics(MIXED, num_cells=(8,), activation_class=torch.nn.PReLU)  # (it has parameters)
+
+
 @pytest.mark.parametrize("reg", [True, False])
 @pytest.mark.parametrize("actor_reg, activation", [(1e-3, torch.nn.ReLU), (0.5, torch.nn.ReLU), (0.5, torch.nn.ELU)])
 def test_rmaac_joint_step_gives_each_loss_its_own_gradient(reg, actor_reg, activation):

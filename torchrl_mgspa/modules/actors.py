@@ -35,6 +35,11 @@ __all__ = [
 ]
 
 
+#: the activations the batched layers apply as they are (elementwise, without parameters)
+_ELEMENTWISE = (nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Sigmoid, nn.GELU, nn.SiLU, nn.Softplus, nn.Mish,
+                nn.SELU, nn.CELU, nn.ReLU6, nn.Hardtanh, nn.Hardswish, nn.Hardsigmoid, nn.Softsign, nn.Tanhshrink)
+
+
 class FusedMultiAgentMLP(MultiAgentMLP):
     """A :class:`~torchrl.modules.MultiAgentMLP` whose decentralised forward is one batched matmul per
     layer instead of ``torch.vmap`` over a functional call.
@@ -51,8 +56,8 @@ class FusedMultiAgentMLP(MultiAgentMLP):
     as a centralised critic's joint vector) is evaluated as one row and the output expanded to every
     agent; its backward then sums the agents' gradients, as n identical rows would.
 
-    A centralised network (or one with layers other than Linear and parameter-free activations)
-    runs its parent's forward.
+    A centralised network (or one with layers other than Linear and the elementwise activations of
+    ``_ELEMENTWISE``) runs its parent's forward.
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -61,8 +66,8 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         for name, child in self._empty_net.named_children():
             if isinstance(child, nn.Linear):
                 plan.append(("linear", name))
-            elif type(child).__module__ == "torch.nn.modules.activation" and not list(child.parameters()):
-                plan.append(("act", child))  # stateless, on the feature dimension: any layout will do
+            elif type(child) in _ELEMENTWISE:
+                plan.append(("act", child))  # stateless and elementwise: any layout will do
             else:
                 plan = []
                 break

@@ -114,7 +114,8 @@ class CentralisedCritic(TensorDictModuleBase):
             device=device,
         )
         if not self.net.fused:
-            raise ValueError(f"activation_class must be a parameter-free torch.nn activation, got {activation_class!r}")
+            raise ValueError(f"activation_class must be an elementwise torch.nn activation without parameters "
+                             f"(ReLU, Tanh, ELU, ...), got {activation_class!r}")
 
     def joint_input(self, tensordict: TensorDictBase, keys: Sequence[NestedKey] | None = None) -> torch.Tensor:
         """The ``(*B, n_agents, D)`` input of the per-agent networks (``keys``: only these inputs'
