@@ -164,7 +164,7 @@ def test_byte_flipped_checkpoint_is_refused(tmp_path, rmaac_run):
         with pytest.raises(ValueError) as info:
             load_checkpoint(path)
         msg = str(info.value)
-        assert "\n" not in msg and "corrupted" in msg, (pos, msg)
+        assert "\n" not in msg and ("corrupted" in msg or "carries no checksum" in msg), (pos, msg)
 
 
 def test_byte_flipped_snapshot_is_refused(tmp_path, rmaac_run):
@@ -185,7 +185,7 @@ def test_unsealed_weights_file_still_loads(tmp_path):
     torch.save({"format": WEIGHTS_FORMAT, "episodes_trained": 1, "loss": {"w": torch.ones(2)}}, tmp_path / "w.pt")
     assert torch.equal(load_weights(tmp_path / "w.pt")["loss"]["w"], torch.ones(2))
     torch.save({"x": 1}, tmp_path / "c.pt")
-    with pytest.raises(ValueError, match="carries no valid checksum"):
+    with pytest.raises(ValueError, match="carries no checksum"):
         load_checkpoint(tmp_path / "c.pt")  # a checkpoint must be sealed
 
 
@@ -465,7 +465,7 @@ def test_disk_full_stops_in_one_line_naming_the_checkpoint(tmp_path, capsys, mon
     monkeypatch.setattr(T.Trainer, "_log_episode", log_episode)
     if where == "summary":
         real_write = Path.write_text
-        monkeypatch.setattr(Path, "write_text", lambda self, *a, **k: _enospc() if self.name == "summary.json"
+        monkeypatch.setattr(Path, "write_text", lambda self, *a, **k: _enospc() if self.name in ("summary.json", ".summary.json.tmp")
                             else real_write(self, *a, **k))
     rc = main(["train", "--algo", "maddpg", *TOY_FLAGS, "--episodes", "8", "--checkpoint-every", "4",
                "--out", str(run)])

@@ -216,7 +216,7 @@ def _bad_inputs(tmp_path: Path):
         (["train", "--out", str(readonly / "file" / "sub")], "--out: cannot write"),
         (["train", "--resume", str(not_a_run)], "is not a training run"),
         (["train", "--resume", str(other_algo)], "was trained with algo='maddpg', but algo='rmaac'"),
-        (["train", "--resume", str(truncated)], "is truncated or not a torchrl_mgspa checkpoint"),
+        (["train", "--resume", str(truncated)], "is not a torchrl_mgspa checkpoint of this format (it carries no checksum"),
         (["train", "--resume", str(foreign)], "is not a torchrl_mgspa checkpoint"),
         (["eval", str(good_run), "--attack", "bogus"], "invalid choice: 'bogus'"),
         (["eval", str(good_run), "--attack", "trained"], "needs trained state adversaries"),

@@ -112,8 +112,11 @@ def _check_seal(data: bytes, path: Path, what: str, *, required: bool) -> None:
     """Refuses ``data`` whose seal does not match its bytes, or that has none when one is ``required``."""
     body, comment_len, seal = data[:-_SEAL_LEN - 2], data[-_SEAL_LEN - 2:-_SEAL_LEN], data[-_SEAL_LEN:]
     if not seal.startswith(_SEAL_PREFIX) or comment_len != struct.pack("<H", _SEAL_LEN):
-        if required or _SEAL_PREFIX in data[-2 * _SEAL_LEN:]:  # a damaged seal is never taken for none
-            raise ValueError(f"{what} {path} carries no valid checksum: it is corrupted, truncated or of an older format; refused")
+        if _SEAL_PREFIX in data[-2 * _SEAL_LEN:]:  # a damaged seal is never taken for none
+            raise ValueError(f"{what} {path} is corrupted (its checksum is damaged); refused")
+        if required:
+            raise ValueError(f"{what} {path} is not a torchrl_mgspa {what} of this format (it carries no "
+                             "checksum: a foreign, truncated or older file); refused")
         return
     if hashlib.sha256(body).hexdigest().encode() != seal[len(_SEAL_PREFIX):]:
         raise ValueError(f"{what} {path} is corrupted (its bytes do not match its checksum); refused")
