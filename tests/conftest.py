@@ -2,12 +2,21 @@
 and the helpers several test files use (import them with ``from conftest import ...``)."""
 
 import os
+import signal
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 import torch
+
+
+# A runner that starts the suite in the background (``cmd &`` in a non-interactive shell) leaves
+# SIGINT ignored, and an ignored signal stays ignored in every child process, so the Ctrl-C tests'
+# subprocesses would never see theirs. The suite restores Python's own handler, which children
+# started from it then reset to the default on exec.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 torch.set_num_threads(1)
 
