@@ -151,33 +151,23 @@ def _install_write_hooks(spec: dict) -> None:
 
     tensordict.TensorDict.memmap = memmap
 
-    real_remove = tr.Trainer._remove_stale_buffers
+    def signal_around(owner, name: str, site: str, *, after: bool) -> None:
+        """Wraps method ``name`` of ``owner``: signals at entry (or right after it returns) on the drawn call."""
+        real = getattr(owner, name)
 
-    def remove_stale(self, *a, **kw):
-        if hit("stale-buffers-before-removal"):
-            fire()
-        return real_remove(self, *a, **kw)
+        def wrapped(self, *a, **kw):
+            if not after and hit(site):
+                fire()
+            out = real(self, *a, **kw)
+            if after and hit(site):
+                fire()
+            return out
 
-    tr.Trainer._remove_stale_buffers = remove_stale
+        setattr(owner, name, wrapped)
 
-    real_summary = tr.Trainer.summary
-
-    def summary(self, *a, **kw):
-        if hit("before-summary"):
-            fire()
-        return real_summary(self, *a, **kw)
-
-    tr.Trainer.summary = summary
-
-    real_finish = mcap_mod.MCAPLogger.finish
-
-    def finish(self, *a, **kw):
-        out = real_finish(self, *a, **kw)
-        if hit("log-finished-before-summary"):
-            fire()
-        return out
-
-    mcap_mod.MCAPLogger.finish = finish
+    signal_around(tr.Trainer, "_remove_stale_buffers", "stale-buffers-before-removal", after=False)
+    signal_around(tr.Trainer, "summary", "before-summary", after=False)
+    signal_around(mcap_mod.MCAPLogger, "finish", "log-finished-before-summary", after=True)
 
     class LogFile:  # the log's file, as the logger opens it; armed, its next write is cut in two
         def __init__(self, f):
