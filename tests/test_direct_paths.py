@@ -210,7 +210,7 @@ def test_frozen_critic_round_equals_the_plain_computation(algo, share_params, mo
     if algo == "m3ddpg-generic":
         loss.closed_form = False
     made = []
-    for name in ("own_slot_static", "static_features"):
+    for name in ("joint_features", "static_features"):
         real = getattr(CentralisedCritic, name)
         monkeypatch.setattr(CentralisedCritic, name,
                             (lambda f, n: lambda self, *a: made.append((self.group, n)) or f(self, *a))(real, name))

@@ -82,8 +82,10 @@ def test_minimax_step_lowers_every_critic_value_along_the_gradient():
         predicted = 0.0
         for (key, _), grad in zip(rows.items(), grads):
             h = key[0]
-            step = loss.step_sizes(g, h, MIXED[g].n_agents, MIXED[h].n_agents, like=grad)
-            predicted = predicted + (step.squeeze(-1) * grad.norm(dim=-1)).sum(-1, keepdim=True)
+            norms = grad.norm(dim=-1)  # (B, n_g, n_h)
+            if h == g:  # agent i's own action is not moved
+                norms = norms * (1 - torch.eye(MIXED[g].n_agents, dtype=norms.dtype))
+            predicted = predicted + loss.step_size(g, h) * norms.sum(-1, keepdim=True)
         torch.testing.assert_close(q0 - q1, predicted, rtol=1e-3, atol=1e-9)
 
 

@@ -327,11 +327,11 @@ def test_target_module_copies_follow_soft_update_load_and_a_conversion():
 
 
 @pytest.mark.numerics
-@pytest.mark.parametrize("other_actions, spied", [("buffer", "own_slot_static"), ("policy", "static_features")])
+@pytest.mark.parametrize("other_actions, spied", [("buffer", "joint_features"), ("policy", "static_features")])
 @pytest.mark.parametrize("share", [False, True], ids=["per-agent", "shared"])
 def test_frozen_critic_makes_the_fixed_first_layer_product_once_per_round(share, other_actions, spied):
     """Inside ``frozen_critic(batch)`` the actor losses on ``batch`` make the critics' fixed
-    first-layer products (the buffer joint vector less the own slots, or the state part) once and
+    first-layer products (the buffer joint vector, or the state part) once and
     reuse them; the values and gradients equal the plain loss's. A new round (after a critic step)
     makes them again, from the changed critic."""
     from torchrl.data import Bounded
@@ -411,7 +411,7 @@ def test_relu_pass_gives_autograds_value_and_input_gradient_and_a_sound_affine_c
 
 
 @pytest.mark.numerics
-def test_relu_pass_keeps_the_callers_pre_activation_and_takes_min_abs_before_the_relus():
+def test_relu_pass_keeps_the_callers_pre_activation_and_returns_every_relus_input():
     torch.manual_seed(6)
     net = FusedMultiAgentMLP(n_agent_inputs=12, n_agent_outputs=1, n_agents=3, centralized=False,
                              share_params=False, depth=3, num_cells=[16, 16, 8], activation_class=torch.nn.ReLU)
@@ -425,9 +425,10 @@ def test_relu_pass_keeps_the_callers_pre_activation_and_takes_min_abs_before_the
         w, b = net.params.get((name, "weight")), net.params.get((name, "bias"))
         h = torch.baddbmm(b.unsqueeze(-2), h.relu(), w.transpose(-1, -2))
         zs.append(h)
+    assert relu.pre_activations[0] is pre
     # (by hand here, by relu_pass there: two paths, compared to float32 rounding)
-    for z, low, act in zip(zs[:-1], relu.min_abs, relu.activations):
-        assert_close_f32(low, z.abs().amin(-1))
+    for z, z_pass, act in zip(zs[:-1], relu.pre_activations, relu.activations):
+        assert_close_f32(z_pass, z)
         assert_close_f32(act, z.relu())
     assert_close_f32(relu.value, zs[-1])
     bare = relu_pass(net, pre, with_grad=False)

@@ -27,6 +27,7 @@ from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 
 __all__ = [
     "FusedMultiAgentMLP",
+    "affine",
     "GroupSpec",
     "group_specs",
     "make_actors",
@@ -38,6 +39,16 @@ __all__ = [
 #: the activations the batched layers apply as they are (elementwise, without parameters)
 _ELEMENTWISE = (nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.Sigmoid, nn.GELU, nn.SiLU, nn.Softplus, nn.Mish,
                 nn.SELU, nn.CELU, nn.ReLU6, nn.Hardtanh, nn.Hardswish, nn.Hardsigmoid, nn.Softsign, nn.Tanhshrink)
+
+
+def affine(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """One Linear layer on the agent-major ``h`` ``(n, B, in)``: ``weight`` ``(n, out, in)`` per agent
+    (a batched matmul) or ``(out, in)`` shared by every agent; ``bias`` ``(n, out)``, ``(out,)`` or None."""
+    if weight.ndim == 2:
+        return torch.nn.functional.linear(h, weight, bias)
+    if bias is None:
+        return torch.bmm(h, weight.transpose(-1, -2))
+    return torch.baddbmm(bias.unsqueeze(-2), h, weight.transpose(-1, -2))
 
 
 class FusedMultiAgentMLP(MultiAgentMLP):
@@ -89,12 +100,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         w = self.params.get((name, "weight"))
         if columns is not None:
             w = w[..., columns]
-        b = self.params.get((name, "bias")) if bias else None
-        if w.ndim == 2:  # shared parameters: one weight for every agent
-            return torch.nn.functional.linear(h, w, b)
-        if b is None:
-            return torch.bmm(h, w.transpose(-1, -2))
-        return torch.baddbmm(b.unsqueeze(-2), h, w.transpose(-1, -2))
+        return affine(h, w, self.params.get((name, "bias")) if bias else None)
 
     def agent_major(self, x: torch.Tensor) -> torch.Tensor:
         """``(*B, n_agents, d)`` -> ``(n_agents, prod(B), d)``; with shared parameters, identical rows

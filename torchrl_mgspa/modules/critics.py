@@ -180,27 +180,24 @@ class CentralisedCritic(TensorDictModuleBase):
             offset += n * d
         raise KeyError(f"{key} is not an input of the critic of group {self.group!r}")
 
-    def own_slot_static(self, tensordict: TensorDictBase, keys: Sequence[NestedKey]) -> torch.Tensor:
-        """Pre-activation of every row for the inputs in ``tensordict`` (shared by all rows) with row
-        i's OWN slot of each ``keys`` block taken out, agent-major ``(n_agents, prod(B), hidden)``.
+    def joint_features(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The first layer's product with the joint vector of ``tensordict`` (every input shared by
+        all rows), with the bias, agent-major ``(n_agents or 1, prod(B), hidden)``."""
+        return self.net.first_layer(self.joint_input(tensordict))
 
-        The MADDPG and RMAAC actor losses give every row the buffer's joint vector except agent i's own
-        action (and perturbation) in row i: that is this, plus the own slot's new entry
-        (:meth:`forward_with_own_slots`), a ``d``-column product per agent. ``keys`` must be blocks of
-        this critic's own group (``n_agents`` slots each).
+    def forward_with_own_slots(self, tensordict: TensorDictBase, joint: torch.Tensor,
+                               changes: Mapping[NestedKey, torch.Tensor]) -> TensorDictBase:
+        """:meth:`forward` where row i's own slot of each ``changes`` block is moved by
+        ``changes[key][..., i, :]`` from what ``tensordict`` holds there.
+
+        ``joint`` is :meth:`joint_features` of ``tensordict``. The MADDPG and RMAAC actor losses
+        give row i the buffer's joint vector with agent i's own action (and perturbation) replaced:
+        the first layer is linear, so that is ``joint`` plus a ``d``-column product per agent of the
+        change in its own slot. ``changes`` keys must be blocks of this critic's own group.
         """
-        pre = self.net.first_layer(self.joint_input(tensordict))
-        for key in keys:
-            pre = pre - self.net.own_slot_products(tensordict.get(key), self.column_offset(key))
-        return pre
-
-    def forward_with_own_slots(self, tensordict: TensorDictBase, static: torch.Tensor,
-                               owns: Mapping[NestedKey, torch.Tensor]) -> TensorDictBase:
-        """:meth:`forward` where row i's own slot of each ``owns`` block holds ``owns[key][..., i, :]``
-        and everything else is what :meth:`own_slot_static` (``static``) was computed from."""
-        pre = static
-        for key, own in owns.items():
-            pre = pre + self.net.own_slot_products(own, self.column_offset(key))
+        pre = joint
+        for key, change in changes.items():
+            pre = pre + self.net.own_slot_products(change, self.column_offset(key))
         return self._set_output(tensordict, pre)
 
     def static_features(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from torchrl_mgspa.modules.actors import FusedMultiAgentMLP
+from torchrl_mgspa.modules.actors import FusedMultiAgentMLP, affine
 
 __all__ = ["ReluPass", "certify_affine", "input_gradient", "input_vjp", "is_piecewise_linear", "relu_pass"]
 
@@ -43,13 +43,14 @@ class ReluPass:
         value: the output ``(n, B, 1)``.
         grad_pre: ``∂value/∂pre`` ``(n, B, H)`` (None from ``relu_pass(..., with_grad=False)``).
         activations: the hidden layers' ReLU outputs, ``(n, B, H_l)`` each.
-        min_abs: per hidden layer, ``min_k |z_k|`` of its pre-activation z, ``(n, B)``.
+        pre_activations: the hidden layers' ReLU inputs z, ``(n, B, H_l)`` each (the first is the
+            caller's ``pre``), from which :func:`certify_affine` reads ``min_k |z_k|``.
     """
 
     value: torch.Tensor
     grad_pre: torch.Tensor | None
     activations: list[torch.Tensor]
-    min_abs: list[torch.Tensor]
+    pre_activations: list[torch.Tensor]
 
 
 def _linear_names(net: FusedMultiAgentMLP) -> list[str] | None:
@@ -93,21 +94,23 @@ def relu_pass(net: FusedMultiAgentMLP, pre: torch.Tensor, *, with_grad: bool = T
     names = _linear_names(net)
     if names is None:
         raise ValueError("relu_pass needs a fused Linear/ReLU stack with one output (see is_piecewise_linear)")
-    weights = [net.params.get((name, "weight")) for name in names]
+    # Each parameter is read once per call: a TensorDictParams lookup costs about as much as one of
+    # these small kernels, and M3DDPG calls this several times per update round.
+    layers = [(net.params.get((name, "weight")), net.params.get((name, "bias"))) for name in names]
     with torch.no_grad():
-        z, activations, min_abs = pre, [], []
-        for name in names[1:]:
-            min_abs.append(z.abs().amin(-1))
+        z, activations, pre_activations = pre, [], []
+        for w, b in layers[1:]:
+            pre_activations.append(z)
             h = torch.relu(z)
             activations.append(h)
-            z = net._linear(h, name)
+            z = affine(h, w, b)
         if not with_grad:
-            return ReluPass(value=z, grad_pre=None, activations=activations, min_abs=min_abs)
+            return ReluPass(value=z, grad_pre=None, activations=activations, pre_activations=pre_activations)
         # δ_L = 1 (one output), so δ_L times the last weight is that weight in every row
-        last = weights[-1]  # (n, 1, H) or (1, H)
+        last = layers[-1][0]  # (n, 1, H) or (1, H)
         top = last.expand(z.shape[0], z.shape[1], last.shape[-1])
-        grad_pre = _hidden_backward(top, weights, [nn.ReLU] * len(activations), activations)
-    return ReluPass(value=z, grad_pre=grad_pre, activations=activations, min_abs=min_abs)
+        grad_pre = _hidden_backward(top, [w for w, _ in layers], [nn.ReLU] * len(activations), activations)
+    return ReluPass(value=z, grad_pre=grad_pre, activations=activations, pre_activations=pre_activations)
 
 
 def input_gradient(net: FusedMultiAgentMLP, grad_pre: torch.Tensor, start: int, stop: int) -> torch.Tensor:
@@ -117,25 +120,26 @@ def input_gradient(net: FusedMultiAgentMLP, grad_pre: torch.Tensor, start: int, 
         return torch.matmul(grad_pre, w)
 
 
-def certify_affine(net: FusedMultiAgentMLP, relu: ReluPass, step_norm: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+def certify_affine(net: FusedMultiAgentMLP, relu: ReluPass, step_norm: torch.Tensor | float, start: int, stop: int) -> torch.Tensor:
     """Whether ``net`` is affine on the whole segment from the input of ``relu`` to that input plus any
     change of Euclidean norm ≤ ``step_norm`` in columns ``start:stop``, per agent and sample (the
     bound of the module docstring). ``step_norm`` broadcasts to ``(n, B)``; returns a bool ``(n, B)``."""
     weights = [net.params.get((name, "weight")) for name in _linear_names(net)[:-1]]
     ok, scale = None, None
     with torch.no_grad():
-        for idx, (w, low) in enumerate(zip(weights, relu.min_abs)):
+        for idx, (w, z) in enumerate(zip(weights, relu.pre_activations)):
             w = w[..., start:stop] if idx == 0 else w
             row_max = w.norm(dim=-1).amax(-1)  # (n,) or ()
             if w.ndim == 3:
                 row_max = row_max.unsqueeze(-1)
             reach = row_max if scale is None else scale * row_max
-            good = low > step_norm * reach
+            good = z.abs().amin(-1) > step_norm * reach
             ok = good if ok is None else ok & good
-            # ‖Δh_l‖ ≤ ‖W_l‖_F ‖Δh_{l-1}‖. The spectral norm would be tighter but costs an SVD; a looser
-            # bound only sends a few more samples through the caller's exact re-evaluation.
-            gain = w.flatten(1).norm(dim=-1).unsqueeze(-1) if w.ndim == 3 else w.norm()
-            scale = gain if scale is None else scale * gain
+            if idx + 1 < len(weights):  # (the last hidden layer's gain would bound nothing)
+                # ‖Δh_l‖ ≤ ‖W_l‖_F ‖Δh_{l-1}‖. The spectral norm would be tighter but costs an SVD; a
+                # looser bound only sends a few more samples through the caller's exact re-evaluation.
+                gain = w.flatten(1).norm(dim=-1).unsqueeze(-1) if w.ndim == 3 else w.norm()
+                scale = gain if scale is None else scale * gain
     return ok
 
 

@@ -733,8 +733,8 @@ class MultiGroupLoss(LossModule):
         """q_g with ``params``: critic inputs from ``overrides`` (shared or per-row), else from ``src``.
 
         Inside :meth:`frozen_critic` on ``src``, the live critic reuses the round's first-layer
-        products: with the buffer's joint vector less the own slots when every override is an
-        :class:`OwnSlot`, else with the states when none of them is overridden.
+        products: with the buffer's joint vector when every override is an :class:`OwnSlot`, else
+        with the states when none of them is overridden.
         """
         modules, ctx = self._resolve(self.value_network, params)
         critic = modules[g]
@@ -751,10 +751,8 @@ class MultiGroupLoss(LossModule):
             td.set(key, value)
         with ctx:
             if own_slots:
-                keys = tuple(slots)
-                static = self._round_product(src, params, (g, "own_slots", keys),
-                                             lambda: critic.own_slot_static(td, list(keys)))
-                critic.forward_with_own_slots(td, static, {k: v.own for k, v in slots.items()})
+                joint = self._round_product(src, params, (g, "joint"), lambda: critic.joint_features(td))
+                critic.forward_with_own_slots(td, joint, {k: v.own - v.base for k, v in slots.items()})
             elif reuse and 0 < critic.static_dim < critic.joint_dim and \
                     not any(unravel_key(k) in overrides for k in critic.static_keys):
                 static = self._round_product(src, params, (g, "static"), lambda: critic.static_features(td))
@@ -773,7 +771,7 @@ class MultiGroupLoss(LossModule):
         steps, all on the same minibatch, so the first layer's products with the minibatch's
         entries are the same in every step: the product with the states and, where a loss replaces
         only agent i's own action (and perturbation) in row i, the product with the buffer's joint
-        vector less the own slots. Inside the context they are made at their first use and reused;
+        vector (each step adds the product of its own slots' change). Inside the context they are made at their first use and reused;
         each step multiplies only the columns that change. The values equal the plain computation's
         to float32 rounding (the first layer's sums are grouped differently). Outside the context,
         or on another tensordict than ``batch``, the plain computation runs.

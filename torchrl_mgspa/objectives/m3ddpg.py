@@ -126,13 +126,10 @@ class M3DDPGLoss(MADDPGLoss):
             raise ValueError(f"teams must map every group {self.groups} to a team label, got {got}")
         self.teams = dict(teams)
 
-    def step_sizes(self, g: str, h: str, n_g: int, n_h: int, *, like: torch.Tensor) -> torch.Tensor:
-        """ε of agent j of group h in the critic of agent i of group g, shape ``(n_g, n_h, 1)`` (0 where j is i)."""
-        eps = self.epsilon_team if self.teams[g] == self.teams[h] else self.epsilon_opponent
-        out = torch.full((n_g, n_h, 1), eps, dtype=like.dtype, device=like.device)
-        if g == h:
-            out = out * (1 - torch.eye(n_g, dtype=like.dtype, device=like.device)).unsqueeze(-1)
-        return out
+    def step_size(self, g: str, h: str) -> float:
+        """ε of an agent of group h in the critic of an agent of group g: ``epsilon_team`` within a
+        team, else ``epsilon_opponent`` (agent i itself is never moved, see :meth:`_attack_step`)."""
+        return self.epsilon_team if self.teams[g] == self.teams[h] else self.epsilon_opponent
 
     def minimax_actions(
         self,
@@ -171,8 +168,10 @@ class M3DDPGLoss(MADDPGLoss):
     def _attack_step(self, g: str, h: str, grad: torch.Tensor) -> torch.Tensor:
         """Δ = ε_j · normalize_L2(−∇_{a_j} q_i) for every critic row i of group g and agent j of group
         h; ``grad`` is ``∇_{a_h} q`` ``(*B, n_g, n_h, d)`` (Δ is 0 where j is i)."""
-        step = self.step_sizes(g, h, grad.shape[-3], grad.shape[-2], like=grad)
-        return grad * (-step / grad.norm(dim=-1, keepdim=True).clamp_min(1e-12))
+        delta = grad * (-self.step_size(g, h) / grad.norm(dim=-1, keepdim=True).clamp_min(1e-12))
+        if g == h:  # agent i keeps its own action: row i, slot i
+            delta.diagonal(dim1=-3, dim2=-2).zero_()
+        return delta
 
     def _closed_form_attack(
         self,
@@ -216,24 +215,24 @@ class M3DDPGLoss(MADDPGLoss):
             if own is None:  # the same joint vector (the target policies') for every row
                 pre = net.first_layer(critic.joint_input(td))
                 pre = pre.expand(n_g, *pre.shape[1:])
-            else:  # the buffer's joint vector with row i's own slot π_i(o_i) (a fixed part made once per round)
-                static = self._round_product(src, params, (g, "own_slots", (own_key,)),
-                                             lambda: critic.own_slot_static(td, [own_key]))
-                pre = static + net.own_slot_products(own, critic.column_offset(own_key))
+            else:  # the buffer's joint vector (its product made once per round), row i's own slot moved to π_i(o_i)
+                joint = self._round_product(src, params, (g, "joint"), lambda: critic.joint_features(td))
+                pre = joint + net.own_slot_products(own - actions[own_key], critic.column_offset(own_key))
             relu = relu_pass(net, pre)
-            grad = input_gradient(net, relu.grad_pre, start, stop).transpose(0, 1)  # (B, n_g, A)
+            # (contiguous: the per-block slices and reductions below read it row by row)
+            grad = input_gradient(net, relu.grad_pre, start, stop).transpose(0, 1).contiguous()  # (B, n_g, A)
             # The attack of minimax_actions, per action block: a_j += ε_j · normalize(−∇_{a_j} q_i).
-            deltas, offset, own_at, step_sq = [], 0, None, 0.0
+            deltas, offset, own_at, bound_sq = [], 0, None, 0.0
             for k in keys:
                 n_h, d = critic.in_shapes[k]
                 g_k = grad[..., offset:offset + n_h * d].unflatten(-1, (n_h, d))
                 deltas.append(self._attack_step(g, groups_of[k], g_k).flatten(-2))
-                # (n_g,): Σ_j ε_j², the bound on ‖Δ‖² of each row's attack (a constant of the loss)
-                step_sq = step_sq + self.step_sizes(g, groups_of[k], n_g, n_h, like=g_k).square().sum((-2, -1))
+                # ‖Δ‖ of row i is at most √Σ_{j≠i} ε_j² (each block is a unit direction times ε_j)
+                bound_sq += self.step_size(g, groups_of[k]) ** 2 * (n_h - (groups_of[k] == g))
                 if k == own_key:
                     own_at = (offset, d)
                 offset += n_h * d
-            delta = torch.cat(deltas, -1)  # (B, n_g, A)
+            delta = deltas[0] if len(deltas) == 1 else torch.cat(deltas, -1)  # (B, n_g, A)
             q = relu.value.transpose(0, 1) + (grad * delta).sum(-1, keepdim=True)  # (B, n_g, 1)
 
             def own_slots(g_cols: torch.Tensor) -> torch.Tensor:  # row i's gradient in ITS slot, (B, n_g, d)
@@ -241,8 +240,7 @@ class M3DDPGLoss(MADDPGLoss):
                 return g_cols[..., o:o + n_g * d].unflatten(-1, (n_g, d)).diagonal(dim1=-3, dim2=-2).movedim(-1, -2)
 
             g_own = own_slots(grad) if own is not None else None
-            # ‖Δ‖ of row i is at most √Σ_j ε_j² (each block is a unit direction times ε_j, or 0).
-            certified = certify_affine(net, relu, step_sq.sqrt().unsqueeze(-1), start, stop).all(0)  # (B,)
+            certified = certify_affine(net, relu, math.sqrt(bound_sq), start, stop).all(0)  # (B,)
             counts = {"closed_form_samples": certified.numel(), "closed_form_recomputed": 0}
             if not bool(certified.all()):
                 # Near an activation boundary: evaluate those samples at the attacked point itself.
