@@ -96,7 +96,7 @@ def test_direct_actor_path_equals_the_module_path(algo, share_params, monkeypatc
     td = random_batch(MIXED, 32, epsilon=0.3, generator=torch.Generator().manual_seed(1))
     calls = []
     real = common.direct_actor_call
-    monkeypatch.setattr(common, "direct_actor_call", lambda actor, x: calls.append(1) or real(actor, x))
+    monkeypatch.setattr(common, "direct_actor_call", lambda actor, x, **kw: calls.append(1) or real(actor, x, **kw))
     direct = _losses_and_grads(loss, td)
     assert calls, "the direct path was not taken"
     n_direct = len(calls)
@@ -117,7 +117,7 @@ def test_renamed_action_key_takes_the_module_path(monkeypatch):
         td[g, "act"] = td[g, "action"]
     calls = []
     real = common.direct_actor_call
-    monkeypatch.setattr(common, "direct_actor_call", lambda actor, x: calls.append(1) or real(actor, x))
+    monkeypatch.setattr(common, "direct_actor_call", lambda actor, x, **kw: calls.append(1) or real(actor, x, **kw))
     loss.loss_actor(td)
     assert calls  # keys renamed consistently: direct
     loss.set_keys(action_param="other_param")

@@ -101,8 +101,8 @@ def test_adversary_gradient_is_the_path_through_the_policy(specs, share_params):
             got = torch.autograd.grad(la, params)
             for g_, w_ in zip(got, want):
                 torch.testing.assert_close(g_, w_, rtol=1e-7, atol=1e-10)
-        # the own-slot products (the action slot alone) were reused
-        assert set(loss._frozen.products) == {(g, "own_slots", ((g, "action"),)) for g in specs}
+        # the product with the buffer's joint vector was made once per group and reused
+        assert set(loss._frozen.products) == {(g, "joint") for g in specs}
     # no gradient reaches the critics or the actors
     la, _ = loss.loss_adversary(td)
     la.backward()

@@ -454,6 +454,13 @@ def test_input_vjp_equals_autograd(share, act):
     v = torch.randn(9, 3, 4)
     expected, = torch.autograd.grad(net(x), x, v)
     torch.testing.assert_close(input_vjp(net, x.detach(), v), expected)
+    # with the forward's own activations instead of a second forward: the same values
+    out, kept = net.forward_with_activations(x)
+    assert kept is not None and len(kept) == 2
+    torch.testing.assert_close(out, net(x))
+    torch.testing.assert_close(input_vjp(net, x.detach(), v, activations=kept), expected)
+    # activations that do not fit this input are not used
+    torch.testing.assert_close(input_vjp(net, x.detach(), v, activations=[k[:, :1] for k in kept]), expected)
 
 
 def test_input_vjp_declines_an_activation_without_a_hand_written_derivative():

@@ -145,16 +145,37 @@ class FusedMultiAgentMLP(MultiAgentMLP):
 
     def from_first_layer(self, pre: torch.Tensor) -> torch.Tensor:
         """The rest of the network from the first layer's (agent-major) pre-activation ``pre``."""
+        return self._after_first_layer(pre, None)
+
+    def _after_first_layer(self, pre: torch.Tensor, activations: list | None) -> torch.Tensor:
         h = pre
         for kind, item in self._plan[1:]:
             h = item(h) if kind == "act" else self._linear(h, item)
+            if kind == "act" and activations is not None:
+                activations.append(h.detach())
         return h
 
-    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+    def _fused_input(self, inputs: tuple) -> torch.Tensor | None:
         x = inputs[0] if len(inputs) == 1 else None
         if self._plan is None or x is None or x.ndim < 2 or x.shape[-2] != self.n_agents:
+            return None
+        return x
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        x = self._fused_input(inputs)
+        if x is None:
             return super().forward(*inputs)
         return self.batch_major(self.from_first_layer(self.first_layer(x)), x.shape[:-2])
+
+    def forward_with_activations(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
+        """:meth:`forward` on the one input ``x`` ``(*B, n_agents, d)``, and its hidden activations'
+        outputs, agent-major and detached (None when the fused layers do not apply): what
+        :func:`~torchrl_mgspa.modules.mlp_grad.input_vjp` would otherwise compute again."""
+        if self._fused_input((x,)) is None:
+            return self(x), None
+        activations: list[torch.Tensor] = []
+        out = self._after_first_layer(self.first_layer(x), activations)
+        return self.batch_major(out, x.shape[:-2]), activations
 
 
 @dataclass(frozen=True)
@@ -444,12 +465,19 @@ def _tanh_into_box(tanh: TanhModule, param: torch.Tensor, low_name: str, high_na
     return feature
 
 
-def direct_actor_call(actor: Any, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def direct_actor_call(actor: Any, x: torch.Tensor, *,
+                      activations: list | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``(action, pre-squash output)`` of a :func:`make_actors` actor on its one input ``x``, computed
     as the module would (its network, then TanhModule's map) without the tensordict-module
-    machinery; only for actors where :func:`direct_actor_keys` is not None."""
+    machinery; only for actors where :func:`direct_actor_keys` is not None. A list passed as
+    ``activations`` receives the network's hidden activations
+    (:meth:`FusedMultiAgentMLP.forward_with_activations`; nothing where those do not apply)."""
     net_module, tanh = actor[0], actor[1]
-    param = net_module.module(x)
+    if activations is None:
+        param = net_module.module(x)
+    else:
+        param, kept = net_module.module.forward_with_activations(x)
+        activations.extend(kept or [])
     return _tanh_into_box(tanh, param, *_tanh_bound_names(tanh)), param
 
 

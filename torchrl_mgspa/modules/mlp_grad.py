@@ -25,6 +25,7 @@ is conservative: False never claims an affine segment that is not.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -143,12 +144,16 @@ def certify_affine(net: FusedMultiAgentMLP, relu: ReluPass, step_norm: torch.Ten
     return ok
 
 
-def input_vjp(net: FusedMultiAgentMLP, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor | None:
+def input_vjp(net: FusedMultiAgentMLP, x: torch.Tensor, v: torch.Tensor, *,
+              activations: list[torch.Tensor] | None = None) -> torch.Tensor | None:
     """``vᵀ ∂out/∂x`` for the input ``x`` ``(*B, n, in)`` and a cotangent ``v`` ``(*B, n, out)``, by
     hand and without a graph; None unless ``net`` is a fused Linear stack with ReLU/Tanh activations.
 
     RMAAC's joint step needs this for its actor regulariser's share of the input gradient only;
     ``torch.autograd.grad`` through the actor graph costs several times these few matmuls.
+    ``activations``: the hidden activations of the forward on ``x``
+    (:meth:`FusedMultiAgentMLP.forward_with_activations`), used instead of running it again; the
+    forward is recomputed when they are not given or do not fit.
     """
     plan = net.layer_plan
     if not plan or plan[-1][0] != "linear":
@@ -158,12 +163,15 @@ def input_vjp(net: FusedMultiAgentMLP, x: torch.Tensor, v: torch.Tensor) -> torc
         return None
     weights = [net.params.get((item, "weight")) for kind, item in plan if kind == "linear"]
     batch, n = x.shape[:-2], net.n_agents
+    rows = math.prod(batch)
     with torch.no_grad():
-        h, outs = x.reshape(-1, n, x.shape[-1]).transpose(0, 1), []
-        for kind, item in plan[:-1]:  # the last layer's output is not needed, only its weight
-            h = item(h) if kind == "act" else net._linear(h, item)
-            if kind == "act":
-                outs.append(h)
+        outs = activations
+        if outs is None or len(outs) != len(acts) or any(tuple(h.shape[:2]) != (n, rows) for h in outs):
+            h, outs = x.reshape(-1, n, x.shape[-1]).transpose(0, 1), []
+            for kind, item in plan[:-1]:  # the last layer's output is not needed, only its weight
+                h = item(h) if kind == "act" else net._linear(h, item)
+                if kind == "act":
+                    outs.append(h)
         g = torch.matmul(v.reshape(-1, n, v.shape[-1]).transpose(0, 1), weights[-1])
         g = torch.matmul(_hidden_backward(g, weights, [type(a) for a in acts], outs), weights[0])
     return g.transpose(0, 1).reshape(*batch, n, g.shape[-1])

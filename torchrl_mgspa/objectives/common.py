@@ -683,9 +683,13 @@ class MultiGroupLoss(LossModule):
         params: TensorDictParams,
         src: TensorDictBase,
         overrides: Mapping[str, Mapping[NestedKey, torch.Tensor]] | None = None,
+        *,
+        activations: dict[str, list[torch.Tensor]] | None = None,
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor | None]]:
         """Every group's action π_g under ``params``, and its pre-squash output (None where the actor
-        writes none); ``overrides[g]`` replaces some of group g's actor inputs."""
+        writes none); ``overrides[g]`` replaces some of group g's actor inputs. A dict passed as
+        ``activations`` receives, for the groups whose actor is called directly, the hidden
+        activations of its network (for :func:`~torchrl_mgspa.modules.mlp_grad.input_vjp`)."""
         out, action_params = {}, {}
         for g in self.groups:
             ov = overrides.get(g) if overrides is not None else None
@@ -701,7 +705,8 @@ class MultiGroupLoss(LossModule):
                 given = {unravel_key(k): v for k, v in ov.items()} if ov else {}
                 x = given[key] if key in given else self._entry(src, key, f"the actor of group {g!r}")
                 with ctx:
-                    out[g], action_params[g] = direct_actor_call(modules[g], x)
+                    kept = None if activations is None else activations.setdefault(g, [])
+                    out[g], action_params[g] = direct_actor_call(modules[g], x, activations=kept)
                 continue
             td = self._run(self.actor_network, params, g, src, ov)
             out[g] = td.get(self._gk(g, "action"))

@@ -422,16 +422,17 @@ class RMAACLoss(MultiGroupLoss):
         return net
 
     def _penalty_input_grad(self, net: FusedMultiAgentMLP, param: torch.Tensor | None, x: torch.Tensor,
-                            nb: int) -> torch.Tensor | None:
+                            nb: int, activations: list[torch.Tensor] | None) -> torch.Tensor | None:
         """∂(actor regulariser)/∂x for a group's actor input ``x`` (its one input, see
         :meth:`_plain_actor_net`) and pre-squash output ``param``, by hand
-        (:func:`~torchrl_mgspa.modules.mlp_grad.input_vjp`); None where ``net`` has no hand-written derivative."""
+        (:func:`~torchrl_mgspa.modules.mlp_grad.input_vjp`, with the forward's ``activations``);
+        None where ``net`` has no hand-written derivative."""
         if param is None:
             return None
         # _actor_penalty: actor_reg · Σ_agents reduce_batch mean_d(u²)  ⇒  ∂/∂u = actor_reg · 2u / (d · batch
         # size) for the mean over the batch, actor_reg · 2u / d for the sum
         count = param.shape[-1] * (math.prod(param.shape[:nb]) if self.reduction == "mean" else 1)
-        return input_vjp(net, x.detach(), param.detach() * (2.0 * self.actor_reg / count))
+        return input_vjp(net, x.detach(), param.detach() * (2.0 * self.actor_reg / count), activations=activations)
 
     def loss_actor_and_adversary(self, tensordict: TensorDictBase, *,
                                  diagnostics: bool = True) -> tuple[torch.Tensor, dict]:
@@ -484,7 +485,9 @@ class RMAACLoss(MultiGroupLoss):
             holders = {(g, k): {} for g, d in inputs.items() for k in d}
             inputs = {g: {k: _SubtractGrad.apply(v, holders[g, k]) for k, v in d.items()} for g, d in inputs.items()}
             nets = {g: self._plain_actor_net(g) for g in inputs}
-            a, a_params = self._actions(self.actor_network_params, tensordict, inputs)
+            # (the forward's hidden activations: the hand-written input derivative needs them)
+            kept: dict[str, list[torch.Tensor]] = {}
+            a, a_params = self._actions(self.actor_network_params, tensordict, inputs, activations=kept)
             penalty = self._actor_penalty(a_params, nb)
             leaves = []
             for g, d in inputs.items():
@@ -492,7 +495,7 @@ class RMAACLoss(MultiGroupLoss):
                     if not v.requires_grad:
                         continue
                     net = nets[g]
-                    by_hand = None if net is None else self._penalty_input_grad(net, a_params[g], v, nb)
+                    by_hand = None if net is None else self._penalty_input_grad(net, a_params[g], v, nb, kept.get(g))
                     if by_hand is not None:
                         holders[g, k]["correction"] = by_hand
                     else:
