@@ -97,6 +97,28 @@ def test_store_copy_continues_the_grid_and_skips_finished_jobs(tmp_path):
     assert third["train__cn__maddpg__s0"]["status"] == "ok" and (b / "weights/cn/maddpg-s0/weights.pt").is_file()
 
 
+def test_a_training_stopped_early_is_not_a_finished_row(tmp_path, monkeypatch):
+    """A SIGTERM makes Trainer.run() return an 'interrupted' summary: the job is recorded as an
+    error without weights, its tests are skipped, and the next run of the grid trains it again."""
+    from torchrl_mgspa.training.trainer import Trainer
+
+    real = Trainer.run
+
+    def stopped(self):
+        summary = real(self)
+        return {**summary, "status": "interrupted"}
+
+    monkeypatch.setattr(Trainer, "run", stopped)
+    recs = run_jobs(_toy(tmp_path), tmp_path, log=None)
+    train = recs["train__cn__maddpg__s0"]
+    assert train["status"] == "error" and "stopped early ('interrupted'" in train["error"]
+    assert not (tmp_path / "weights" / "cn" / "maddpg-s0").exists()
+    assert all(r["status"] == "skipped" for k, r in recs.items() if k.startswith("eval__cn__maddpg__s0"))
+    monkeypatch.setattr(Trainer, "run", real)
+    again = run_jobs(_toy(tmp_path), tmp_path, log=None)
+    assert again["train__cn__maddpg__s0"]["status"] == "ok"
+
+
 def test_mgspa_eval_on_store_weights_reproduces_the_clean_row(tmp_path, capsys):
     out = tmp_path / "s"
     jobs = [j for j in _toy(out) if j.id in ("train__cn__maddpg__s0", "eval__cn__maddpg__s0__clean")]

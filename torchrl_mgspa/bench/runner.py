@@ -95,6 +95,11 @@ def _train(job: Job, out: Path) -> dict[str, Any]:
         shutil.rmtree(run_dir)  # a killed job: restart from scratch, so the result is the uninterrupted one
     trainer = Trainer(cfg, run_dir, progress=False)
     summary = trainer.run()
+    if summary.get("status") != "finished":
+        # Trainer.run() returns normally when SIGINT/SIGTERM stops it early (it checkpoints and says
+        # so); a grid row is a full run only, so this job is recorded as failed and rerun later.
+        raise RuntimeError(f"training stopped early ({summary.get('status')!r} after "
+                           f"{summary.get('episodes')} of {cfg.episodes} episodes)")
     result = {"summary": {k: v for k, v in summary.items() if k not in ("out_dir", "config", "checkpoint", "log")},
               "config": cfg.to_dict(), "log": job.run_dir + "/" + Path(summary["log"]).name}
     if job.weights:
