@@ -167,11 +167,10 @@ def input_vjp(net: FusedMultiAgentMLP, x: torch.Tensor, v: torch.Tensor, *,
     with torch.no_grad():
         outs = activations
         if outs is None or len(outs) != len(acts) or any(tuple(h.shape[:2]) != (n, rows) for h in outs):
-            h, outs = x.reshape(-1, n, x.shape[-1]).transpose(0, 1), []
-            for kind, item in plan[:-1]:  # the last layer's output is not needed, only its weight
-                h = item(h) if kind == "act" else net._linear(h, item)
-                if kind == "act":
-                    outs.append(h)
+            # (contiguous: every agent's row, also where identical rows share memory)
+            _, outs = net.forward_with_activations(x.contiguous())
+            if outs is None:
+                return None
         g = torch.matmul(v.reshape(-1, n, v.shape[-1]).transpose(0, 1), weights[-1])
         g = torch.matmul(_hidden_backward(g, weights, [type(a) for a in acts], outs), weights[0])
     return g.transpose(0, 1).reshape(*batch, n, g.shape[-1])

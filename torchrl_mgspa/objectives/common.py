@@ -776,8 +776,8 @@ class MultiGroupLoss(LossModule):
         steps, all on the same minibatch, so the first layer's products with the minibatch's
         entries are the same in every step: the product with the states and, where a loss replaces
         only agent i's own action (and perturbation) in row i, the product with the buffer's joint
-        vector (each step adds the product of its own slots' change). Inside the context they are made at their first use and reused;
-        each step multiplies only the columns that change. The values equal the plain computation's
+        vector (each step adds the product of its own slots' change). Inside the context they are
+        made at their first use and reused; each step multiplies only the columns that change. The values equal the plain computation's
         to float32 rounding (the first layer's sums are grouped differently). Outside the context,
         or on another tensordict than ``batch``, the plain computation runs.
 
