@@ -174,6 +174,49 @@ def test_vectorized_keyword_picks_the_env_and_rejects_non_bools():
         MPE2VecEnv(SCENARIOS["cn"].mpe2_module_path, num_envs=0)
 
 
+@pytest.mark.parametrize("scenario", ["cn", "pd"])
+def test_a_batch_of_one_copy_rolls_out_as_the_bare_wrapper(scenario):
+    """``batched=True`` (what the trainer asks for) gives MPE2VecEnv with batch (1,): the bare
+    PettingZooWrapper's rollout with a leading dim of one, across episode boundaries."""
+    one, bare = make_env(scenario, seed=3, batched=True), make_env(scenario, seed=3)
+    assert isinstance(one, MPE2VecEnv) and one.batch_size == (1,)
+    assert isinstance(bare, PettingZooWrapper) and bare.batch_size == ()
+    for name in SPECS:
+        assert getattr(one, name) == getattr(bare, name).expand(1, *getattr(bare, name).shape)
+    actions = scripted_actions(one, 60)
+    assert_same(rollout(one, actions, 60)[0], rollout(bare, {g: a[:, 0] for g, a in actions.items()}, 60))
+    assert isinstance(make_env(scenario, batched=True, vectorized=False), SerialEnv)
+    for bad in ("yes", 1, None):
+        with pytest.raises(ValueError, match="batched must be True or False"):
+            make_env(scenario, batched=bad)
+
+
+def test_a_one_env_training_run_equals_the_bare_wrapper_run(tmp_path, monkeypatch):
+    """num_envs=1 runs on a batch of one copy: same episode rewards and parameters as the run on the
+    bare PettingZooWrapper (to float32 rounding), state adversaries and update rounds included."""
+    from torchrl_mgspa.loggers import read_mcap
+    from torchrl_mgspa.training import TrainConfig, Trainer
+    from torchrl_mgspa.training import build as build_mod
+    from torchrl_mgspa.training.checkpoint import load_checkpoint
+
+    cfg = TrainConfig(algo="rmaac", scenario="pd", episodes=8, warmup_frames=50, batch_size=32,
+                      iterations=2, hidden=16, buffer_size=1000, frames_per_update=50, seed=2)
+    one = Trainer(cfg, tmp_path / "one")
+    assert isinstance(one.parts.env.base_env, MPE2VecEnv)
+    one.run()
+    monkeypatch.setattr(build_mod, "make_env", lambda *a, **kw: make_env(*a, **{**kw, "batched": False}))
+    bare = Trainer(cfg, tmp_path / "bare")
+    assert isinstance(bare.parts.env.base_env, PettingZooWrapper)
+    bare.run()
+    rewards = [[sorted(e["reward"].items()) for e in read_mcap(d).episodes] for d in (tmp_path / "one", tmp_path / "bare")]
+    assert len(rewards[0]) == 8 and [[k for k, _ in e] for e in rewards[0]] == [[k for k, _ in e] for e in rewards[1]]
+    assert [v for e in rewards[0] for _, v in e] == pytest.approx([v for e in rewards[1] for _, v in e], rel=1e-5, abs=1e-6)
+    p1, p2 = (load_checkpoint(d / "checkpoint.pt")["loss"] for d in (tmp_path / "one", tmp_path / "bare"))
+    assert p1.keys() == p2.keys() and p1
+    for k in p1:
+        assert_close_f32(p1[k], p2[k])
+
+
 def test_scenario_keywords_reach_every_copy_and_bad_ones_are_refused():
     env = make_env("cn", num_envs=2, seed=0, N=4)
     assert env.full_observation_spec["agent", "observation"].shape[:2] == (2, 4)

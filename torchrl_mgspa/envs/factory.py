@@ -112,9 +112,10 @@ def _make_one_mpe2(module, kwargs: dict, *, max_steps: int, seed: int | None, de
         return PettingZooWrapper(pz_env, use_mask=False, categorical_actions=False, seed=seed, device=device)
 
 
-def _make_mpe2(spec, *, num_envs, seed, max_steps, device, scenario_kwargs, vectorized=True) -> EnvBase:
+def _make_mpe2(spec, *, num_envs, seed, max_steps, device, scenario_kwargs, vectorized=True,
+               batched=False) -> EnvBase:
     module, kwargs = _mpe2_kwargs(spec, scenario_kwargs)
-    if num_envs == 1:
+    if num_envs == 1 and not batched:
         return _make_one_mpe2(module, kwargs, max_steps=max_steps, seed=seed, device=device)
     if vectorized:
         from torchrl_mgspa.envs.mpe2_vec import MPE2VecEnv
@@ -181,6 +182,7 @@ def make_env(
     max_steps: int = 25,
     device: str | torch.device = "cpu",
     vectorized: bool = True,
+    batched: bool = False,
     **scenario_kwargs: Any,
 ) -> EnvBase:
     """Build a particle environment with continuous actions and one nested entry per agent group.
@@ -191,9 +193,9 @@ def make_env(
             mpe2 module name (``"simple_crypto_v3"``, ...).
         backend: ``"mpe2"`` (PettingZoo through torchrl's PettingZooWrapper) or ``"vmas"``
             (vectorised, needs the ``vmas`` extra).
-        num_envs: number of environments in the batch. mpe2: ``1`` gives an unbatched env, more
-            gives a batch of copies seeded ``seed, seed+1, ...`` (see ``vectorized``); VMAS: the
-            vectorised batch size.
+        num_envs: number of environments in the batch. mpe2: ``1`` gives an unbatched env (see
+            ``batched``), more gives a batch of copies seeded ``seed, seed+1, ...`` (see
+            ``vectorized``); VMAS: the vectorised batch size.
         seed: seed of the first reset (and of the copies' resets that follow it); ``None``: unseeded.
         max_steps: episode length; the step that reaches it is flagged ``truncated`` (not
             ``terminated``) on both backends.
@@ -202,7 +204,12 @@ def make_env(
             :class:`~torchrl_mgspa.envs.MPE2VecEnv` (one TensorDict a step), ``False`` in torchrl's
             :class:`~torchrl.envs.SerialEnv` of PettingZooWrappers. Both give the same specs and,
             for the same seed and actions, the same rollouts; the first is several times faster.
-            Ignored for ``num_envs == 1`` (a bare PettingZooWrapper) and for VMAS.
+            Ignored for an unbatched env and for VMAS.
+        batched: mpe2 with ``num_envs == 1`` only: ``False`` gives the bare PettingZooWrapper (batch
+            ``()``); ``True`` gives a batch of one copy (batch ``(1,)``, built as ``vectorized`` says),
+            with the same rollouts. The trainer asks for it: one env of one copy then runs the same
+            code, at the same speed per frame, as ``num_envs`` copies. Ignored for VMAS (always
+            batched).
         **scenario_kwargs: keyword arguments of the backend's scenario, overriding the table's
             (mpe2: ``parallel_env``'s, e.g. ``N=4``; VMAS: the scenario's, e.g. ``n_agents=4``).
 
@@ -211,7 +218,7 @@ def make_env(
 
     Raises:
         ValueError: unknown ``scenario`` or ``backend``, ``num_envs`` or ``max_steps`` below 1,
-            ``vectorized`` not a bool, or a scenario keyword the backend does not know.
+            ``vectorized`` or ``batched`` not a bool, or a scenario keyword the backend does not know.
         ImportError: ``backend="vmas"`` without vmas installed.
 
     Examples:
@@ -232,9 +239,11 @@ def make_env(
         raise ValueError(f"seed must be an integer or None, got {seed!r}")
     if not isinstance(vectorized, bool):
         raise ValueError(f"vectorized must be True or False, got {vectorized!r}")
+    if not isinstance(batched, bool):
+        raise ValueError(f"batched must be True or False, got {batched!r}")
     spec = resolve_scenario(scenario, backend=backend)
     common = dict(num_envs=num_envs, seed=seed, max_steps=max_steps, device=torch.device(device),
                   scenario_kwargs=scenario_kwargs)
     if backend == "mpe2":
-        return _make_mpe2(spec, vectorized=vectorized, **common)
+        return _make_mpe2(spec, vectorized=vectorized, batched=batched, **common)
     return _make_vmas(spec, **common)

@@ -79,6 +79,9 @@ def build_env(
         seed=seed,
         max_steps=config.max_steps,
         device=config.device,
+        # A batch of one copy rather than the bare PettingZooWrapper: one collection path for every
+        # num_envs, and torchrl's wrapper bookkeeping per step costs more than the mpe2 step itself.
+        batched=True,
         **config.scenario_kwargs,
     )
     if psets is None:
