@@ -56,6 +56,16 @@ def test_core_grid_order_references_and_attackers(tmp_path):
     assert all(not p.startswith("/") for j in jobs for p in (j.run_dir, j.weights or "", j.adversary_from or ""))
 
 
+def test_an_algos_list_runs_only_the_ablations_it_names(tmp_path):
+    def variants(**kw):
+        return {j.variant for j in build_grid(PROFILES["core"], tmp_path, scenarios=["pd"], seeds=1, history=0, **kw)
+                if j.kind == "train"}
+
+    assert "rmaac-linear-qsa" in variants()
+    assert variants(algos=["maddpg", "m3ddpg"]) == {"maddpg", "m3ddpg", "rmaac-linear", "rmaac-gaussian"}  # attackers
+    assert "rmaac-linear-qsa" in variants(algos=["maddpg", "rmaac-linear-qsa"])
+
+
 def test_store_copy_continues_the_grid_and_skips_finished_jobs(tmp_path):
     a = tmp_path / "a"
     jobs = _toy(a)

@@ -259,6 +259,7 @@ def build_grid(
     scenarios = tuple(scenarios or profile.scenarios)
     for s in scenarios:
         resolve_scenario(s)  # ValueError naming the allowed scenarios
+    named_algos = algos is not None
     algos = tuple(algos or profile.algos)
     parse_list(list(algos), ALGO_VARIANTS, "algos")
     seeds = profile.seeds if seeds is None else seeds
@@ -354,7 +355,11 @@ def build_grid(
                     reference_jobs(scenario, seed)
                 core_cell(scenario, seed, algos)
         if k == 0 or profile.seed_blocks is None:
-            for variant, (abl_scenarios, abl_seeds) in (profile.ablations if ablations is None else ablations).items():
+            abl = profile.ablations if ablations is None else ablations
+            if named_algos and ablations is None:
+                # An algos list says which methods to run: a profile ablation it does not name is left out.
+                abl = {v: x for v, x in abl.items() if v in algos}
+            for variant, (abl_scenarios, abl_seeds) in abl.items():
                 for seed in range(min(seeds, abl_seeds)):
                     for scenario in (s for s in abl_scenarios if s in scenarios):
                         core_cell(scenario, seed, [variant])

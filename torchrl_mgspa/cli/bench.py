@@ -24,7 +24,8 @@ def register(subparsers, name: str) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--profile", choices=PROFILES, default="quick", help="the grid: scenarios, methods, seeds, budgets")
     p.add_argument("--scenarios", default=None, help="comma-separated (default: the profile's)")
-    p.add_argument("--algos", default=None, help=f"comma-separated of {', '.join(ALGOS)} (default: all)")
+    p.add_argument("--algos", default=None, help=f"comma-separated of {', '.join(ALGOS)} (default: all, with the profile's "
+                   "ablations; a list runs only the ablations it names)")
     p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the profile's)")
     p.add_argument("--conditions", default=None, help="comma-separated test conditions (default: the profile's)")
     p.add_argument("--train-episodes", type=int, default=None, help="override the profile's training episodes")
