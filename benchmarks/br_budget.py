@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=400)
     p.add_argument("--num-envs", type=int, default=50)
     p.add_argument("--out", required=True, help="JSON file")
+    p.add_argument("--no-default-rule", action="store_true", help="only the fixed budgets, not the plateau rule")
     args = p.parse_args(argv)
     if any(b < 1 for b in args.budgets):
         print("--budgets must be integers >= 1", file=sys.stderr)
@@ -40,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
            "rows": []}
     for run in args.runs:
         seed = TrainConfig.from_json(Path(run) / "config.json").seed
-        for budget in [None, *args.budgets]:
+        for budget in ([] if args.no_default_rule else [None]) + list(args.budgets):
             opts = {} if budget is None else {"max_episodes": budget, "min_rounds": 10**9}
             t0 = time.monotonic()
             res = evaluate(run, attack="best-response", episodes=args.episodes, seed=10_000 + seed,
