@@ -570,9 +570,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += [f"The whole core grid ({len(grid_jobs)} jobs), priced at these means: **{est / 3600:.1f} core-hours** "
               f"({unknown} jobs of kinds not measured yet left out): {est / 3600 / 2:.1f} h on this 2-core machine, "
               f"{est / 3600 / 16:.1f} h on 16 Ray workers, {est / 3600 / 64:.1f} h on 64 (each job is one core). "
-              "These are wall times of jobs that shared the 2 cores with other work, so they overstate a job alone: "
-              "docs/performance.md measured a 10,000-episode run alone at 6.1 min (MADDPG) and 10.0 min (RMAAC) "
-              "on cn (W3).", ""]
+              "These are wall times of jobs that shared the 2 cores with other work (the load changed from "
+              "session to session), so they overstate a job alone; docs/performance.md times runs alone.", ""]
     if failures:
         L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]
     text = "\n".join(L)
