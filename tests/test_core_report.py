@@ -125,3 +125,22 @@ def test_best_response_budget_statistics():
     assert _late_gain([{**rising[0], "br_returns": [1.0] * 59}]) is None  # too short to compare windows
     assert _br_rule(rising) == "a fixed budget of 1,000 episodes, 10 per round"
     assert "plateau rule" in _br_rule([{**rising[0], "br_options": {**fixed, "min_rounds": 10}}])
+
+
+def test_budget_study_reads_the_stores_br_budget_records(tmp_path):
+    from torchrl_mgspa.bench.core_report import budget_study
+
+    assert budget_study(tmp_path) is None
+    (tmp_path / "br_budget").mkdir()
+    rows = [{"run": "benchmarks/results/core/weights/cc/rmaac-linear-s0", "budget": b, "stopped": "budget",
+             "teams": {"agent": r}} for b, r in ((1000, -40.0), (4000, -41.0))]
+    rows += [{"run": "w/pd/maddpg-s1", "budget": b, "stopped": "budget", "teams": {"adversary": r, "agent": -r}}
+             for b, r in ((1000, -5.0), (4000, -6.5))]
+    rows.append({"run": "w/pd/maddpg-s1", "budget": None, "stopped": "plateau", "teams": {"agent": 0.0}})
+    (tmp_path / "br_budget" / "a.json").write_text(json.dumps({"rows": rows}))
+    st = budget_study(tmp_path)
+    assert st["budgets"] == [1000, 4000]
+    assert st["runs"][("cc", "rmaac-linear-s0", "agent")] == {1000: -40.0, 4000: -41.0}
+    diffs = [-1.0, -1.5, 1.5]
+    m, h = interval(diffs)
+    assert st["gain"]["n"] == 3 and st["gain"]["mean"] == pytest.approx(m) and st["gain"]["ci95"] == pytest.approx(h)

@@ -314,6 +314,39 @@ def _late_gain(brs: Sequence[Mapping[str, Any]], k: int = 20) -> dict[str, Any] 
     return {"n": len(late), "mean": m, "ci95": h, "total": mt, "total_ci95": ht}
 
 
+def budget_study(out: Path) -> dict[str, Any] | None:
+    """The best response's attacked test reward against its training budget, from the records of
+    ``benchmarks/br_budget.py`` kept in the store's ``br_budget/`` folder (none: None).
+
+    Returns ``{"budgets", "runs": {(scenario, run, team): {budget: reward}}, "gain"}``, where ``gain``
+    is the mean and 95 % half-width, over the (run, team) pairs that have both, of the reward at the
+    largest budget minus that at the smallest: negative with an interval that excludes 0 means the
+    longer-trained attack hurts more (no plateau yet at the smaller budget).
+    """
+    runs: dict[tuple[str, str, str], dict[int, float]] = defaultdict(dict)
+    for p in sorted((out / "br_budget").glob("*.json")):
+        try:
+            rec = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        for r in rec.get("rows", []):
+            if r.get("budget") is None or r.get("stopped") != "budget":
+                continue  # the plateau rule's rows have no fixed budget
+            scen, run = Path(r["run"]).parts[-2:]
+            for team, reward in r["teams"].items():
+                runs[(scen, run, team)][int(r["budget"])] = float(reward)
+    if not runs:
+        return None
+    budgets = sorted({b for v in runs.values() for b in v})
+    lo, hi = budgets[0], budgets[-1]
+    diffs = [v[hi] - v[lo] for v in runs.values() if lo in v and hi in v]
+    gain = None
+    if diffs and hi != lo:
+        m, h = interval(diffs)
+        gain = {"n": len(diffs), "mean": m, "ci95": h, "from": lo, "to": hi}
+    return {"budgets": budgets, "runs": dict(runs), "gain": gain}
+
+
 def _costs(out: Path) -> dict[str, list[float]]:
     costs: dict[str, list[float]] = defaultdict(list)
     for p in (out / "jobs").glob("*.json"):
@@ -487,6 +520,24 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                   f"before, over the {late['n']} best-response runs: {_fmt(late['mean'], late['ci95'])} "
                   f"(first 20 rounds to last 20: {_fmt(late['total'], late['total_ci95'])}). A late gain "
                   "whose interval excludes 0 means the attack had not plateaued."]
+        study = budget_study(out)
+        if study is not None:
+            bs = study["budgets"]
+            L += ["", "The same attack trained longer (`benchmarks/br_budget.py`, a fixed budget each, the grid's "
+                  "test episodes and seeds; records in the store's `br_budget/`): the attacked test reward per team.",
+                  "", "| scenario | run | team | " + " | ".join(f"{b:,} episodes" for b in bs) + " |",
+                  "|---|---|---|" + "---|" * len(bs)]
+            for (scen, run, team), v in sorted(study["runs"].items()):
+                L.append(f"| {scen} | {run} | {team} | " + " | ".join(f"{v[b]:.2f}" if b in v else "–" for b in bs)
+                         + " |")
+            gain = study["gain"]
+            if gain is not None:
+                plateau = ("the longer attack is stronger: no plateau at the smaller budget"
+                           if gain["ci95"] is not None and gain["mean"] + gain["ci95"] < 0 else
+                           "no stronger attack with the larger budget at 95 % confidence"
+                           if gain["ci95"] is not None else "one pair, no interval")
+                L += ["", f"Reward at {gain['to']:,} minus at {gain['from']:,} episodes, over {gain['n']} run-teams: "
+                      f"{_fmt(gain['mean'], gain['ci95'])} ({plateau})."]
         if "best response" in rel:
             L += ["", f"![best response]({rel['best response']})"]
     L += [""]
