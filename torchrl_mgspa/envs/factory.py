@@ -208,7 +208,7 @@ def make_env(
         batched: mpe2 with ``num_envs == 1`` only: ``False`` gives the bare PettingZooWrapper (batch
             ``()``); ``True`` gives a batch of one copy (batch ``(1,)``, built as ``vectorized`` says),
             with the same rollouts. The trainer asks for it: one env of one copy then runs the same
-            code, at the same speed per frame, as ``num_envs`` copies. Ignored for VMAS (always
+            code as ``num_envs`` copies. Ignored for VMAS (always
             batched).
         **scenario_kwargs: keyword arguments of the backend's scenario, overriding the table's
             (mpe2: ``parallel_env``'s, e.g. ``N=4``; VMAS: the scenario's, e.g. ``n_agents=4``).

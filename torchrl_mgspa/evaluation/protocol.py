@@ -247,8 +247,8 @@ def evaluate(
             ep = 0
             while ep < episodes:
                 batch = env.rollout(cfg.max_steps, policy, break_when_any_done=True)
-                # (T,) for one mpe2 env; (E, T) for E side-by-side envs (VMAS keeps E = 1 too)
-                rollouts = [batch] if batch.batch_dims == 1 else [batch[e] for e in range(batch.shape[0])]
+                # (E, T) for E side-by-side envs: build_env batches every env, one mpe2 env as E = 1
+                rollouts = [batch[e] for e in range(batch.shape[0])]
                 for rollout in rollouts[:episodes - ep]:
                     for g, v in _team_returns(rollout, groups).items():
                         returns[g].append(float(v))
