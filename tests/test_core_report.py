@@ -144,3 +144,36 @@ def test_budget_study_reads_the_stores_br_budget_records(tmp_path):
     diffs = [-1.0, -1.5, 1.5]
     m, h = interval(diffs)
     assert st["gain"]["n"] == 3 and st["gain"]["mean"] == pytest.approx(m) and st["gain"]["ci95"] == pytest.approx(h)
+
+
+def test_team_games_are_checked_per_team_against_untrained_opponents(tmp_path):
+    """pd: both teams learn, so the clean `all` reward falls below the untrained networks'; that is
+    no finding. A team that does not beat the untrained networks when it plays them is one."""
+    store = tmp_path / "store"
+    (store / "jobs").mkdir(parents=True)
+
+    def write(jid, kind, variant, seed, cond, teams):
+        job = {"id": jid, "kind": kind, "scenario": "pd", "variant": variant, "seed": seed,
+               "run_dir": f"runs/pd/{variant}-s{seed}", "condition": {"name": cond, "attack": "none"},
+               "train": {"algo": "maddpg"}}
+        result = {"teams": {t: {"mean_reward": v, "var_reward": 2.0} for t, v in teams.items()}, "episodes": 400,
+                  "attack": "none"}
+        rec = {"id": jid, "status": "ok", "job": job, "result": result, "commit": {"sha": "abc123"}, "wall_s": 5.0}
+        (store / "jobs" / f"{jid}.json").write_text(json.dumps(rec))
+
+    for s in range(3):
+        write(f"ref__pd__untrained__s{s}", "ref", "untrained", s, "clean", {"adversary": -26.0 - s, "agent": 6.0 + s})
+        write(f"eval__pd__maddpg__s{s}__clean", "eval", "maddpg", s, "clean", {"adversary": -14.0, "agent": 4.5 + s})
+        # The trained agents beat untrained adversaries; the trained adversary does not beat untrained agents.
+        write(f"eval__pd__maddpg__s{s}__vs-untrained", "eval", "maddpg", s, "vs-untrained",
+              {"adversary": -26.0 - s + (0.5 if s == 1 else -0.5), "agent": 16.0 + s})
+    text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
+    assert "| pd | agent | 17.00 ± 2.48 (n=3; Δ untrained 10.00 ± 0.00) |" in text
+    findings = text.split("Findings")[1].split("\n\n")[1]
+    assert "pd/MA, team adversary: vs-untrained − untrained = -0.17" in findings
+    assert "team agent" not in findings and "pd/MA: clean" not in findings
+    # No `all` row is made of two teams' separate tests.
+    from torchrl_mgspa.bench.core_report import derived_rows
+
+    rows = [_row("pd", "maddpg", 0, "vs-untrained", t, 1.0) for t in ("adversary", "agent")]
+    assert not [r for r in derived_rows(rows) if r["team"] == "all"]

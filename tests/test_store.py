@@ -153,3 +153,59 @@ def test_weights_file_refuses_pickled_objects(tmp_path):
     torch.save({"format": "torchrl_mgspa.weights/1", "loss": {}, "x": _Payload()}, path)
     with pytest.raises(ValueError, match="not a torchrl_mgspa weights file"):
         load_weights(path)
+
+
+def test_team_games_are_the_scenarios_with_more_than_one_group():
+    from torchrl_mgspa.bench.grid import SCENARIOS, TEAM_GAMES
+    from torchrl_mgspa.envs import make_env
+    from torchrl_mgspa.modules.actors import group_specs
+
+    multi = []
+    for scen in SCENARIOS:
+        env = make_env(scen, seed=0)
+        try:
+            if len(group_specs(env)) > 1:
+                multi.append(scen)
+        finally:
+            env.close()
+    assert tuple(multi) == TEAM_GAMES
+
+
+def test_vs_untrained_plays_each_team_against_the_untrained_networks(tmp_path):
+    """In a team game each trained team is also tested against the untrained networks of the same seed:
+    one test per team, needing the untrained reference; the jobs recorded before the condition existed
+    keep their dicts (so a store made before it still matches)."""
+    from torchrl_mgspa.evaluation import evaluate
+
+    def grid(scen):
+        return build_grid(PROFILES["core"], tmp_path, scenarios=[scen], algos=["maddpg"], seeds=1,
+                          conditions=["clean", "vs-untrained"], train_overrides=TOY_TRAIN, eval_episodes=4,
+                          history=0, ablations={})
+
+    assert not [j for j in grid("cn") if j.id.endswith("vs-untrained")]  # one team: it is the clean test
+    jobs = grid("pd")
+    by_id = {j.id: j for j in jobs}
+    vs = by_id["eval__pd__maddpg__s0__vs-untrained"]
+    assert vs.opponents_from == "weights/pd/untrained-s0" and "ref__pd__untrained__s0" in vs.needs
+    clean = by_id["eval__pd__maddpg__s0__clean"]
+    assert "opponents_from" not in clean.to_dict() and "opponents" not in clean.condition
+    recs = run_jobs(jobs, tmp_path, log=None)
+    assert all(r["status"] == "ok" for r in recs.values()), {k: r.get("error") for k, r in recs.items()}
+    res = recs[vs.id]["result"]
+    assert set(res["teams"]) == {"adversary", "agent"} and set(res["per_team"]) == {"adversary", "agent"}
+    for team, t in res["teams"].items():
+        assert t == res["per_team"][team][team]
+        assert (tmp_path / f"runs/pd/maddpg-s0/eval/vs-untrained-{team}.mcap").is_file()
+    # The same actors on each side from the other direction: the untrained networks' run with the
+    # trained team swapped in gives the same rewards.
+    mirror = evaluate(tmp_path / "weights/pd/untrained-s0", episodes=4, seed=10_000, num_envs=vs.eval_envs,
+                      opponents_from=tmp_path / "weights/pd/maddpg-s0", team="adversary")
+    for team, t in res["per_team"]["agent"].items():
+        assert mirror["teams"][team]["mean_reward"] == pytest.approx(t["mean_reward"], rel=1e-6, abs=1e-9)
+    untrained = recs["ref__pd__untrained__s0"]["result"]["teams"]
+    assert res["per_team"]["agent"]["agent"] != untrained["agent"]  # the trained team did act
+    with pytest.raises(ValueError, match="team must be one of adversary, agent"):
+        evaluate(tmp_path / "weights/pd/maddpg-s0", episodes=1, opponents_from=tmp_path / "weights/pd/untrained-s0",
+                 team="agents")
+    with pytest.raises(ValueError, match="opponents_from and team go together"):
+        evaluate(tmp_path / "weights/pd/maddpg-s0", episodes=1, team="agent")

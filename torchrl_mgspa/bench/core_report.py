@@ -24,7 +24,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from torchrl_mgspa.bench.grid import PROFILES
+from torchrl_mgspa.bench.grid import PROFILES, TEAM_GAMES
 from torchrl_mgspa.bench.results import LABELS, _t975, collect_rows
 
 __all__ = ["AGENTS", "CLAIMS", "derived_rows", "interval", "paired_difference", "verdict", "write_core_report"]
@@ -35,6 +35,8 @@ AGENTS: dict[str, dict[str, int]] = {
     "pp": {"adversary": 3, "agent": 1},
 }
 WORST = ("best-response", "critic", "mad")
+#: Conditions whose team rows come from separate tests (one per team), so no ``all`` row is derived.
+PER_TEAM_ONLY = ("vs-untrained",)
 BASELINES = ("maddpg", "m3ddpg")
 CORE_SCENARIOS = ("cc", "cn", "pd", "ka", "pp")
 
@@ -70,6 +72,8 @@ def derived_rows(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
     for r in rows:
         by_cell[(r["scenario"], r["method"], r["seed"], r["condition"])][r["team"]] = r
     for (scen, method, seed, cond), teams in by_cell.items():
+        if cond in PER_TEAM_ONLY:
+            continue  # each team's row comes from its own test: their mean is no test's reward
         counts = AGENTS.get(scen)
         if counts and set(teams) == set(counts) and len(counts) > 1:
             n = sum(counts.values())
@@ -428,7 +432,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
             d = paired_difference(idx, s, m, "untrained", "clean")
             tag = "" if d is None else f"; Δ untrained {_fmt(d['mean'], d['ci95'])}"
             cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
-            if d is not None and _sign(d) != 1:
+            if d is not None and _sign(d) != 1 and s not in TEAM_GAMES:
                 flags.append(f"{s}/{LABELS.get(m, m)}: clean − untrained = {_fmt(d['mean'], d['ci95'])} over "
                              f"{d['n']} seed(s): " + ("fewer than two seeds, no interval" if d["ci95"] is None else
                                                        "not above the untrained networks with 95 % confidence"))
@@ -436,8 +440,38 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         cells += [_fmt(c[0], c[1]) + (f" (n={c[2]})" if c[0] is not None else "") if c[0] is not None else "–" for c in refs]
         L.append(f"| {s} | " + " | ".join(cells) + " |")
     L += [""]
+    team_scen = [s for s in scen if s in TEAM_GAMES]
+    if team_scen:
+        L += ["**Team games** (" + ", ".join(team_scen) + "). Both teams of a clean test are trained, and each learns "
+              "against the other, so a team's clean reward, and the `all` mean above, can fall below the untrained "
+              "networks' while both teams learn. The learning check of a team game is therefore per team: "
+              "`vs-untrained` plays the run's trained team against the untrained networks of the same seed on "
+              "the other side, and Δ untrained is its paired difference to the untrained networks playing both "
+              "sides (the `untrained` reference of that team).", ""]
+        L += ["| scenario | team | " + " | ".join(LABELS.get(m, m) for m in methods) + " | untrained |",
+              "|" + "---|" * (3 + len(methods))]
+        for s in team_scen:
+            for team in sorted(AGENTS.get(s, {})):
+                cells = []
+                for m in methods:
+                    mean, half, n = _cell(idx, s, m, "vs-untrained", team)
+                    d = paired_difference(idx, s, m, "untrained", "vs-untrained", team, cond_b="clean")
+                    tag = "" if d is None else f"; Δ untrained {_fmt(d['mean'], d['ci95'])}"
+                    cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
+                    if d is not None and _sign(d) != 1:
+                        flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: vs-untrained − untrained = "
+                                     f"{_fmt(d['mean'], d['ci95'])} over {d['n']} seed(s): "
+                                     + ("fewer than two seeds, no interval" if d["ci95"] is None else
+                                        "not above the untrained networks with 95 % confidence"))
+                    elif mean is not None and d is None:
+                        flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: no untrained reference of the same seed")
+                ref = _cell(idx, s, "untrained", "clean", team)
+                cells.append("–" if ref[0] is None else f"{_fmt(ref[0], ref[1])} (n={ref[2]})")
+                L.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
+        L += [""]
     if flags:
-        L += ["Findings (a method whose clean reward does not beat the untrained networks with 95 % confidence):", ""]
+        L += ["Findings (a method whose clean reward, in a team game each team's reward against untrained "
+              "opponents, does not beat the untrained networks with 95 % confidence):", ""]
         L += [f"- {f}" for f in flags] + [""]
     if "learning curves" in rel:
         L += ["Training curves: the mean episode reward of all agents per 100 training episodes, mean ± 95 % interval "

@@ -24,7 +24,7 @@ from typing import Any
 
 __all__ = [
     "ALGO_VARIANTS", "CONDITIONS", "Condition", "Job", "METHODS", "PROFILES", "Profile", "REFERENCES", "SCENARIOS",
-    "build_grid", "parse_list",
+    "TEAM_GAMES", "build_grid", "parse_list",
 ]
 
 #: The paper's four methods: RM1 (RMAAC, linear f1), RM2 (RMAAC, Gaussian f2), MA, M3.
@@ -42,6 +42,9 @@ METHODS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg")
 REFERENCES = ("untrained", "random-actions", "go-to-landmark")
 #: The paper's RMAAC scenarios.
 SCENARIOS = ("cc", "cn", "pd", "ka", "pp", "pp+")
+#: The scenarios with more than one team (group): the ``opponents`` conditions run on these only
+#: (tests/test_store.py checks it against the envs).
+TEAM_GAMES = ("pd", "ka", "pp", "pp+")
 #: The attacking run of the paper's "optimal" perturbation.
 ATTACKER_VARIANT = "rmaac-linear"
 EPSILONS = (0.01, 0.05, 0.1, 0.5, 1.0, 2.0)
@@ -54,6 +57,8 @@ class Condition:
 
     ``uses_attacker``: the attack needs the state adversaries of the ``attacker`` run of the same
     scenario and seed (``adversary_from``; the paper's "optimally perturbed" environment).
+    ``opponents``: a reference (:data:`REFERENCES`) whose networks of the same seed play every team but
+    the tested one, each team in turn (``evaluate(opponents_from=, team=)``); team games only.
     """
 
     name: str
@@ -63,14 +68,23 @@ class Condition:
     uses_attacker: bool = False
     family: str = "paper"
     attacker: str = "rmaac-linear"
+    opponents: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        # The store compares a job's dict with the one its record was made from: a field added later is
+        # left out while unset, so the jobs recorded before it keep matching.
+        d = asdict(self)
+        if d["opponents"] is None:
+            del d["opponents"]
+        return d
 
 
 def _conditions() -> dict[str, Condition]:
     c = [
         Condition("clean", "none"),
+        # The learning check of a team game: each trained team against the untrained networks of the
+        # same seed. Both teams of a clean test learn at once, so their rewards can fall together.
+        Condition("vs-untrained", "none", opponents="untrained", family="learning"),
         Condition("random", "random", sigma=1.0),  # the paper's randomly perturbed env, also f5 = s + N(0, 1)
         Condition("trained", "trained", uses_attacker=True),  # RM1's state adversaries, f1: s + b
         Condition("trained-f2", "trained-gaussian", uses_attacker=True, attacker="rmaac-gaussian"),  # RM2's, f2
@@ -168,7 +182,7 @@ PROFILES: dict[str, Profile] = {
         # No checkpoint until the end: a killed job restarts from scratch (exact), at most 10 min lost.
         train={"episodes": 10_000, "save_buffer": False, "checkpoint_every": 0},
         eval_episodes=400,
-        conditions=("clean", "random", "trained", "trained-f2", "best-response", "critic", "mad"),
+        conditions=("clean", "vs-untrained", "random", "trained", "trained-f2", "best-response", "critic", "mad"),
         # A fixed budget of 1,000 episodes: the plateau rule stopped after 140-200 noisy episodes while
         # longer training kept attacking harder (docs/records/2026-12-19/br_budget_cc_s0.json), so the
         # rule is held off until the budget is spent (100 rounds of 10 episodes).
@@ -208,9 +222,14 @@ class Job:
     weights: str | None = None
     reference: str | None = None
     eval_envs: int = 1
+    opponents_from: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        # Left out while unset, as in Condition.to_dict: the records made before the field existed match.
+        d = asdict(self)
+        if d["opponents_from"] is None:
+            del d["opponents_from"]
+        return d
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Job:
@@ -295,7 +314,13 @@ def build_grid(
     def eval_job(run: Job, cond_name: str, attackers: Mapping[str, Job] | None) -> None:
         cond = CONDITIONS[cond_name]
         needs = [run.id]
-        adversary_from = None
+        adversary_from = opponents_from = None
+        if cond.opponents is not None:
+            if run.scenario not in TEAM_GAMES:
+                return  # one team: it is the clean test
+            opp = reference_job(run.scenario, cond.opponents, run.seed)
+            needs.append(opp.id)
+            opponents_from = opp.weights
         if cond.uses_attacker and attackers is not None:
             attacker = attackers[cond.attacker]
             if attacker.id != run.id:
@@ -309,18 +334,24 @@ def build_grid(
             id=jid, kind="eval", scenario=run.scenario,
             variant=run.variant, seed=run.seed, run_dir=run.run_dir, condition=cond.to_dict(), episodes=episodes,
             adversary_from=adversary_from, attack_options=options,
-            log=f"{run.run_dir}/eval/{safe}.mcap", needs=needs, weights=run.weights, eval_envs=profile.eval_envs)
+            log=f"{run.run_dir}/eval/{safe}.mcap", needs=needs, weights=run.weights, eval_envs=profile.eval_envs,
+            opponents_from=opponents_from)
 
-    def reference_jobs(scenario: str, seed: int) -> None:
-        for ref in REFERENCES:
-            if ref == "go-to-landmark" and scenario != "cn":
-                continue  # hand-written for simple_spread's observation layout only
-            jid = f"ref__{scenario}__{ref}__s{seed}"
+    def reference_job(scenario: str, ref: str, seed: int) -> Job:
+        jid = f"ref__{scenario}__{ref}__s{seed}"
+        if jid not in jobs:
             cfg = {"algo": "maddpg", **train_cfg, "scenario": scenario, "seed": seed}
             jobs[jid] = Job(id=jid, kind="ref", scenario=scenario, variant=ref, seed=seed,
                             run_dir=f"runs/{scenario}/{ref}-s{seed}", weights=f"weights/{scenario}/{ref}-s{seed}",
                             train=cfg, condition=CONDITIONS["clean"].to_dict(), episodes=episodes,
                             reference=ref, eval_envs=profile.eval_envs)
+        return jobs[jid]
+
+    def reference_jobs(scenario: str, seed: int) -> None:
+        for ref in REFERENCES:
+            if ref == "go-to-landmark" and scenario != "cn":
+                continue  # hand-written for simple_spread's observation layout only
+            reference_job(scenario, ref, seed)
 
     def attackers_of(scenario: str, seed: int) -> dict[str, Job] | None:
         wanted = {CONDITIONS[c].attacker for c in conds if CONDITIONS[c].uses_attacker}

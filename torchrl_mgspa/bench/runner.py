@@ -118,12 +118,29 @@ def _eval(job: Job, out: Path) -> dict[str, Any]:
         log.parent.mkdir(parents=True, exist_ok=True)
         if log.exists():
             log.unlink()  # a retried job rewrites its log
-    res = evaluate(out / (job.weights or job.run_dir), attack=cond["attack"], epsilon=cond.get("epsilon"),
-                   sigma=cond.get("sigma"), episodes=job.episodes, seed=10_000 + job.seed,
-                   adversary_from=out / job.adversary_from if job.adversary_from else None,
-                   log_path=log, attack_options=job.attack_options, num_envs=job.eval_envs)
+    run = out / (job.weights or job.run_dir)
+    kwargs = dict(attack=cond["attack"], epsilon=cond.get("epsilon"), sigma=cond.get("sigma"), episodes=job.episodes,
+                  seed=10_000 + job.seed, adversary_from=out / job.adversary_from if job.adversary_from else None,
+                  attack_options=job.attack_options, num_envs=job.eval_envs)
+    if job.opponents_from is None:
+        res = evaluate(run, log_path=log, **kwargs)
+    else:
+        # One test per team, that team's actors against the opponents' networks; a row per team keeps
+        # the tested team's reward ("per_team" keeps every team's reward of each test).
+        from torchrl_mgspa.evaluation import load_run
+
+        groups = list(load_run(run).parts.specs)
+        per_team = {}
+        for g in groups:
+            g_log = log.with_name(f"{log.stem}-{g}{log.suffix}") if log is not None else None
+            if g_log is not None and g_log.exists():
+                g_log.unlink()
+            per_team[g] = evaluate(run, log_path=g_log, opponents_from=out / job.opponents_from, team=g, **kwargs)
+        res = {**per_team[groups[0]], "teams": {g: per_team[g]["teams"][g] for g in groups}, "team": None,
+               "per_team": {g: per_team[g]["teams"] for g in groups}}
     # Paths as the job names them (relative to the benchmark directory), not as this machine resolved them.
-    res.update(run=job.weights or job.run_dir, adversary_from=job.adversary_from, log=job.log)
+    res.update(run=job.weights or job.run_dir, adversary_from=job.adversary_from, log=job.log,
+               opponents_from=job.opponents_from)
     return res
 
 

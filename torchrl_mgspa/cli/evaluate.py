@@ -33,6 +33,11 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--seed", type=int, default=0, help="seeds the test envs and the attack's noise")
     p.add_argument("--adversary-from", metavar="RUN_DIR", default=None,
                    help="use the state adversaries of another run (same scenario)")
+    p.add_argument("--opponents-from", metavar="RUN_DIR", default=None,
+                   help="every group but --team acts with this run's actors (same scenario), e.g. the untrained "
+                        "networks of the benchmark store: one team tested against other opponents")
+    p.add_argument("--team", metavar="GROUP", default=None,
+                   help="with --opponents-from: the group that keeps RUN_DIR's actors (e.g. agent or adversary)")
     p.add_argument("--log", metavar="FILE.mcap", default=None,
                    help="MCAP file for the test episodes (default RUN_DIR/eval/ATTACK-sSEED[-N].mcap)")
     p.add_argument("--trajectories", action="store_true", help="log per-step true and perceived positions")
@@ -94,6 +99,10 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--threads must be an integer >= 1; got {args.threads}")
     if args.num_envs < 1:
         raise ValueError(f"--num-envs must be an integer >= 1; got {args.num_envs}")
+    if (args.opponents_from is None) != (args.team is None):
+        raise ValueError("--opponents-from and --team go together (--team: the group that keeps RUN_DIR's actors)")
+    if args.opponents_from is not None and not (Path(args.opponents_from) / "config.json").is_file():
+        raise ValueError(f"--opponents-from {args.opponents_from} is not a training run (no config.json)")
     from torchrl_mgspa.cli.paths import check_dir, check_file
 
     if args.log:
@@ -110,7 +119,7 @@ def _run(args: argparse.Namespace) -> int:
     log = Path(args.log) if args.log else _default_log(run_dir, args.attack, args.seed)
     res = evaluate(run_dir, attack=args.attack, epsilon=args.epsilon, sigma=args.sigma, episodes=args.episodes,
                    seed=args.seed, adversary_from=args.adversary_from, log_path=log, trajectories=args.trajectories,
-                   attack_options=options, num_envs=args.num_envs,
+                   attack_options=options, num_envs=args.num_envs, opponents_from=args.opponents_from, team=args.team,
                    progress=not (args.json or args.no_progress) and (args.progress or sys.stderr.isatty()))
     if args.json:
         print(json.dumps(res))

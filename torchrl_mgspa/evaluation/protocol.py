@@ -116,6 +116,28 @@ def load_run(run_dir: str | Path) -> LoadedRun:
     return LoadedRun(run_dir)
 
 
+def _take_opponents(run: LoadedRun, opponents: LoadedRun, team: str) -> None:
+    """Every group of ``run`` except ``team`` gets the actor parameters of ``opponents`` (in place:
+    the run's policy shares them)."""
+    groups = sorted(run.parts.actors)
+    if team not in run.parts.actors:
+        raise ValueError(f"team must be one of {', '.join(groups)} (the groups of {run.run_dir}); got {team!r}")
+    same = (opponents.config.scenario, opponents.config.backend, opponents.config.history) == (
+        run.config.scenario, run.config.backend, run.config.history)
+    if not same or sorted(opponents.parts.actors) != groups:
+        raise ValueError(f"opponents_from {opponents.run_dir} must be a run of the same scenario, backend and history "
+                         f"as {run.run_dir} ({run.config.scenario}/{run.config.backend}, history {run.config.history}); "
+                         f"got {opponents.config.scenario}/{opponents.config.backend}, history {opponents.config.history}")
+    for g in groups:
+        if g == team:
+            continue
+        try:
+            run.parts.actors[g].load_state_dict(opponents.parts.actors[g].state_dict())
+        except RuntimeError as err:  # e.g. other hidden sizes
+            raise ValueError(f"the {g!r} actors of opponents_from {opponents.run_dir} do not fit {run.run_dir}'s "
+                             f"({str(err).splitlines()[0]})") from None
+
+
 def _team_returns(rollout, groups) -> dict[str, torch.Tensor]:
     """Episode reward per team: Σ_t mean over the team's agents, one value per env."""
     out = {}
@@ -139,6 +161,8 @@ def evaluate(
     attack_options: dict[str, Any] | None = None,
     random_actions: bool = False,
     num_envs: int = 1,
+    opponents_from: str | Path | None = None,
+    team: str | None = None,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Mean and variance of the episode reward per team of a trained run under one attack.
@@ -164,6 +188,11 @@ def evaluate(
         num_envs: test episodes played side by side (the backend's vectorised env); every attack
             then works on the whole batch at once, which makes a test many times faster. The
             episodes (and so the figures) depend on it: compare results made with the same value.
+        opponents_from: every group except ``team`` acts with the actors of this run (same scenario,
+            same observation layout) instead of ``run_dir``'s: one team tested against other
+            opponents. The benchmark's learning check for team games plays each trained team against
+            the untrained networks of the same seed.
+        team: the group that keeps ``run_dir``'s actors; required with ``opponents_from`` only.
         progress: show a tqdm bar over the test episodes (on stderr).
 
     Returns:
@@ -186,7 +215,14 @@ def evaluate(
         raise ValueError(f"num_envs must be an integer >= 1; got {num_envs!r}")
     if random_actions and attack != "none":
         raise ValueError(f"random_actions=True takes attack 'none' only (random actions see no observation); got {attack!r}")
+    if (opponents_from is None) != (team is None):
+        raise ValueError("opponents_from and team go together: give both (team = the group that keeps the run's "
+                         f"actors) or neither; got opponents_from={opponents_from!r}, team={team!r}")
+    if opponents_from is not None and random_actions:
+        raise ValueError("random_actions=True uses no actors, so opponents_from does not apply")
     run = load_run(run_dir)
+    if opponents_from is not None:
+        _take_opponents(run, load_run(opponents_from), team)
     cfg = run.config.replace(num_envs=num_envs)
     if epsilon is not None:
         cfg = cfg.replace(epsilon=epsilon)
@@ -291,6 +327,8 @@ def evaluate(
         "random_actions": random_actions,
         "num_envs": num_envs,
         "adversary_from": str(adversary_from) if adversary_from is not None else None,
+        "opponents_from": str(opponents_from) if opponents_from is not None else None,
+        "team": team,
         "teams": teams,
         "log": str(log_path) if log_path is not None else None,
         **attack_info,
