@@ -38,6 +38,8 @@ WORST = ("best-response", "critic", "mad")
 #: Conditions whose team rows come from separate tests (one per team), so no ``all`` row is derived.
 PER_TEAM_ONLY = ("vs-untrained",)
 BASELINES = ("maddpg", "m3ddpg")
+#: The methods in the order of the tables (and the colours of the figures).
+METHOD_ORDER = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa", "rmaac-linear@h4")
 CORE_SCENARIOS = ("cc", "cn", "pd", "ka", "pp")
 
 #: The paper's claims checked here: (id, what the paper says, RMAAC variant, condition, the scenarios it claims).
@@ -201,6 +203,10 @@ def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
     trains = _training_records(out)
     scen = [s for s in CORE_SCENARIOS if any(r["job"]["scenario"] == s for r in trains)]
     if scen:
+        # One colour per method in every panel (a panel lacking a method must not shift the others').
+        variants = sorted({r["job"]["variant"] for r in trains}, key=lambda v: (v not in METHOD_ORDER,
+                                                                             METHOD_ORDER.index(v) if v in METHOD_ORDER else 0, v))
+        colour = {v: f"C{i % 10}" for i, v in enumerate(variants)}
         fig, axes = plt.subplots(1, len(scen), figsize=(3.4 * len(scen), 3.0), squeeze=False)
         for ax, s in zip(axes[0], scen):
             by_m: dict[str, list[list[float]]] = defaultdict(list)
@@ -209,19 +215,27 @@ def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
                 if r["job"]["scenario"] == s:
                     by_m[r["job"]["variant"]].append(_all_agents_curve(s, r["result"]["curve"]))
                     per = r["result"]["curve"]["episodes_per_point"]
-            for m, curves in by_m.items():
+            means = []
+            for m in (v for v in variants if v in by_m):
+                curves = by_m[m]
                 k = min(len(c) for c in curves)
                 xs = [(i + 0.5) * per for i in range(k)]
                 stats = [interval([c[i] for c in curves]) for i in range(k)]
                 mean = [x[0] for x in stats]
-                ax.plot(xs, mean, label=f"{LABELS.get(m, m)} (n={len(curves)})", lw=1)
+                means += mean
+                ax.plot(xs, mean, label=f"{LABELS.get(m, m)} (n={len(curves)})", lw=1, color=colour[m])
                 if len(curves) > 1:
-                    ax.fill_between(xs, [a - (h or 0) for a, h in stats], [a + (h or 0) for a, h in stats], alpha=0.2)
+                    ax.fill_between(xs, [a - (h or 0) for a, h in stats], [a + (h or 0) for a, h in stats], alpha=0.2,
+                                    color=colour[m])
+            # The axis follows the means: a two-seed interval (t = 12.7) would otherwise flatten every curve.
+            lo, hi = min(means), max(means)
+            pad = 0.15 * (hi - lo or 1.0)
+            ax.set_ylim(lo - pad, hi + pad)
             ax.set_title(f"{s} (all agents)", fontsize=8)
             ax.set_xlabel("training episode", fontsize=7)
             ax.tick_params(labelsize=7)
+            ax.legend(fontsize=6)
         axes[0][0].set_ylabel("episode reward (raw), mean ± 95% CI", fontsize=7)
-        axes[0][-1].legend(fontsize=6)
         fig.tight_layout()
         path = fig_dir / "core_learning_curves.png"
         fig.savefig(path, dpi=110)
@@ -476,7 +490,9 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     if "learning curves" in rel:
         L += ["Training curves: the mean episode reward of all agents per 100 training episodes, mean ± 95 % interval "
               "over seeds. RMAAC trains under its own state adversaries (its curve is an attacked reward), MADDPG and "
-              "M3DDPG on clean observations.", "", f"![learning curves]({rel['learning curves']})", ""]
+              "M3DDPG on clean observations. Each axis spans the means (a band of two seeds can reach past it). In a team "
+              "game the all-agents curve mixes two teams that learn against each other (see the per-team check "
+              "above).", "", f"![learning curves]({rel['learning curves']})", ""]
 
     # ---- the paper's claims
     L += ["## The paper's claims, one verdict each", ""]
