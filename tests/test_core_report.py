@@ -169,9 +169,12 @@ def test_team_games_are_checked_per_team_against_untrained_opponents(tmp_path):
               {"adversary": -26.0 - s + (0.5 if s == 1 else -0.5), "agent": 16.0 + s})
     text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
     assert "| pd | agent | 17.00 ± 2.48 (n=3; Δ untrained 10.00 ± 0.00) |" in text
+    write("eval__pd__m3ddpg__s0__clean", "eval", "m3ddpg", 0, "clean", {"adversary": -14.0, "agent": 4.5})
+    text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
     findings = text.split("Findings")[1].split("\n\n")[1]
+    assert "pd/M3, team agent: trained, but its vs-untrained test has not run yet" in findings
     assert "pd/MA, team adversary: vs-untrained − untrained = -0.17" in findings
-    assert "team agent" not in findings and "pd/MA: clean" not in findings
+    assert "pd/MA, team agent" not in findings and "pd/MA: clean" not in findings
     # No `all` row is made of two teams' separate tests.
     from torchrl_mgspa.bench.core_report import derived_rows
 

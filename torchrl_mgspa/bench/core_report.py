@@ -479,6 +479,9 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                                         "not above the untrained networks with 95 % confidence"))
                     elif mean is not None and d is None:
                         flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: no untrained reference of the same seed")
+                    elif mean is None and _cell(idx, s, m, "clean", team)[0] is not None:
+                        flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: trained, but its vs-untrained test "
+                                     "has not run yet")
                 ref = _cell(idx, s, "untrained", "clean", team)
                 cells.append("–" if ref[0] is None else f"{_fmt(ref[0], ref[1])} (n={ref[2]})")
                 L.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
