@@ -461,7 +461,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               "networks' while both teams learn. The learning check of a team game is therefore per team: "
               "`vs-untrained` plays the run's trained team against the untrained networks of the same seed on "
               "the other side, and Δ untrained is its paired difference to the untrained networks playing both "
-              "sides (the `untrained` reference of that team).", ""]
+              "sides (the `untrained` reference of that team). Teams are MPE's groups: `adversary` is MPE's own adversary "
+              "team (in pd the agent that is not told which landmark is the target), not a state adversary.", ""]
         L += ["| scenario | team | " + " | ".join(LABELS.get(m, m) for m in methods) + " | untrained |",
               "|" + "---|" * (3 + len(methods))]
         for s in team_scen:
