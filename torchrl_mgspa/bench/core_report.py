@@ -149,6 +149,13 @@ def _fmt(mean: float | None, half: float | None, digits: int = 2) -> str:
     return f"{mean:.{digits}f}" + (f" ± {half:.{digits}f}" if half is not None else "")
 
 
+def _not_above(d: Mapping[str, Any]) -> str:
+    """A finding's tail: the paired difference to the untrained networks and why it is one."""
+    why = "fewer than two seeds, no interval" if d["ci95"] is None else \
+        "not above the untrained networks with 95 % confidence"
+    return f"{_fmt(d['mean'], d['ci95'])} over {d['n']} seed(s): {why}"
+
+
 def _cell(idx, scen, method, cond, team="all", what="mean_reward") -> tuple[float | None, float | None, int]:
     seeds = idx.get((scen, method, cond, team), {})
     vals = [float(r[what]) for r in seeds.values() if r.get(what) is not None]
@@ -447,9 +454,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
             tag = "" if d is None else f"; Δ untrained {_fmt(d['mean'], d['ci95'])}"
             cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
             if d is not None and _sign(d) != 1 and s not in TEAM_GAMES:
-                flags.append(f"{s}/{LABELS.get(m, m)}: clean − untrained = {_fmt(d['mean'], d['ci95'])} over "
-                             f"{d['n']} seed(s): " + ("fewer than two seeds, no interval" if d["ci95"] is None else
-                                                       "not above the untrained networks with 95 % confidence"))
+                flags.append(f"{s}/{LABELS.get(m, m)}: clean − untrained = {_not_above(d)}")
         refs = [_cell(idx, s, r, "clean") for r in ("untrained", "random-actions", "go-to-landmark")]
         cells += [_fmt(c[0], c[1]) + (f" (n={c[2]})" if c[0] is not None else "") if c[0] is not None else "–" for c in refs]
         L.append(f"| {s} | " + " | ".join(cells) + " |")
@@ -474,10 +479,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                     tag = "" if d is None else f"; Δ untrained {_fmt(d['mean'], d['ci95'])}"
                     cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
                     if d is not None and _sign(d) != 1:
-                        flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: vs-untrained − untrained = "
-                                     f"{_fmt(d['mean'], d['ci95'])} over {d['n']} seed(s): "
-                                     + ("fewer than two seeds, no interval" if d["ci95"] is None else
-                                        "not above the untrained networks with 95 % confidence"))
+                        flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: vs-untrained − untrained = {_not_above(d)}")
                     elif mean is not None and d is None:
                         flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: no untrained reference of the same seed")
                     elif mean is None and _cell(idx, s, m, "clean", team)[0] is not None:
