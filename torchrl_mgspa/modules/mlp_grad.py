@@ -118,7 +118,10 @@ def input_gradient(net: FusedMultiAgentMLP, grad_pre: torch.Tensor, start: int, 
     """``∂output/∂x[..., start:stop]``, agent-major ``(n, B, stop - start)``, from :func:`relu_pass`'s ``grad_pre``."""
     w = net.params.get((net.layer_plan[0][1], "weight"))[..., start:stop]  # (n, H, k) or (H, k)
     with torch.no_grad():
-        return torch.matmul(grad_pre, w)
+        # The product (wᵀ grad_preᵀ)ᵀ, the same sums as grad_pre @ w: MKL's batched GEMM is several
+        # times slower when its output is only k (a few action columns) wide than when it is k high
+        # (docs/performance.md).
+        return torch.matmul(w.transpose(-1, -2), grad_pre.transpose(-1, -2)).transpose(-1, -2)
 
 
 def certify_affine(net: FusedMultiAgentMLP, relu: ReluPass, step_norm: torch.Tensor | float, start: int, stop: int) -> torch.Tensor:
