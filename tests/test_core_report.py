@@ -82,18 +82,24 @@ def test_agent_counts_match_the_environments():
             env.close()
 
 
+def _write_record(store, scenario, jid, kind, variant, seed, cond, teams, **extra):
+    """One job record of a synthetic store; ``teams``: a reward (team ``agent``) or ``{team: reward}``."""
+    teams = teams if isinstance(teams, dict) else {"agent": teams}
+    job = {"id": jid, "kind": kind, "scenario": scenario, "variant": variant, "seed": seed,
+           "run_dir": f"runs/{scenario}/{variant}-s{seed}", "condition": {"name": cond, "attack": "none"},
+           "train": {"algo": "maddpg"}}
+    result = {"teams": {t: {"mean_reward": v, "var_reward": 2.0} for t, v in teams.items()}, "episodes": 400,
+              "attack": "none", **extra}
+    rec = {"id": jid, "status": "ok", "job": job, "result": result, "commit": {"sha": "abc123"}, "wall_s": 5.0}
+    (store / "jobs" / f"{jid}.json").write_text(json.dumps(rec))
+
+
 def test_report_from_a_synthetic_store(tmp_path):
     store = tmp_path / "store"
     (store / "jobs").mkdir(parents=True)
 
-    def write(jid, kind, variant, seed, cond, teams, **extra):
-        job = {"id": jid, "kind": kind, "scenario": "cn", "variant": variant, "seed": seed,
-               "run_dir": f"runs/cn/{variant}-s{seed}", "condition": {"name": cond, "attack": "none"},
-               "train": {"algo": "maddpg"}}
-        result = {"teams": {"agent": {"mean_reward": teams, "var_reward": 2.0}}, "episodes": 400, "attack": "none",
-                  **extra}
-        rec = {"id": jid, "status": "ok", "job": job, "result": result, "commit": {"sha": "abc123"}, "wall_s": 5.0}
-        (store / "jobs" / f"{jid}.json").write_text(json.dumps(rec))
+    def write(*args, **extra):
+        _write_record(store, "cn", *args, **extra)
 
     for s in range(3):
         write(f"ref__cn__untrained__s{s}", "ref", "untrained", s, "clean", -24.0 - 0.1 * s)
@@ -143,7 +149,14 @@ def test_budget_study_reads_the_stores_br_budget_records(tmp_path):
     assert st["runs"][("cc", "rmaac-linear-s0", "agent")] == {1000: -40.0, 4000: -41.0}
     diffs = [-1.0, -1.5, 1.5]
     m, h = interval(diffs)
-    assert st["gain"]["n"] == 3 and st["gain"]["mean"] == pytest.approx(m) and st["gain"]["ci95"] == pytest.approx(h)
+    (g,) = st["gains"]
+    assert g["n"] == 3 and g["mean"] == pytest.approx(m) and g["ci95"] == pytest.approx(h) and g["min"] == -1.5
+    assert g["min_at"] == ("pd", "maddpg-s1", "adversary")
+    # A third budget on one run: steps from the smallest to each, and from the second largest to the largest.
+    rows.append({"run": "w/pd/maddpg-s1", "budget": 8000, "stopped": "budget", "teams": {"adversary": -6.0}})
+    (tmp_path / "br_budget" / "a.json").write_text(json.dumps({"rows": rows}))
+    steps = [(g["from"], g["to"], g["n"]) for g in budget_study(tmp_path)["gains"]]
+    assert steps == [(1000, 4000, 3), (1000, 8000, 1), (4000, 8000, 1)]
 
 
 def test_team_games_are_checked_per_team_against_untrained_opponents(tmp_path):
@@ -152,14 +165,8 @@ def test_team_games_are_checked_per_team_against_untrained_opponents(tmp_path):
     store = tmp_path / "store"
     (store / "jobs").mkdir(parents=True)
 
-    def write(jid, kind, variant, seed, cond, teams):
-        job = {"id": jid, "kind": kind, "scenario": "pd", "variant": variant, "seed": seed,
-               "run_dir": f"runs/pd/{variant}-s{seed}", "condition": {"name": cond, "attack": "none"},
-               "train": {"algo": "maddpg"}}
-        result = {"teams": {t: {"mean_reward": v, "var_reward": 2.0} for t, v in teams.items()}, "episodes": 400,
-                  "attack": "none"}
-        rec = {"id": jid, "status": "ok", "job": job, "result": result, "commit": {"sha": "abc123"}, "wall_s": 5.0}
-        (store / "jobs" / f"{jid}.json").write_text(json.dumps(rec))
+    def write(*args):
+        _write_record(store, "pd", *args)
 
     for s in range(3):
         write(f"ref__pd__untrained__s{s}", "ref", "untrained", s, "clean", {"adversary": -26.0 - s, "agent": 6.0 + s})
@@ -180,3 +187,46 @@ def test_team_games_are_checked_per_team_against_untrained_opponents(tmp_path):
 
     rows = [_row("pd", "maddpg", 0, "vs-untrained", t, 1.0) for t in ("adversary", "agent")]
     assert not [r for r in derived_rows(rows) if r["team"] == "all"]
+
+
+def test_own_attack_section_pairs_each_method_with_the_perturbation_it_trained_under():
+    from torchrl_mgspa.bench.core_report import _index, own_attack_section
+
+    rows = []
+    for s in range(3):
+        rows += [_row("cn", "rmaac-linear", s, "clean", "all", -20.0 - 0.1 * s),
+                 _row("cn", "rmaac-linear", s, "trained", "all", -19.0 - 0.1 * s + 0.05 * (s - 1)),
+                 # RM2's own perturbation is trained-f2; its `trained` row (RM1's adversaries) must not be used
+                 _row("cn", "rmaac-gaussian", s, "clean", "all", -20.0),
+                 _row("cn", "rmaac-gaussian", s, "trained", "all", -10.0),
+                 _row("cn", "rmaac-gaussian", s, "trained-f2", "all", -21.0 + 0.2 * s),
+                 _row("cn", "maddpg", s, "clean", "all", -16.0),
+                 _row("cn", "maddpg", s, "trained", "all", -23.0 + 0.1 * s)]
+    text = "\n".join(own_attack_section(_index(rows), ["cn"], ["rmaac-linear", "rmaac-gaussian", "maddpg"]))
+    rm1 = interval([1.0 + 0.05 * (s - 1) for s in range(3)])
+    rm2 = interval([-1.0 + 0.2 * s for s in range(3)])
+    ma = interval([-7.0 + 0.1 * s for s in range(3)])
+    assert (f"| cn | all | {rm1[0]:.2f} ± {rm1[1]:.2f} (n=3) | {rm2[0]:.2f} ± {rm2[1]:.2f} (n=3) | "
+            f"{ma[0]:.2f} ± {ma[1]:.2f} (n=3) |") in text
+    # Only RMAAC methods whose paired interval lies above 0 are named.
+    assert text.rstrip().endswith("with 95 % confidence: cn/RM1.")
+    assert own_attack_section(_index([]), ["cn"], ["maddpg"]) == []
+
+
+def test_an_rmaac_finding_names_its_reward_under_its_own_training_perturbation(tmp_path):
+    store = tmp_path / "store"
+    (store / "jobs").mkdir(parents=True)
+
+    def write(*args):
+        _write_record(store, "cn", *args)
+
+    for s in range(3):
+        write(f"ref__cn__untrained__s{s}", "ref", "untrained", s, "clean", -24.0)
+        write(f"eval__cn__rmaac-linear__s{s}__clean", "eval", "rmaac-linear", s, "clean", -24.0 + (0.5, -0.5, 0.1)[s])
+        write(f"eval__cn__rmaac-linear__s{s}__trained", "eval", "rmaac-linear", s, "trained", -20.0 + 0.1 * s)
+    text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
+    own = interval([4.0 + 0.1 * s for s in range(3)])
+    assert (f"- cn/RM1: clean − untrained = 0.03 ± {interval([0.5, -0.5, 0.1])[1]:.2f} over 3 seed(s): not above the "
+            f"untrained networks with 95 % confidence; under its own training perturbation (`trained`) − untrained "
+            f"clean = {own[0]:.2f} ± {own[1]:.2f} (n=3)") in text
+    assert "Better under its own perturbation than clean, with 95 % confidence: cn/RM1." in text

@@ -3,6 +3,7 @@ skips every finished job, reruns only the missing ones, and its weights reproduc
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -209,3 +210,46 @@ def test_vs_untrained_plays_each_team_against_the_untrained_networks(tmp_path):
                  team="agents")
     with pytest.raises(ValueError, match="opponents_from and team go together"):
         evaluate(tmp_path / "weights/pd/maddpg-s0", episodes=1, team="agent")
+
+
+def test_replay_clean_compares_a_clones_rows_with_its_weights_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "s"
+    jobs = [j for j in _toy(out) if j.id in ("train__cn__maddpg__s0", "eval__cn__maddpg__s0__clean")]
+    run_jobs(jobs, out, log=None)
+    clone = tmp_path / "clone"
+    _clone(out, clone)
+    argv = ["bench", "--profile", "core", "--out", str(clone), "--scenarios", "cn", "--algos", "maddpg",
+            "--seeds", "1", "--replay-clean"]
+    before = {p: p.read_bytes() for p in clone.rglob("*") if p.is_file()}
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "eval__cn__maddpg__s0__clean [agent]" in text and "agrees" in text
+    assert "1 of 1 clean rows replayed within one standard error" in text
+    assert {p: p.read_bytes() for p in clone.rglob("*") if p.is_file()} == before  # nothing written
+    # A row that the weights do not give (shifted by more than its standard error) is reported and fails.
+    rec_path = clone / "jobs" / "eval__cn__maddpg__s0__clean.json"
+    rec = json.loads(rec_path.read_text())
+    t = rec["result"]["teams"]["agent"]
+    t["mean_reward"] += 2 * (t["var_reward"] / 4) ** 0.5 + 0.1
+    rec_path.write_text(json.dumps(rec))
+    assert main(argv) == 1
+    text = capsys.readouterr().out
+    assert "DIFFERS" in text and "0 of 1 clean rows" in text
+    assert main([*argv, "--report-only"]) == 2
+    assert "exclude each other" in capsys.readouterr().err
+
+
+def test_a_record_made_for_other_options_is_stale_and_rerun(tmp_path):
+    """A best-response budget change makes the old rows stale: the report counts them, and the runner
+    redoes exactly those jobs."""
+    from torchrl_mgspa.bench.core_report import stale_jobs
+
+    out = tmp_path / "s"
+    jobs = [j for j in _toy(out) if j.id in ("train__cn__maddpg__s0", "eval__cn__maddpg__s0__clean")]
+    run_jobs(jobs, out, log=None)
+    assert stale_jobs(out, jobs, "clean") == []
+    changed = [j if j.kind == "train" else dataclasses.replace(j, episodes=j.episodes + 1) for j in jobs]
+    assert [j.id for j in stale_jobs(out, changed, "clean")] == ["eval__cn__maddpg__s0__clean"]
+    recs = run_jobs(changed, out, log=None)
+    assert recs["eval__cn__maddpg__s0__clean"]["job"]["episodes"] == jobs[1].episodes + 1
+    assert stale_jobs(out, changed, "clean") == []

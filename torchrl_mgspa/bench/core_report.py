@@ -178,6 +178,51 @@ def _table(idx, scenarios, methods, conds, team="all", what="mean_reward") -> li
     return lines
 
 
+#: The perturbation each method trained under, as a test condition (MADDPG and M3DDPG trained clean:
+#: their ``trained`` row is the same seed's RM1 state adversaries, for contrast).
+OWN_ATTACK = {"rmaac-linear": "trained", "rmaac-gaussian": "trained-f2", "maddpg": "trained", "m3ddpg": "trained"}
+
+
+def own_attack_section(idx, scenarios: Sequence[str], methods: Sequence[str]) -> list[str]:
+    """The test reward under the trained state adversaries minus the clean one, paired by seed, per
+    scenario and team: whether a policy does better WITH the perturbation RMAAC trained it under."""
+    rows, above = [], []
+    for s in scenarios:
+        for team in ["all", *(sorted(AGENTS.get(s, {})) if s in TEAM_GAMES else [])]:
+            cells = []
+            for m in methods:
+                d = paired_difference(idx, s, m, m, OWN_ATTACK[m], team, cond_b="clean")
+                cells.append("–" if d is None else f"{_fmt(d['mean'], d['ci95'])} (n={d['n']})")
+                if d is not None and m.startswith("rmaac") and _sign(d) == 1:
+                    above.append(f"{s}/{LABELS.get(m, m)}" + ("" if team == "all" else f" ({team})"))
+            if any(c != "–" for c in cells):
+                rows.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    return ["### Are RMAAC's agents tuned to their own state adversaries?", "",
+            "RMAAC trains its agents only on perturbed observations s + b, and its state adversaries saturate "
+            "(|b| close to ε, most signs kept from one probe to the next: diagnostics below), so a clean "
+            "observation lies off the agents' training distribution. "
+            "Cells: the test reward under the method's own training perturbation (RM1: `trained`; RM2: `trained-f2`) "
+            "minus its clean test reward, paired by seed. MA and M3 trained clean; their column is `trained` (the "
+            "same seed's RM1 state adversaries) minus clean, for contrast. A positive cell means the policy does "
+            "better under that attack than without one.", "",
+            "| scenario | team | " + " | ".join(LABELS.get(m, m) for m in methods) + " |",
+            "|" + "---|" * (2 + len(methods)), *rows, "",
+            "Better under its own perturbation than clean, with 95 % confidence: "
+            + (", ".join(above) if above else "none") + ".", ""]
+
+
+def stale_jobs(out: Path, grid_jobs: Iterable[Any], condition: str) -> list[Any]:
+    """The grid's jobs of test ``condition`` whose finished record in the store was made for another job
+    of the same id (other options, e.g. another best-response budget): the runner's skip test fails for
+    them, so the next ``mgspa bench`` run redoes them."""
+    from torchrl_mgspa.bench.runner import read_record
+
+    return [j for j in grid_jobs if (j.condition or {}).get("name") == condition
+            and (rec := read_record(out, j.id)) is not None and rec.get("job") != j.to_dict()]
+
+
 # ------------------------------------------------------------------------------------------------ figures
 def _training_records(out: Path) -> list[dict[str, Any]]:
     recs = []
@@ -343,10 +388,11 @@ def budget_study(out: Path) -> dict[str, Any] | None:
     """The best response's attacked test reward against its training budget, from the records of
     ``benchmarks/br_budget.py`` kept in the store's ``br_budget/`` folder (none: None).
 
-    Returns ``{"budgets", "runs": {(scenario, run, team): {budget: reward}}, "gain"}``, where ``gain``
-    is the mean and 95 % half-width, over the (run, team) pairs that have both, of the reward at the
-    largest budget minus that at the smallest: negative with an interval that excludes 0 means the
-    longer-trained attack hurts more (no plateau yet at the smaller budget).
+    Returns ``{"budgets", "runs": {(scenario, run, team): {budget: reward}}, "gains"}``: per step
+    (from the smallest budget to each larger one, and from the second largest to the largest), the
+    mean and 95 % half-width over the (run, team) pairs that have both budgets of the reward at the
+    larger minus that at the smaller, and the lowest such difference (``min``). Negative with an
+    interval that excludes 0 means the longer-trained attack hurts more (no plateau yet).
     """
     runs: dict[tuple[str, str, str], dict[int, float]] = defaultdict(dict)
     for p in sorted((out / "br_budget").glob("*.json")):
@@ -363,13 +409,20 @@ def budget_study(out: Path) -> dict[str, Any] | None:
     if not runs:
         return None
     budgets = sorted({b for v in runs.values() for b in v})
-    lo, hi = budgets[0], budgets[-1]
-    diffs = [v[hi] - v[lo] for v in runs.values() if lo in v and hi in v]
-    gain = None
-    if diffs and hi != lo:
-        m, h = interval(diffs)
-        gain = {"n": len(diffs), "mean": m, "ci95": h, "from": lo, "to": hi}
-    return {"budgets": budgets, "runs": dict(runs), "gain": gain}
+    # From the smallest budget to each larger one, and from the second largest to the largest (is
+    # the largest budget itself a plateau?).
+    steps = [(budgets[0], b) for b in budgets[1:]]
+    if len(budgets) >= 3:
+        steps.append((budgets[-2], budgets[-1]))
+    gains = []
+    for lo, hi in steps:
+        diffs = {k: v[hi] - v[lo] for k, v in runs.items() if lo in v and hi in v}
+        if diffs:
+            m, h = interval(list(diffs.values()))
+            low = min(diffs, key=diffs.get)
+            gains.append({"n": len(diffs), "mean": m, "ci95": h, "min": diffs[low], "min_at": low, "from": lo,
+                          "to": hi})
+    return {"budgets": budgets, "runs": dict(runs), "gains": gains}
 
 
 def _costs(out: Path) -> dict[str, list[float]]:
@@ -454,7 +507,11 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
             tag = "" if d is None else f"; Δ untrained {_fmt(d['mean'], d['ci95'])}"
             cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
             if d is not None and _sign(d) != 1 and s not in TEAM_GAMES:
-                flags.append(f"{s}/{LABELS.get(m, m)}: clean − untrained = {_not_above(d)}")
+                own = paired_difference(idx, s, m, "untrained", OWN_ATTACK[m], cond_b="clean") \
+                    if m.startswith("rmaac") else None
+                tail = "" if own is None else (f"; under its own training perturbation (`{OWN_ATTACK[m]}`) − "
+                                               f"untrained clean = {_fmt(own['mean'], own['ci95'])} (n={own['n']})")
+                flags.append(f"{s}/{LABELS.get(m, m)}: clean − untrained = {_not_above(d)}{tail}")
         refs = [_cell(idx, s, r, "clean") for r in ("untrained", "random-actions", "go-to-landmark")]
         cells += [_fmt(c[0], c[1]) + (f" (n={c[2]})" if c[0] is not None else "") if c[0] is not None else "–" for c in refs]
         L.append(f"| {s} | " + " | ".join(cells) + " |")
@@ -499,6 +556,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               "M3DDPG on clean observations. Each axis spans the means (a band of two seeds can reach past it). In a team "
               "game the all-agents curve mixes two teams that learn against each other (see the per-team check "
               "above).", "", f"![learning curves]({rel['learning curves']})", ""]
+    L += own_attack_section(idx, scen, methods)
 
     # ---- the paper's claims
     L += ["## The paper's claims, one verdict each", ""]
@@ -570,6 +628,12 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     if stops:
         L += ["", "Best response's budget: " + ", ".join(f"stopped by {k}: {v}" for k, v in stops.items())
               + " (" + _br_rule(brs) + ")."]
+        stale = stale_jobs(out, grid_jobs or [], "best-response")
+        if stale:
+            budget = (stale[0].attack_options or {}).get("max_episodes")
+            L += ["", f"**{len(stale)} of these best-response rows were made with other options than the grid's "
+                  "current ones**" + (f" (its budget is now {budget:,} episodes)" if budget else "")
+                  + ": the next `mgspa bench` run redoes them, and the worst-case rows above change with them."]
         late = _late_gain(brs)
         if late is not None:
             L += ["", "Is the budget enough? The mean adversary return of the last 20 rounds minus that of the 20 "
@@ -586,14 +650,15 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
             for (scen, run, team), v in sorted(study["runs"].items()):
                 L.append(f"| {scen} | {run} | {team} | " + " | ".join(f"{v[b]:.2f}" if b in v else "–" for b in bs)
                          + " |")
-            gain = study["gain"]
-            if gain is not None:
-                plateau = ("the longer attack is stronger: no plateau at the smaller budget"
+            for gain in study["gains"]:
+                plateau = ("the mean drop excludes 0 at 95 %: no plateau at the smaller budget"
                            if gain["ci95"] is not None and gain["mean"] + gain["ci95"] < 0 else
-                           "no stronger attack with the larger budget at 95 % confidence"
-                           if gain["ci95"] is not None else "one pair, no interval")
+                           "the mean's 95 % interval includes 0" if gain["ci95"] is not None else "one pair, no interval")
+                scen, run, team = gain["min_at"]
                 L += ["", f"Reward at {gain['to']:,} minus at {gain['from']:,} episodes, over {gain['n']} run-teams: "
-                      f"{_fmt(gain['mean'], gain['ci95'])} ({plateau})."]
+                      f"mean {_fmt(gain['mean'], gain['ci95'])} ({plateau}); lowest {gain['min']:.2f} "
+                      f"({scen} {run}, team {team}). A large drop in one run-team means that run had not "
+                      "plateaued at the smaller budget, whatever the mean."]
         if "best response" in rel:
             L += ["", f"![best response]({rel['best response']})"]
     L += [""]
@@ -646,7 +711,10 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               f"mgspa eval benchmarks/results/core/weights/{r['scenario']}/{r['method']}-s{r['seed']} "
               f"--episodes {r['episodes']} --seed {10_000 + int(r['seed'])} --num-envs {PROFILES['core'].eval_envs}",
               "```", "",
-              "(the same computation: tests/test_store.py checks that it gives the row's number).", ""]
+              "(the same computation: tests/test_store.py checks that it gives the row's number). Every clean row "
+              "of the store is replayed from the weights alone, and compared with its committed value (agreeing "
+              "within one standard error of its 400 test episodes), by", "",
+              "```bash", "mgspa bench --profile core --out benchmarks/results/core --replay-clean", "```", ""]
     # ---- costs
     L += ["## Measured cost of each job kind", "", "Wall time of the finished jobs (one torch thread each, two workers "
           "side by side on this workplace's 2-core x86-64 CPU, beside other work):", "",

@@ -183,10 +183,13 @@ PROFILES: dict[str, Profile] = {
         train={"episodes": 10_000, "save_buffer": False, "checkpoint_every": 0},
         eval_episodes=400,
         conditions=("clean", "vs-untrained", "random", "trained", "trained-f2", "best-response", "critic", "mad"),
-        # A fixed budget of 1,000 episodes: the plateau rule stopped after 140-200 noisy episodes while
-        # longer training kept attacking harder (docs/records/2026-12-19/br_budget_cc_s0.json), so the
-        # rule is held off until the budget is spent (100 rounds of 10 episodes).
-        best_response={"max_episodes": 1000, "min_rounds": 100},
+        # A fixed budget of 4,000 episodes (400 rounds of 10), the plateau rule held off until it is
+        # spent: the rule stopped after 140-200 noisy episodes while longer training kept attacking
+        # harder (docs/records/2026-12-19/br_budget_cc_s0.json), and 1,000 episodes were not a plateau
+        # in the team games (ka RM1's adversary team -3.2 at 1,000, -9.3 at 4,000, -9.8 at 8,000; pp
+        # M3's prey -15.1 at 1,000, -45.1 at 4,000, -69.6 at 8,000: the store's br_budget/ records).
+        # pp's prey has no plateau even at 8,000; 4,000 is a cost compromise, not a proven plateau.
+        best_response={"max_episodes": 4000, "min_rounds": 400},
         history=4,
         history_conditions=("clean", "trained"),
         history_seeds=3,

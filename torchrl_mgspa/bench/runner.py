@@ -26,7 +26,7 @@ from typing import Any
 
 from torchrl_mgspa.bench.grid import Job
 
-__all__ = ["BACKENDS", "job_file", "package_commit", "run_job", "run_jobs", "versions"]
+__all__ = ["BACKENDS", "job_file", "package_commit", "read_record", "run_job", "run_jobs", "versions"]
 
 BACKENDS = ("local", "ray")
 
@@ -199,15 +199,21 @@ def run_job(job: dict[str, Any], out_dir: str) -> dict[str, Any]:
     return record
 
 
-def _load_done(out_dir: str | Path, job: Job) -> dict[str, Any] | None:
-    path = job_file(out_dir, job.id)
+def read_record(out_dir: str | Path, job_id: str) -> dict[str, Any] | None:
+    """The store's record of ``job_id`` when it is there, readable and ``ok``; else None."""
+    path = job_file(out_dir, job_id)
     if not path.is_file():
         return None
     try:
         rec = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    if rec.get("status") != "ok":
+    return rec if rec.get("status") == "ok" else None
+
+
+def _load_done(out_dir: str | Path, job: Job) -> dict[str, Any] | None:
+    rec = read_record(out_dir, job.id)
+    if rec is None:
         return None
     if rec.get("job") != job.to_dict():
         return None  # the grid changed (other episodes, options): the old result is not this job's

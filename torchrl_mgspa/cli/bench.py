@@ -43,6 +43,10 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: rewrite results.jsonl/csv from the store's job records and (core profile) "
                         "the report given by --results-md")
+    p.add_argument("--replay-clean", action="store_true",
+                   help="run nothing new: test every finished clean row of the selected grid again from the store's "
+                        "weights alone and compare it with the committed row (agrees: within one standard error "
+                        "of its test episodes); exit code 1 when a row differs")
     p.add_argument("--results-md", default=None, metavar="FILE.md",
                    help="with --report-only and --profile core: where the report goes (figures beside it, "
                         "in figures/); e.g. docs/results.md")
@@ -61,6 +65,8 @@ def _run(args: argparse.Namespace) -> int:
     from torchrl_mgspa.bench import CONDITIONS, PROFILES as P, build_grid, run_bench
     from torchrl_mgspa.bench.grid import ALGO_VARIANTS, parse_list
 
+    if sum((args.dry_run, args.report_only, args.replay_clean)) > 1:
+        raise ValueError("--dry-run, --report-only and --replay-clean exclude each other; give one")
     if args.workers < 1:
         raise ValueError(f"--workers must be an integer >= 1; got {args.workers}")
     kw = {}
@@ -96,6 +102,16 @@ def _run(args: argparse.Namespace) -> int:
     if args.history is not None:
         kw["history"] = args.history
     jobs = build_grid(P[args.profile], args.out, **kw)
+    if args.replay_clean:
+        from torchrl_mgspa.bench.replay import replay_clean_rows
+
+        rows = replay_clean_rows(args.out, job_ids=[j.id for j in jobs], log=None if args.json else print)
+        differ = [r for r in rows if not r["agrees"]]
+        if args.json:
+            print(json.dumps({"rows": len(rows), "differ": len(differ), "replayed": rows}))
+        else:
+            print(f"{len(rows) - len(differ)} of {len(rows)} clean rows replayed within one standard error")
+        return 1 if differ else 0
     if args.report_only:
         from pathlib import Path
 
