@@ -95,6 +95,10 @@ def test_best_response_adversary_stays_in_eps(crafted_run):
     b = advs["agent"].perturbation(s)
     assert (b.norm(dim=-1) <= 0.2 + 1e-5).all()
     assert info["rounds"] == 2
+    # The per-group returns, one per round, add up to the returns the plateau rule reads.
+    assert set(info["group_returns"]) == set(run.parts.specs)
+    sums = [sum(r) for r in zip(*info["group_returns"].values())]
+    assert sums == pytest.approx(info["adversary_returns"], rel=1e-5, abs=1e-5)
 
 
 def _toy_loss():

@@ -321,25 +321,29 @@ def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
         fig.savefig(path, dpi=110)
         plt.close(fig)
         figs["state adversaries"] = str(path)
-    # The best response's training: each run's adversary return per round, relative to its last round.
-    brs = [r for r in rows if r["condition"] == "best-response" and r.get("br_returns")]
-    if brs:
-        fig, ax = plt.subplots(figsize=(5, 3.2))
-        seen = set()
-        for r in brs:
-            key = (r["scenario"], r["method"], r["seed"])
-            if key in seen:
-                continue
-            seen.add(key)
-            ret = r["br_returns"]
-            per = r.get("br_episodes_per_round") or 10
-            last = sum(ret[-5:]) / len(ret[-5:])
-            ax.plot([(i + 1) * per for i in range(len(ret))], [x - last for x in ret], lw=0.6, alpha=0.6)
-        ax.axhline(0, color="k", lw=0.5)
-        ax.set_xlabel("best-response training episodes", fontsize=8)
-        ax.set_ylabel("adversary return − its last 5 rounds' mean", fontsize=8)
-        ax.set_title(f"best-response training curves ({len(seen)} runs)", fontsize=8)
-        ax.tick_params(labelsize=7)
+    # The best response's training: each run's (per group, where kept) return per round, relative to
+    # its last rounds, one panel per scenario.
+    curves = _br_curves([r for r in rows if r["condition"] == "best-response"])
+    if curves:
+        scens = [s for s in CORE_SCENARIOS if any(c[0] == s for c in curves)]
+        scens += sorted({c[0] for c in curves} - set(scens))
+        fig, axes = plt.subplots(1, len(scens), figsize=(2.6 * len(scens), 2.8), squeeze=False)
+        per = next((r.get("br_episodes_per_round") for r in rows if r.get("br_episodes_per_round")), None) or 10
+        team_colors: dict[str, str] = {}
+        for ax, scen in zip(axes[0], scens):
+            for _, team, ret in (c for c in curves if c[0] == scen):
+                color = team_colors.setdefault(team, f"C{len(team_colors)}")
+                last = sum(ret[-5:]) / len(ret[-5:])
+                ax.plot([(i + 1) * per for i in range(len(ret))], [x - last for x in ret], lw=0.5, alpha=0.5,
+                        color=color)
+            ax.axhline(0, color="k", lw=0.5)
+            ax.set_title(scen, fontsize=8)
+            ax.set_xlabel("training episodes", fontsize=7)
+            ax.tick_params(labelsize=6)
+        axes[0][0].set_ylabel("return − its last 5 rounds' mean", fontsize=7)
+        axes[0][-1].legend(handles=[plt.Line2D([], [], color=c, label=t) for t, c in team_colors.items()],
+                           fontsize=6, title="attacked team", title_fontsize=6)
+        fig.suptitle(f"best-response state adversaries' training ({len(curves)} curves)", fontsize=8)
         fig.tight_layout()
         path = fig_dir / "core_best_response.png"
         fig.savefig(path, dpi=110)
@@ -366,22 +370,46 @@ def _br_rule(brs: Sequence[Mapping[str, Any]]) -> str:
     return "; ".join(sorted(rules)) or "options not recorded"
 
 
+def _br_curves(brs: Sequence[Mapping[str, Any]]) -> list[tuple[str, str, list[float]]]:
+    """``(scenario, team, per-round returns)`` of each best-response run's state adversaries: one curve
+    per group where the record keeps them per group (``br_group_returns``), else the one curve of all
+    groups together: in a one-team scenario that is the team's curve, else team ``"all teams (sum)"``."""
+    teams: dict[tuple, set[str]] = defaultdict(set)
+    for r in brs:
+        if r.get("team") not in (None, "all"):
+            teams[(r["scenario"], r["method"], r["seed"])].add(r["team"])
+    curves = []
+    for key, r in {(r["scenario"], r["method"], r["seed"]): r for r in brs}.items():
+        per_group = r.get("br_group_returns") or {}
+        if per_group:
+            curves += [(r["scenario"], g, list(ret)) for g, ret in sorted(per_group.items())]
+        elif r.get("br_returns"):
+            only = teams[key] if len(teams[key]) == 1 else {"all teams (sum)"}
+            curves.append((r["scenario"], next(iter(only)), list(r["br_returns"])))
+    return curves
+
+
 def _late_gain(brs: Sequence[Mapping[str, Any]], k: int = 20) -> dict[str, Any] | None:
-    """Over runs with at least 3k rounds: mean and 95 % half-width of (last k rounds − the k before)
-    and of (last k − first k) of the best response's per-round adversary return."""
-    late, total = [], []
-    for r in {(r["scenario"], r["method"], r["seed"]): r for r in brs}.values():
-        ret = r.get("br_returns") or []
+    """Over the best-response curves (:func:`_br_curves`) with at least 3k rounds: mean and 95 %
+    half-width of (last k rounds − the k before) and of (last k − first k) of the state adversaries'
+    per-round return, over all curves and per ``(scenario, team)`` (``"by"``)."""
+    late, total = defaultdict(list), defaultdict(list)
+    for scen, team, ret in _br_curves(brs):
         if len(ret) < 3 * k:
             continue
         last, before, first = (sum(x) / k for x in (ret[-k:], ret[-2 * k:-k], ret[:k]))
-        late.append(last - before)
-        total.append(last - first)
+        for key in (None, (scen, team)):
+            late[key].append(last - before)
+            total[key].append(last - first)
     if not late:
         return None
-    m, h = interval(late)
-    mt, ht = interval(total)
-    return {"n": len(late), "mean": m, "ci95": h, "total": mt, "total_ci95": ht}
+
+    def stats(key):
+        m, h = interval(late[key])
+        mt, ht = interval(total[key])
+        return {"n": len(late[key]), "mean": m, "ci95": h, "total": mt, "total_ci95": ht}
+
+    return {**stats(None), "by": {key: stats(key) for key in sorted(late, key=str) if key is not None}}
 
 
 def budget_study(out: Path) -> dict[str, Any] | None:
@@ -454,6 +482,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                              .read_text())
             br = rec["result"].get("best_response") or {}
             r["br_returns"] = br.get("adversary_returns")
+            r["br_group_returns"] = br.get("group_returns")
             r["br_episodes_per_round"] = (br.get("options") or {}).get("episodes_per_round")
             r["br_options"] = br.get("options") or {}
     rows = derived_rows(base_rows)
@@ -636,10 +665,21 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                   + ": the next `mgspa bench` run redoes them, and the worst-case rows above change with them."]
         late = _late_gain(brs)
         if late is not None:
-            L += ["", "Is the budget enough? The mean adversary return of the last 20 rounds minus that of the 20 "
-                  f"before, over the {late['n']} best-response runs: {_fmt(late['mean'], late['ci95'])} "
-                  f"(first 20 rounds to last 20: {_fmt(late['total'], late['total_ci95'])}). A late gain "
-                  "whose interval excludes 0 means the attack had not plateaued."]
+            L += ["", "Is the budget enough? The state adversaries' return (minus their team's reward, per episode, "
+                  "with their exploration noise) averaged over the last 20 training rounds, minus the same over "
+                  f"the 20 rounds before: over all {late['n']} curves {_fmt(late['mean'], late['ci95'])} (first 20 "
+                  f"rounds to last 20: {_fmt(late['total'], late['total_ci95'])}). A late gain whose interval "
+                  "lies above 0 means the attack had not plateaued. Per scenario and attacked team (one curve per "
+                  "best-response run; `all teams (sum)` where a record keeps only the sum over teams, which in "
+                  "a team game partly cancels):", "",
+                  "| scenario | team | curves | last 20 − 20 before | last 20 − first 20 |", "|---|---|---|---|---|"]
+            for (scen, team), g in late["by"].items():
+                L.append(f"| {scen} | {team} | {g['n']} | {_fmt(g['mean'], g['ci95'])} | "
+                         f"{_fmt(g['total'], g['total_ci95'])} |")
+            rising = [f"{scen}/{team}" for (scen, team), g in late["by"].items()
+                      if g["ci95"] is not None and g["mean"] - g["ci95"] > 0]
+            L += ["", "Still rising at the end of the budget, with 95 % confidence: "
+                  + (", ".join(rising) if rising else "none") + "."]
         study = budget_study(out)
         if study is not None:
             bs = study["budgets"]

@@ -312,8 +312,9 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
         logger: optional MCAP logger: one ``/attack/best_response`` record per round.
 
     Returns:
-        ``(adversaries, info)`` with ``info`` = episodes, rounds, stop reason ("plateau"/"budget") and
-        the per-round returns of the state adversaries.
+        ``(adversaries, info)`` with ``info`` = episodes, rounds, stop reason ("plateau"/"budget"), the
+        per-round return of all state adversaries together (``adversary_returns``, what the plateau rule
+        reads) and per group (``group_returns``: ``{group: [return per round]}``).
     """
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -361,6 +362,7 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
                           reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
                           auto_register_policy_transforms=False)
     returns: list[float] = []
+    group_returns: dict[str, list[float]] = {g: [] for g in groups}
     episodes = 0
     reason = "budget"
     try:
@@ -384,8 +386,13 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
                     tl.setLevel(level)
             n_ep = max(1, batch.numel() // cfg.max_steps)
             episodes += n_ep
-            team = sum(batch.get(("next", g, "reward")).squeeze(-1).mean(-1).sum() for g in groups)
-            returns.append(-float(team) / n_ep)
+            # Each group's state adversaries earn minus that group's reward (its mean over agents, summed
+            # over steps). Their sum drives the plateau rule; per group it is kept too, because in a team
+            # game the teams' rewards partly cancel in the sum (pp's collisions do entirely).
+            team = {g: batch.get(("next", g, "reward")).squeeze(-1).mean(-1).sum() for g in groups}
+            for g in groups:
+                group_returns[g].append(-float(team[g]) / n_ep)
+            returns.append(-float(sum(team.values())) / n_ep)
             if len(buffer) >= opts.batch_size:
                 with set_exploration_type(ExplorationType.DETERMINISTIC):
                     for _ in range(opts.updates_per_round):
@@ -413,6 +420,7 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
         for p in agents.parameters():
             p.requires_grad_(True)
     info = {"episodes": episodes, "rounds": len(returns), "stopped": reason, "adversary_returns": returns,
+            "group_returns": group_returns,
             "options": opts.to_dict()}
     return advs, info
 
