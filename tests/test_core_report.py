@@ -129,17 +129,21 @@ def test_best_response_budget_statistics():
     assert g["n"] == 2 and g["mean"] == pytest.approx(20.0) and g["total"] == pytest.approx(80.0)
     assert abs(_late_gain(flat)["mean"]) < 1e-9
     assert _late_gain([{**rising[0], "br_returns": [1.0] * 59}]) is None  # too short to compare windows
-    assert list(g["by"]) == [("cc", "all teams (sum)")]  # no per-group curves and no team rows: the sum
+    assert list(g["by"]) == [("cc", "all teams (sum)", 1000)]  # no per-group curves and no team rows: the sum
     # Per group where the record keeps them: pp's prey still rising, its predators flat.
     teams = {"br_group_returns": {"agent": [float(i) for i in range(100)], "adversary": [3.0] * 100},
              "br_returns": [3.0 + i for i in range(100)], "br_options": fixed}
     pp = [{"scenario": "pp", "method": "a", "seed": s, "team": t, **teams} for s in (0, 1) for t in ("all", "agent")]
     by = _late_gain(pp)["by"]
-    assert by[("pp", "agent")]["n"] == 2 and by[("pp", "agent")]["mean"] == pytest.approx(20.0)
-    assert by[("pp", "adversary")]["mean"] == pytest.approx(0.0) and _late_gain(pp)["n"] == 4
+    assert by[("pp", "agent", 1000)]["n"] == 2 and by[("pp", "agent", 1000)]["mean"] == pytest.approx(20.0)
+    assert by[("pp", "adversary", 1000)]["mean"] == pytest.approx(0.0) and _late_gain(pp)["n"] == 4
     # A one-team run without per-group curves: its sum is that team's curve.
     one = [{**rising[0], "team": t} for t in ("all", "agent")]
-    assert list(_late_gain(one)["by"]) == [("cc", "agent")]
+    assert list(_late_gain(one)["by"]) == [("cc", "agent", 1000)]
+    # Curves of another budget are kept apart: a short run says nothing of a longer one's plateau.
+    longer = {**fixed, "max_episodes": 4000}
+    mixed = _late_gain(rising + [{**flat[0], "method": "c", "br_options": longer}])["by"]
+    assert mixed[("cc", "all teams (sum)", 1000)]["n"] == 2 and mixed[("cc", "all teams (sum)", 4000)]["n"] == 1
     assert _br_rule(rising) == "a fixed budget of 1,000 episodes, 10 per round"
     assert "plateau rule" in _br_rule([{**rising[0], "br_options": {**fixed, "min_rounds": 10}}])
 

@@ -331,7 +331,7 @@ def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
         per = next((r.get("br_episodes_per_round") for r in rows if r.get("br_episodes_per_round")), None) or 10
         team_colors: dict[str, str] = {}
         for ax, scen in zip(axes[0], scens):
-            for _, team, ret in (c for c in curves if c[0] == scen):
+            for _, team, _, ret in (c for c in curves if c[0] == scen):
                 color = team_colors.setdefault(team, f"C{len(team_colors)}")
                 last = sum(ret[-5:]) / len(ret[-5:])
                 ax.plot([(i + 1) * per for i in range(len(ret))], [x - last for x in ret], lw=0.5, alpha=0.5,
@@ -370,35 +370,38 @@ def _br_rule(brs: Sequence[Mapping[str, Any]]) -> str:
     return "; ".join(sorted(rules)) or "options not recorded"
 
 
-def _br_curves(brs: Sequence[Mapping[str, Any]]) -> list[tuple[str, str, list[float]]]:
-    """``(scenario, team, per-round returns)`` of each best-response run's state adversaries: one curve
-    per group where the record keeps them per group (``br_group_returns``), else the one curve of all
-    groups together: in a one-team scenario that is the team's curve, else team ``"all teams (sum)"``."""
+def _br_curves(brs: Sequence[Mapping[str, Any]]) -> list[tuple[str, str, int | None, list[float]]]:
+    """``(scenario, team, budget, per-round returns)`` of each best-response run's state adversaries:
+    one curve per group where the record keeps them per group (``br_group_returns``), else the one curve
+    of all groups together: in a one-team scenario that is the team's curve, else team
+    ``"all teams (sum)"``. ``budget`` is the run's ``max_episodes`` (None where not recorded)."""
     teams: dict[tuple, set[str]] = defaultdict(set)
     for r in brs:
         if r.get("team") not in (None, "all"):
             teams[(r["scenario"], r["method"], r["seed"])].add(r["team"])
     curves = []
     for key, r in {(r["scenario"], r["method"], r["seed"]): r for r in brs}.items():
+        budget = (r.get("br_options") or {}).get("max_episodes")
         per_group = r.get("br_group_returns") or {}
         if per_group:
-            curves += [(r["scenario"], g, list(ret)) for g, ret in sorted(per_group.items())]
+            curves += [(r["scenario"], g, budget, list(ret)) for g, ret in sorted(per_group.items())]
         elif r.get("br_returns"):
             only = teams[key] if len(teams[key]) == 1 else {"all teams (sum)"}
-            curves.append((r["scenario"], next(iter(only)), list(r["br_returns"])))
+            curves.append((r["scenario"], next(iter(only)), budget, list(r["br_returns"])))
     return curves
 
 
 def _late_gain(brs: Sequence[Mapping[str, Any]], k: int = 20) -> dict[str, Any] | None:
     """Over the best-response curves (:func:`_br_curves`) with at least 3k rounds: mean and 95 %
     half-width of (last k rounds − the k before) and of (last k − first k) of the state adversaries'
-    per-round return, over all curves and per ``(scenario, team)`` (``"by"``)."""
+    per-round return, over all curves and per ``(scenario, team, budget)`` (``"by"``): a curve of a
+    smaller budget says nothing of the plateau at a larger one."""
     late, total = defaultdict(list), defaultdict(list)
-    for scen, team, ret in _br_curves(brs):
+    for scen, team, budget, ret in _br_curves(brs):
         if len(ret) < 3 * k:
             continue
         last, before, first = (sum(x) / k for x in (ret[-k:], ret[-2 * k:-k], ret[:k]))
-        for key in (None, (scen, team)):
+        for key in (None, (scen, team, budget)):
             late[key].append(last - before)
             total[key].append(last - first)
     if not late:
@@ -672,11 +675,13 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                   "lies above 0 means the attack had not plateaued. Per scenario and attacked team (one curve per "
                   "best-response run; `all teams (sum)` where a record keeps only the sum over teams, which in "
                   "a team game partly cancels):", "",
-                  "| scenario | team | curves | last 20 − 20 before | last 20 − first 20 |", "|---|---|---|---|---|"]
-            for (scen, team), g in late["by"].items():
-                L.append(f"| {scen} | {team} | {g['n']} | {_fmt(g['mean'], g['ci95'])} | "
-                         f"{_fmt(g['total'], g['total_ci95'])} |")
-            rising = [f"{scen}/{team}" for (scen, team), g in late["by"].items()
+                  "| scenario | team | budget (episodes) | curves | last 20 − 20 before | last 20 − first 20 |",
+                  "|---|---|---|---|---|---|"]
+            for (scen, team, budget), g in late["by"].items():
+                L.append(f"| {scen} | {team} | {f'{budget:,}' if budget else '–'} | {g['n']} | "
+                         f"{_fmt(g['mean'], g['ci95'])} | {_fmt(g['total'], g['total_ci95'])} |")
+            rising = [f"{scen}/{team} at {budget:,}" if budget else f"{scen}/{team}"
+                      for (scen, team, budget), g in late["by"].items()
                       if g["ci95"] is not None and g["mean"] - g["ci95"] > 0]
             L += ["", "Still rising at the end of the budget, with 95 % confidence: "
                   + (", ".join(rising) if rising else "none") + "."]
