@@ -63,9 +63,13 @@ def test_paired_difference_and_verdicts():
     m3 = paired_difference(idx, "cn", "rmaac-linear", "m3ddpg", "trained")
     assert _sign(m3) == 0  # the interval includes 0
     assert verdict({"cn": [1, 1]}, ["cn"]) == "reproduced"
-    assert verdict({"cn": [1, 0]}, ["cn"]) == "not reproduced"
-    assert verdict({"cn": [1, -1], "pd": [1, 1]}, ["cn", "pd"]) == "refuted"
+    assert verdict({"cn": [1, 0]}, ["cn"]) == "not reproduced (intervals include 0 in: cn)"
+    assert verdict({"cn": [1, -1], "pd": [1, 1]}, ["cn", "pd"]) == "refuted (against it: cn)"
     assert verdict({"cn": [1, None]}, ["cn"]).startswith("undecided")
+    # One counterexample refutes a claim while other scenarios are still open; without one it waits.
+    assert verdict({"cn": [-1, 0], "pd": [1, None]}, ["cn", "pd", "pp"]) == \
+        "refuted (against it: cn; not run yet: pp; fewer than two seeds: pd)"
+    assert verdict({"cn": [1, 0], "pd": [1, None]}, ["cn", "pd", "pp"]) == "undecided (scenarios not run yet: pp)"
     # Only the claimed scenarios decide: a contradiction elsewhere is reported, not a refutation.
     assert verdict({"cn": [1, 1], "ka": [-1, -1]}, ["cn"]) == "reproduced"
 

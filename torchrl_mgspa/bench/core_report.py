@@ -127,20 +127,30 @@ def _sign(d: Mapping[str, Any] | None) -> int | None:
 def verdict(signs_claimed: Mapping[str, Sequence[int | None]], claimed: Iterable[str]) -> str:
     """Turns, per scenario, the signs of RMAAC − each baseline into the claim's verdict.
 
-    ``signs_claimed``: scenario -> signs of the paired differences (one per baseline). A scenario
-    supports the claim when every sign is +1 (RMAAC above both baselines with 95 % confidence) and
-    contradicts it when some sign is −1. The claim is *reproduced* when every claimed scenario
-    supports it, *refuted* when some claimed scenario contradicts it, *not reproduced* otherwise
-    (the intervals include 0 somewhere), and *undecided* while some scenario has fewer than two seeds.
+    ``signs_claimed``: scenario -> signs of the paired differences (one per baseline); a claimed
+    scenario missing from it has not run yet. A scenario supports the claim when every sign is +1
+    (RMAAC above both baselines with 95 % confidence) and contradicts it when some sign is −1. The
+    claim is *refuted* as soon as some claimed scenario contradicts it (one counterexample is enough,
+    whatever the scenarios still open), *undecided* while some claimed scenario has not run or has
+    fewer than two seeds, *reproduced* when every claimed scenario supports it and *not reproduced*
+    otherwise (the intervals include 0 somewhere). The parenthesis names the scenarios behind it.
     """
     claimed = list(claimed)
-    if any(any(x is None for x in signs_claimed.get(s, [None])) for s in claimed):
-        return "undecided (fewer than two seeds in some claimed scenario)"
-    if any(-1 in signs_claimed[s] for s in claimed):
-        return "refuted"
+    not_run = [s for s in claimed if s not in signs_claimed]
+    few = [s for s in claimed if s in signs_claimed and any(x is None for x in signs_claimed[s])]
+    against = [s for s in claimed if -1 in signs_claimed.get(s, ())]
+    still_open = "; ".join(([f"not run yet: {', '.join(not_run)}"] if not_run else [])
+                           + ([f"fewer than two seeds: {', '.join(few)}"] if few else []))
+    if against:
+        return f"refuted (against it: {', '.join(against)}" + (f"; {still_open}" if still_open else "") + ")"
+    if not_run:
+        return f"undecided (scenarios not run yet: {', '.join(not_run)})"
+    if few:
+        return f"undecided (fewer than two seeds in some claimed scenario: {', '.join(few)})"
     if all(all(x == 1 for x in signs_claimed[s]) for s in claimed):
         return "reproduced"
-    return "not reproduced"
+    return "not reproduced (intervals include 0 in: " + ", ".join(
+        s for s in claimed if not all(x == 1 for x in signs_claimed[s])) + ")"
 
 
 def _fmt(mean: float | None, half: float | None, digits: int = 2) -> str:
@@ -603,8 +613,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
             signs[s] = [_sign(d) for d in ds]
             ev.append(f"{s}: {LABELS[rm]} − MA {_fmt(ds[0]['mean'], ds[0]['ci95']) if ds[0] else '–'}, "
                       f"{LABELS[rm]} − M3 {_fmt(ds[1]['mean'], ds[1]['ci95']) if ds[1] else '–'}")
-        missing = [s for s in claimed if s not in signs]
-        v = "undecided (scenarios not run yet: " + ", ".join(missing) + ")" if missing else verdict(signs, claimed)
+        v = verdict(signs, claimed)
         L += [f"**Verdict: {v}.** Paired differences (all agents): " + "; ".join(ev) + ".", ""]
     # variance
     L += ["### tab_test_var", "", "Paper: RMAAC's test rewards have the lowest variance under the optimal perturbation "
