@@ -249,3 +249,22 @@ def test_an_rmaac_finding_names_its_reward_under_its_own_training_perturbation(t
             f"untrained networks with 95 % confidence; under its own training perturbation (`trained`) − untrained "
             f"clean = {own[0]:.2f} ± {own[1]:.2f} (n=3)") in text
     assert "Better under its own perturbation than clean, with 95 % confidence: cn/RM1." in text
+
+
+def test_grid_pricing_uses_the_scenario_and_the_best_response_budget():
+    from torchrl_mgspa.bench.core_report import _job_kind, price_grid
+
+    br = {"name": "best-response"}
+    assert _job_kind("eval", "maddpg", br, {"max_episodes": 4000}) == "eval best-response (4,000 episodes)"
+    assert _job_kind("eval", "maddpg", {"name": "clean"}, None) == "eval clean"
+    assert _job_kind("train", "rmaac-linear@h4", None, None) == "train rmaac-linear@h"
+    costs = {("train rmaac-linear", "cn"): [100.0, 200.0], ("train rmaac-linear", "pp"): [1000.0],
+             ("eval best-response (4,000 episodes)", "cc"): [40.0]}
+    est, unknown = price_grid(costs, [
+        ("train rmaac-linear", "cn"),            # its scenario's mean: 150
+        ("train rmaac-linear", "ka"),            # not run in ka: the kind's mean anywhere, 1300 / 3
+        ("train rmaac-linear-qsa", "pp"),        # an ablation not run yet: RM1's training in pp, 1000
+        ("eval best-response (4,000 episodes)", "pp"),  # 40
+        ("eval best-response (8,000 episodes)", "pp"),  # never measured: left out
+    ])
+    assert est == pytest.approx(150 + 1300 / 3 + 1000 + 40) and unknown == 1

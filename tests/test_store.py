@@ -242,14 +242,16 @@ def test_replay_clean_compares_a_clones_rows_with_its_weights_and_writes_nothing
 def test_a_record_made_for_other_options_is_stale_and_rerun(tmp_path):
     """A best-response budget change makes the old rows stale: the report counts them, and the runner
     redoes exactly those jobs."""
-    from torchrl_mgspa.bench.core_report import stale_jobs
+    from torchrl_mgspa.bench.core_report import pending_jobs, stale_jobs
 
     out = tmp_path / "s"
     jobs = [j for j in _toy(out) if j.id in ("train__cn__maddpg__s0", "eval__cn__maddpg__s0__clean")]
+    assert [j.id for j in pending_jobs(out, jobs)] == [j.id for j in jobs]
     run_jobs(jobs, out, log=None)
-    assert stale_jobs(out, jobs, "clean") == []
+    assert stale_jobs(out, jobs, "clean") == [] and pending_jobs(out, jobs) == []
     changed = [j if j.kind == "train" else dataclasses.replace(j, episodes=j.episodes + 1) for j in jobs]
     assert [j.id for j in stale_jobs(out, changed, "clean")] == ["eval__cn__maddpg__s0__clean"]
+    assert [j.id for j in pending_jobs(out, changed)] == ["eval__cn__maddpg__s0__clean"]
     recs = run_jobs(changed, out, log=None)
     assert recs["eval__cn__maddpg__s0__clean"]["job"]["episodes"] == jobs[1].episodes + 1
-    assert stale_jobs(out, changed, "clean") == []
+    assert stale_jobs(out, changed, "clean") == [] and pending_jobs(out, changed) == []

@@ -233,6 +233,14 @@ def stale_jobs(out: Path, grid_jobs: Iterable[Any], condition: str) -> list[Any]
             and (rec := read_record(out, j.id)) is not None and rec.get("job") != j.to_dict()]
 
 
+def pending_jobs(out: Path, grid_jobs: Iterable[Any]) -> list[Any]:
+    """The grid's jobs the next ``mgspa bench`` run would do: no finished record of exactly that job
+    (the runner's skip test)."""
+    from torchrl_mgspa.bench.runner import _load_done
+
+    return [j for j in grid_jobs if _load_done(out, j) is None]
+
+
 # ------------------------------------------------------------------------------------------------ figures
 def _training_records(out: Path) -> list[dict[str, Any]]:
     recs = []
@@ -466,8 +474,22 @@ def budget_study(out: Path) -> dict[str, Any] | None:
     return {"budgets": budgets, "runs": dict(runs), "gains": gains}
 
 
-def _costs(out: Path) -> dict[str, list[float]]:
-    costs: dict[str, list[float]] = defaultdict(list)
+def _job_kind(kind: str, variant: str | None, condition: Mapping[str, Any] | None,
+              attack_options: Mapping[str, Any] | None) -> str:
+    """The cost table's kind of a job (of its record's ``job`` dict or a grid job's fields): a
+    best-response test is priced by its budget, which sets most of its cost."""
+    if kind == "train":
+        return f"train {variant.split('@')[0]}" + ("@h" if "@" in variant else "")
+    if kind == "ref":
+        return "ref"
+    name = condition["name"]
+    budget = (attack_options or {}).get("max_episodes")
+    return f"eval {name} ({budget:,} episodes)" if name == "best-response" and budget else f"eval {name}"
+
+
+def _costs(out: Path) -> dict[tuple[str, str], list[float]]:
+    """Wall times of the store's finished jobs per ``(job kind, scenario)``."""
+    costs: dict[tuple[str, str], list[float]] = defaultdict(list)
     for p in (out / "jobs").glob("*.json"):
         try:
             rec = json.loads(p.read_text())
@@ -476,11 +498,33 @@ def _costs(out: Path) -> dict[str, list[float]]:
         if rec.get("status") != "ok":
             continue
         job = rec["job"]
-        kind = job["kind"] if job["kind"] != "eval" else f"eval {job['condition']['name']}"
-        if job["kind"] == "train":
-            kind = f"train {job['variant'].split('@')[0]}" + ("@h" if "@" in job["variant"] else "")
-        costs[kind].append(float(rec.get("wall_s") or 0))
+        kind = _job_kind(job["kind"], job.get("variant"), job.get("condition"), job.get("attack_options"))
+        costs[(kind, job["scenario"])].append(float(rec.get("wall_s") or 0))
     return costs
+
+
+def price_grid(costs: Mapping[tuple[str, str], Sequence[float]], jobs: Iterable[tuple[str, str]]) -> tuple[float, int]:
+    """``(seconds, jobs left out)`` of ``jobs`` (``(kind, scenario)`` each), each priced at the mean of
+    its kind in its scenario (scenarios differ several-fold in cost), else of its kind anywhere, else
+    (an ablation's training not run yet) of RM1's training in that scenario or anywhere."""
+    def mean(xs):
+        return sum(xs) / len(xs)
+
+    by_kind: dict[str, list[float]] = defaultdict(list)
+    for (k, _), v in costs.items():
+        by_kind[k] += list(v)
+    est, unknown = 0.0, 0
+    for kind, scen in jobs:
+        for k in (kind, "train rmaac-linear") if kind.startswith("train ") else (kind,):
+            if costs.get((k, scen)):
+                est += mean(costs[(k, scen)])
+                break
+            if by_kind.get(k):
+                est += mean(by_kind[k])
+                break
+        else:
+            unknown += 1
+    return est, unknown
 
 
 def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str | Path, command: str,
@@ -514,10 +558,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
           f"{len(failures)} failed or skipped jobs. Package commit(s) of the results: "
           + ", ".join(f"`{c[:10]}`" for c in commits) + ".", ""]
     if grid_jobs is not None:
-        total = len(grid_jobs)
-        finished = sum(1 for j in grid_jobs if (out / "jobs" / f"{j.id}.json").is_file()
-                       and json.loads((out / "jobs" / f"{j.id}.json").read_text()).get("status") == "ok")
-        L += [f"Jobs of the core grid finished: {finished} of {total}.", ""]
+        total, pending = len(grid_jobs), len(pending_jobs(out, grid_jobs))
+        L += [f"Jobs of the core grid finished at its current options: {total - pending} of {total}.", ""]
     L += ["Protocol (Table tab_para): 10,000 training episodes of 25 steps, Adam lr 0.01 (state adversaries 0.005), "
           "γ 0.95, batch 1024, τ 0.01, 20 iteration steps per round, ε 0.5 (L∞), buffer 1e6, openai/maddpg's schedule "
           "(first round when the 25,600-frame warm-up ends, then one every 100 frames: 2,245 rounds). Every trained "
@@ -774,33 +816,27 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
           "side by side on this workplace's 2-core x86-64 CPU, beside other work):", "",
           "| job kind | jobs | mean s | total s |", "|---|---|---|---|"]
     costs = _costs(out)
-    for k in sorted(costs):
-        v = costs[k]
+    by_kind: dict[str, list[float]] = defaultdict(list)
+    for (k, _), v in costs.items():
+        by_kind[k] += v
+    for k in sorted(by_kind):
+        v = by_kind[k]
         L.append(f"| {k} | {len(v)} | {sum(v) / len(v):.0f} | {sum(v):.0f} |")
     L += [""]
     if grid_jobs is not None:
-        def kind_of(j) -> str:
-            if j.kind == "train":
-                return f"train {j.variant.split('@')[0]}" + ("@h" if "@" in j.variant else "")
-            return "ref" if j.kind == "ref" else f"eval {j.condition['name']}"
-
-        mean_cost = {k: sum(v) / len(v) for k, v in costs.items()}
-        fallback = {k: v for k, v in mean_cost.items()}
-        est, unknown = 0.0, 0
-        for j in grid_jobs:
-            k = kind_of(j)
-            c = fallback.get(k)
-            if c is None and k.startswith("train "):  # an ablation not run yet: priced as its base method
-                c = fallback.get("train rmaac-linear")
-            if c is None:
-                unknown += 1
-                continue
-            est += c
-        L += [f"The whole core grid ({len(grid_jobs)} jobs), priced at these means: **{est / 3600:.1f} core-hours** "
+        est, unknown = price_grid(costs, [(_job_kind(j.kind, j.variant, j.condition, j.attack_options), j.scenario)
+                                          for j in grid_jobs])
+        L += [f"The whole core grid ({len(grid_jobs)} jobs), each priced at the mean of its kind in its scenario "
+              f"(else of its kind): **{est / 3600:.1f} core-hours** "
               f"({unknown} jobs of kinds not measured yet left out): {est / 3600 / 2:.1f} h on this 2-core machine, "
               f"{est / 3600 / 16:.1f} h on 16 Ray workers, {est / 3600 / 64:.1f} h on 64 (each job is one core). "
               "These are wall times of jobs that shared the 2 cores with other work (the load changed from "
-              "session to session), so they overstate a job alone; docs/performance.md times runs alone.", ""]
+              "session to session), so they overstate a job alone; docs/performance.md times runs alone."]
+        left = pending_jobs(out, grid_jobs)
+        est_left, _ = price_grid(costs, [(_job_kind(j.kind, j.variant, j.condition, j.attack_options), j.scenario)
+                                         for j in left])
+        L += ["", f"Left to run ({len(left)} jobs, the stale best-response rows included): about "
+              f"**{est_left / 3600:.1f} core-hours**, {est_left / 3600 / 2:.1f} h with two workers.", ""]
     if failures:
         L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]
     text = "\n".join(L)
