@@ -268,3 +268,32 @@ def test_grid_pricing_uses_the_scenario_and_the_best_response_budget():
         ("eval best-response (8,000 episodes)", "pp"),  # never measured: left out
     ])
     assert est == pytest.approx(150 + 1300 / 3 + 1000 + 40) and unknown == 1
+
+
+def test_constant_shift_section_pairs_rewards_by_seed_and_names_constant_adversaries(tmp_path):
+    from torchrl_mgspa.bench.core_report import constant_shift_section
+
+    def row(method, cond, seed, spread, clean, under_b, under_mean_b):
+        return {"scenario": "cn", "method": method, "seed": seed, "condition": cond,
+                "b": {"agent": {"sign_constancy": 1.0 - spread, "spread_over_eps": spread}},
+                "teams": {"agent": {"clean": clean, "under_b": under_b, "under_mean_b": under_mean_b,
+                                    "store_row": under_b}}}
+
+    assert constant_shift_section(tmp_path) == []
+    (tmp_path / "const_shift").mkdir()
+    rows = [row("rmaac-linear", "trained", 0, 0.0, -20.0, -18.0, -18.5),
+            row("rmaac-linear", "trained", 1, 0.5, -21.0, -20.0, -20.0),
+            row("maddpg", "trained", 0, 0.0, -16.0, -22.0, -19.0)]
+    (tmp_path / "const_shift" / "a.json").write_text(json.dumps({"rows": rows}))
+    text = "\n".join(constant_shift_section(tmp_path))
+    # RM1 over its two seeds: under b − clean = 2 and 1, under b̄ − b = −0.5 and 0.
+    lo, hi = interval([2.0, 1.0]), interval([-0.5, 0.0])
+    assert f"| cn | RM1 | agent | 2 | 0.75 | 0.25 | {lo[0]:.2f} ± {lo[1]:.2f} |" in text
+    assert f"| {hi[0]:.2f} ± {hi[1]:.2f} |" in text
+    assert "| cn | MA | agent | 1 | 1.00 | 0.00 | -6.00 | -3.00 | 3.00 |" in text
+    # MA's seed-0 row met RM1 seed 0's state adversaries: one constant adversary, named once, as RM1's.
+    assert text.count("cn RM1 s0 (group agent)") == 1 and "MA s0 (group" not in text
+    # A later record replaces the same run's row.
+    (tmp_path / "const_shift" / "b.json").write_text(json.dumps({"rows": [row("maddpg", "trained", 0, 0.0, -16.0,
+                                                                              -22.0, -22.0)]}))
+    assert "| cn | MA | agent | 1 | 1.00 | 0.00 | -6.00 | -6.00 | 0.00 |" in "\n".join(constant_shift_section(tmp_path))

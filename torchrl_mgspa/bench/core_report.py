@@ -223,6 +223,58 @@ def own_attack_section(idx, scenarios: Sequence[str], methods: Sequence[str]) ->
             + (", ".join(above) if above else "none") + ".", ""]
 
 
+def constant_shift_section(out: Path) -> list[str]:
+    """The records of ``benchmarks/const_shift.py`` in the store's ``const_shift/`` folder (a later file's
+    row replaces an earlier one of the same run): how state-dependent the trained state adversaries'
+    b is, and each policy's reward under b and under its mean b̄, paired by seed."""
+    runs: dict[tuple, dict] = {}
+    for path in sorted((out / "const_shift").glob("*.json")):
+        for r in json.loads(path.read_text())["rows"]:
+            runs[(r["scenario"], r["method"], int(r["seed"]))] = r
+    if not runs:
+        return []
+    cells: dict[tuple, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    constant, worst_check = set(), 0.0
+    order = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg")
+    for (scen, method, seed), r in sorted(runs.items(), key=lambda kv: (
+            CORE_SCENARIOS.index(kv[0][0]) if kv[0][0] in CORE_SCENARIOS else 99,
+            order.index(kv[0][1]) if kv[0][1] in order else 99, kv[0][2])):
+        owner = "rmaac-gaussian" if r["condition"] == "trained-f2" else "rmaac-linear"  # whose state adversaries
+        for g, t in r["teams"].items():
+            b = r["b"][g]
+            c = cells[(scen, method, g)]
+            c["sign"].append(b["sign_constancy"])
+            c["spread"].append(b["spread_over_eps"])
+            c["b"].append(t["under_b"] - t["clean"])
+            c["mean_b"].append(t["under_mean_b"] - t["clean"])
+            c["gap"].append(t["under_mean_b"] - t["under_b"])
+            worst_check = max(worst_check, abs(t["under_b"] - t["store_row"]))
+            if b["spread_over_eps"] < 0.01:
+                constant.add((scen, LABELS[owner], seed, g))
+    lines = ["### Is the trained perturbation a constant shift?", "",
+             "`benchmarks/const_shift.py` (records in the store's `const_shift/`) reruns each run's test under the "
+             "state adversaries it meets in the grid (RM1: its own, f1; RM2: its own, f2; MA: the same seed's RM1), "
+             "recording every b, and again with each state adversary's b replaced by its mean b̄ over those states "
+             "(per agent and coordinate; every group's at once). Sign constancy: the mean over coordinates of "
+             "|mean sign of b| over states (1: one sign everywhere); spread: b's standard deviation over states / ε. "
+             "Rewards are paired by seed (mean ± 95 % over seeds); where `b̄ − b` includes 0 the state-independent "
+             f"part of the attack does what the whole attack does. The pass under b equals the store's row in "
+             f"every record (largest difference {worst_check:.2g}).", "",
+             "| scenario | method | team | seeds | sign constancy | spread / ε | under b − clean | under b̄ − clean "
+             "| b̄ − b |", "|---|---|---|---|---|---|---|---|---|"]
+    for (scen, method, g), c in cells.items():
+        n = len(c["b"])
+        lines.append(f"| {scen} | {LABELS.get(method, method)} | {g} | {n} | {sum(c['sign']) / n:.2f} | "
+                     f"{sum(c['spread']) / n:.2f} | {_fmt(*interval(c['b']))} | {_fmt(*interval(c['mean_b']))} | "
+                     f"{_fmt(*interval(c['gap']))} |")
+    lines += ["", "Trained state adversaries whose b does not depend on the state at all (spread below 1 % of ε: "
+              "one fixed vector in every state), by the run they belong to: "
+              + (", ".join(f"{sc} {m} s{sd} (group {g})" for sc, m, sd, g in sorted(
+                  constant, key=lambda c: (CORE_SCENARIOS.index(c[0]) if c[0] in CORE_SCENARIOS else 99, c[1:])))
+                 if constant else "none") + ".", ""]
+    return lines
+
+
 def stale_jobs(out: Path, grid_jobs: Iterable[Any], condition: str) -> list[Any]:
     """The grid's jobs of test ``condition`` whose finished record in the store was made for another job
     of the same id (other options, e.g. another best-response budget): the runner's skip test fails for
@@ -641,6 +693,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               "game the all-agents curve mixes two teams that learn against each other (see the per-team check "
               "above).", "", f"![learning curves]({rel['learning curves']})", ""]
     L += own_attack_section(idx, scen, methods)
+    L += constant_shift_section(out)
 
     # ---- the paper's claims
     L += ["## The paper's claims, one verdict each", ""]
