@@ -7,7 +7,8 @@ why some RMAAC policies do better under their own state adversaries than clean.
 
 For each RMAAC run of the store (RM1 with f1, s + b; RM2 with f2, s + N(b, σ²I)), and for MADDPG under
 the same seed's RM1 state adversaries (the paper's way of attacking a baseline), this runs the grid's
-own test of that condition (`evaluate`, 400 episodes, 50 side by side, test seed 10,000 + seed) twice:
+own test of that condition (`evaluate` with the arguments of the store's record: 400 episodes, 50 side
+by side, test seed 10,000 + seed, in the core grid) twice:
 1. as the grid runs it, recording every b the state adversaries produce (the result must equal the
    store's row: the harness is the grid's);
 2. with each state adversary's b replaced by its mean b̄ over the states of pass 1 (per agent and
@@ -36,24 +37,27 @@ from torchrl_mgspa.evaluation import evaluate
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.training import TrainConfig
 
-#: method -> (the grid's condition, evaluate's attack, whose state adversaries: None = the run's own)
-CONDITION = {"rmaac-linear": ("trained", "trained", None), "rmaac-gaussian": ("trained-f2", "trained-gaussian", None),
-             "maddpg": ("trained", "trained", "rmaac-linear")}
+#: method -> the grid's test condition whose state adversaries it meets (MADDPG: the same seed's RM1's)
+CONDITION = {"rmaac-linear": "trained", "rmaac-gaussian": "trained-f2", "maddpg": "trained"}
 
 
-def _store_row(store: Path, scen: str, method: str, seed: int, cond: str) -> dict:
-    rec = json.loads((store / "jobs" / f"eval__{scen}__{method}__s{seed}__{cond}.json").read_text())
-    return {g: t["mean_reward"] for g, t in rec["result"]["teams"].items()}
+def _record(store: Path, scen: str, method: str, seed: int, cond: str) -> dict:
+    return json.loads((store / "jobs" / f"eval__{scen}__{method}__s{seed}__{cond}.json").read_text())
 
 
 def probe(store: Path, scen: str, method: str, seed: int) -> dict:
-    cond, attack, attacker = CONDITION[method]
+    cond = CONDITION[method]
     run = store / "weights" / scen / f"{method}-s{seed}"
     cfg = TrainConfig.from_json(run / "config.json")
     if cfg.norm != "linf":
         raise SystemExit(f"{run}: norm {cfg.norm!r}; this probe reads b against an L-infinity box")
-    kwargs = dict(attack=attack, episodes=400, seed=10_000 + seed, num_envs=50,
-                  adversary_from=store / "weights" / scen / f"{attacker}-s{seed}" if attacker else None)
+    rec = _record(store, scen, method, seed, cond)
+    job = rec["job"]
+    # The grid's own test of that condition, from its record (runner._eval's arguments).
+    kwargs = dict(attack=job["condition"]["attack"], epsilon=job["condition"].get("epsilon"),
+                  sigma=job["condition"].get("sigma"), episodes=job["episodes"], seed=10_000 + seed,
+                  num_envs=job["eval_envs"],
+                  adversary_from=store / job["adversary_from"] if job.get("adversary_from") else None)
     seen: dict[str, list[torch.Tensor]] = {}
     original = StateAdversary.perturbation
 
@@ -86,7 +90,8 @@ def probe(store: Path, scen: str, method: str, seed: int) -> dict:
         under_mean = evaluate(run, **kwargs)
     finally:
         StateAdversary.perturbation = original
-    clean, stored = _store_row(store, scen, method, seed, "clean"), _store_row(store, scen, method, seed, cond)
+    clean = {g: t["mean_reward"] for g, t in _record(store, scen, method, seed, "clean")["result"]["teams"].items()}
+    stored = {g: t["mean_reward"] for g, t in rec["result"]["teams"].items()}
     teams = {}
     for g in under_b["teams"]:
         teams[g] = {"clean": clean[g], "under_b": under_b["teams"][g]["mean_reward"],
@@ -111,7 +116,8 @@ def main() -> None:
         for method in CONDITION:
             for w in sorted((store / "weights" / scen).glob(f"{method}-s*")):
                 seed = int(w.name.rsplit("-s", 1)[1])
-                if not (store / "jobs" / f"eval__{scen}__{method}__s{seed}__clean.json").is_file():
+                if not all((store / "jobs" / f"eval__{scen}__{method}__s{seed}__{c}.json").is_file()
+                           for c in ("clean", CONDITION[method])):
                     continue
                 r = probe(store, scen, method, seed)
                 rows.append(r)
