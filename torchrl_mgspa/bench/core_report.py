@@ -211,7 +211,8 @@ def own_attack_section(idx, scenarios: Sequence[str], methods: Sequence[str]) ->
         return []
     return ["### Are RMAAC's agents tuned to their own state adversaries?", "",
             "RMAAC trains its agents only on perturbed observations s + b, and its state adversaries saturate "
-            "(|b| close to ε, most signs kept from one probe to the next: diagnostics below), so a clean "
+            "(|b| close to ε, most signs kept from one probe to the next: diagnostics below; how much b depends on "
+            "the state: next section), so a clean "
             "observation lies off the agents' training distribution. "
             "Cells: the test reward under the method's own training perturbation (RM1: `trained`; RM2: `trained-f2`) "
             "minus its clean test reward, paired by seed. MA and M3 trained clean; their column is `trained` (the "
