@@ -117,6 +117,10 @@ def test_report_from_a_synthetic_store(tmp_path):
     # RM1 is above both baselines under its own attack in cn (the only scenario run): not every claimed
     # scenario has run, so the f1 claim stays undecided and says which are missing.
     assert "**Verdict: undecided (scenarios not run yet: cc, pd, pp)" in text
+    # The summary near the top repeats each verdict, as its section worked it out.
+    summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
+    assert "- fig_test_mean (f1): **undecided (scenarios not run yet: cc, pd, pp)**." in summary
+    assert text.index("## Summary") < text.index("## Do the methods learn?")
     assert "| cn | -17.95 ± 0.12 (n=3; Δ untrained 6.15 ± 0.37)" in text
     assert "Findings" not in text  # every method beats the untrained networks here
 

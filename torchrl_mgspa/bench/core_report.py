@@ -627,6 +627,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
           "scenario (teams weighted by agent count). A cell is mean ± 95 % Student-t half-width over seeds (n = "
           "seeds); comparisons are paired by seed and count as a difference only when the paired 95 % interval "
           "excludes 0.", ""]
+    summary_at, summary = len(L), []  # the summary goes here once the sections below have computed it
 
     # ---- learning: each method against the references
     L += ["## Do the methods learn? Clean test reward beside the references", "",
@@ -710,6 +711,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
             ev.append(f"{s}: {LABELS[rm]} − MA {_fmt(ds[0]['mean'], ds[0]['ci95']) if ds[0] else '–'}, "
                       f"{LABELS[rm]} − M3 {_fmt(ds[1]['mean'], ds[1]['ci95']) if ds[1] else '–'}")
         v = verdict(signs, claimed)
+        summary.append(f"- {cid}: **{v}**.")
         L += [f"**Verdict: {v}.** Paired differences (all agents): " + "; ".join(ev) + ".", ""]
     # variance
     L += ["### tab_test_var", "", "Paper: RMAAC's test rewards have the lowest variance under the optimal perturbation "
@@ -729,6 +731,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     und = sum(1 for _, _, sg in low if None in sg)
     L += [f"**Verdict:** RM1's variance under `trained` is below both baselines' with 95 % confidence in {sup} of "
           f"{len(low)} scenario-teams, above some baseline's in {con}, undecided (one seed) in {und}.", ""]
+    summary.append(f"- tab_test_var: RM1's variance under `trained` lowest with 95 % confidence in {sup} of {len(low)} "
+                   f"scenario-teams, above some baseline's in {con}, one seed in {und}.")
     # history
     L += ["### tab_hisotry", "", "Paper: history-dependent RM1 (h = 4) beats Markov RM1 in all five scenarios "
           "(each under its own state adversaries).", ""]
@@ -737,14 +741,18 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += _table(idx, scen, ["rmaac-linear", *hist], ["clean", "trained"]) + [""]
         signs = {s: [_sign(paired_difference(idx, s, hist[0], "rmaac-linear", "trained"))] for s in scen
                  if (s, hist[0], "trained", "all") in idx}
-        L += [f"**Verdict: {verdict(signs, CORE_SCENARIOS) if len(signs) == 5 else 'undecided (not run yet in every scenario)'}.**", ""]
+        v = verdict(signs, CORE_SCENARIOS) if len(signs) == 5 else "undecided (not run yet in every scenario)"
+        L += [f"**Verdict: {v}.**", ""]
     else:
+        v = "undecided (the h = 4 runs come after seeds 0-2 of every core cell and have not run yet)"
         L += ["**Verdict: undecided** — the h = 4 runs come after seeds 0-2 of every core cell and have not run yet.", ""]
+    summary.append(f"- tab_hisotry: **{v}**.")
 
     # ---- worst case
     L += ["## Worst case: the lowest of best response, critic and MAD attacks", ""]
     L += _table(idx, scen, methods + [m for m in ("rmaac-linear-qsa",) if any(k[1] == m for k in idx)],
                 ["trained", "worst-case"]) + [""]
+    worst_ranks: list[str] = []
     L += ["Ranking by mean worst-case reward (all agents), beside the paper's ranking under its optimal perturbation "
           "(RMAAC first in every scenario but keep-away under f1):", ""]
     for s in scen:
@@ -752,6 +760,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                          if _cell(idx, s, m, "worst-case")[0] is not None), reverse=True)
         if ranked:
             L.append(f"- {s}: " + " > ".join(f"{LABELS.get(m, m)} ({v:.2f})" for v, m in ranked))
+            worst_ranks.append(f"{s} " + ", ".join(f"{LABELS[m]} {i + 1}" for i, (_, m) in enumerate(ranked)
+                                                   if m.startswith("rmaac")) + f" of {len(ranked)}")
     attacks = defaultdict(int)
     for r in rows:
         if r["condition"] == "worst-case" and r["team"] == "all":
@@ -893,6 +903,13 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               f"**{est_left / 3600:.1f} core-hours**, {est_left / 3600 / 2:.1f} h with two workers.", ""]
     if failures:
         L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]
+    if worst_ranks:
+        summary.append("- Worst case (the lowest of three attacks), RMAAC's place by mean reward, all agents (means "
+                       "only; the section gives the intervals): " + "; ".join(worst_ranks) + ".")
+    summary.append(f"- Learning check: {len(flags)} finding(s) (listed under \"Do the methods learn?\").")
+    L[summary_at:summary_at] = ["## Summary", "", "Each line is worked out in its section below, from the same "
+                                "store; a verdict with a scenario still open can change as seeds finish.", "",
+                                *summary, ""]
     text = "\n".join(L)
     md_path.parent.mkdir(parents=True, exist_ok=True)
     md_path.write_text(text)
