@@ -301,3 +301,11 @@ def test_constant_shift_section_pairs_rewards_by_seed_and_names_constant_adversa
     (tmp_path / "const_shift" / "b.json").write_text(json.dumps({"rows": [row("maddpg", "trained", 0, 0.0, -16.0,
                                                                               -22.0, -22.0)]}))
     assert "| cn | MA | agent | 1 | 1.00 | 0.00 | -6.00 | -6.00 | 0.00 |" in "\n".join(constant_shift_section(tmp_path))
+
+
+def test_a_finding_says_whether_it_is_below_or_only_not_above_the_untrained_networks():
+    from torchrl_mgspa.bench.core_report import _not_above
+
+    assert "**below** the untrained networks" in _not_above({"mean": -6.54, "ci95": 3.78, "n": 2})
+    assert "not above the untrained networks" in _not_above({"mean": 0.83, "ci95": 27.07, "n": 2})
+    assert "no interval" in _not_above({"mean": -6.0, "ci95": None, "n": 1})

@@ -162,6 +162,7 @@ def _fmt(mean: float | None, half: float | None, digits: int = 2) -> str:
 def _not_above(d: Mapping[str, Any]) -> str:
     """A finding's tail: the paired difference to the untrained networks and why it is one."""
     why = "fewer than two seeds, no interval" if d["ci95"] is None else \
+        "**below** the untrained networks with 95 % confidence" if d["mean"] + d["ci95"] < 0 else \
         "not above the untrained networks with 95 % confidence"
     return f"{_fmt(d['mean'], d['ci95'])} over {d['n']} seed(s): {why}"
 
