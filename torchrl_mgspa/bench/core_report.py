@@ -259,8 +259,8 @@ def constant_shift_section(out: Path) -> list[str]:
              "recording every b, and again with each state adversary's b replaced by its mean b̄ over those states "
              "(per agent and coordinate; every group's at once). Sign constancy: the mean over coordinates of "
              "|mean sign of b| over states (1: one sign everywhere); spread: b's standard deviation over states / ε. "
-             "Rewards are paired by seed (mean ± 95 % over seeds); where `b̄ − b` includes 0 the state-independent "
-             f"part of the attack does what the whole attack does. The pass under b equals the store's row in "
+             "Rewards are paired by seed (mean ± 95 % over seeds); where the interval of `b̄ − b` includes 0, the "
+             "fixed part of the attack cannot be told apart from the whole attack at these seeds. The pass under b equals the store's row in "
              f"every record (largest difference {worst_check:.2g}).", "",
              "| scenario | method | team | seeds | sign constancy | spread / ε | under b − clean | under b̄ − clean "
              "| b̄ − b |", "|---|---|---|---|---|---|---|---|---|"]
