@@ -33,6 +33,8 @@ from pathlib import Path
 
 import torch
 
+from torchrl_mgspa.bench.grid import Job
+from torchrl_mgspa.bench.runner import eval_arguments
 from torchrl_mgspa.evaluation import evaluate
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.training import TrainConfig
@@ -47,17 +49,12 @@ def _record(store: Path, scen: str, method: str, seed: int, cond: str) -> dict:
 
 def probe(store: Path, scen: str, method: str, seed: int) -> dict:
     cond = CONDITION[method]
-    run = store / "weights" / scen / f"{method}-s{seed}"
+    rec = _record(store, scen, method, seed, cond)
+    # The grid's own test of that condition, with the arguments the runner gave it.
+    run, kwargs = eval_arguments(Job.from_dict(rec["job"]), store)
     cfg = TrainConfig.from_json(run / "config.json")
     if cfg.norm != "linf":
         raise SystemExit(f"{run}: norm {cfg.norm!r}; this probe reads b against an L-infinity box")
-    rec = _record(store, scen, method, seed, cond)
-    job = rec["job"]
-    # The grid's own test of that condition, from its record (runner._eval's arguments).
-    kwargs = dict(attack=job["condition"]["attack"], epsilon=job["condition"].get("epsilon"),
-                  sigma=job["condition"].get("sigma"), episodes=job["episodes"], seed=10_000 + seed,
-                  num_envs=job["eval_envs"],
-                  adversary_from=store / job["adversary_from"] if job.get("adversary_from") else None)
     seen: dict[str, list[torch.Tensor]] = {}
     original = StateAdversary.perturbation
 

@@ -225,6 +225,11 @@ def own_attack_section(idx, scenarios: Sequence[str], methods: Sequence[str]) ->
             + (", ".join(above) if above else "none") + ".", ""]
 
 
+def _scenario_rank(scenario: str) -> int:
+    """Sort key: the core scenarios in their table order, any other after them."""
+    return CORE_SCENARIOS.index(scenario) if scenario in CORE_SCENARIOS else len(CORE_SCENARIOS)
+
+
 def constant_shift_section(out: Path) -> list[str]:
     """The records of ``benchmarks/const_shift.py`` in the store's ``const_shift/`` folder (a later file's
     row replaces an earlier one of the same run): how state-dependent the trained state adversaries'
@@ -239,8 +244,7 @@ def constant_shift_section(out: Path) -> list[str]:
     constant, worst_check = set(), 0.0
     order = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg")
     for (scen, method, seed), r in sorted(runs.items(), key=lambda kv: (
-            CORE_SCENARIOS.index(kv[0][0]) if kv[0][0] in CORE_SCENARIOS else 99,
-            order.index(kv[0][1]) if kv[0][1] in order else 99, kv[0][2])):
+            _scenario_rank(kv[0][0]), order.index(kv[0][1]) if kv[0][1] in order else len(order), kv[0][2])):
         owner = "rmaac-gaussian" if r["condition"] == "trained-f2" else "rmaac-linear"  # whose state adversaries
         for g, t in r["teams"].items():
             b = r["b"][g]
@@ -272,7 +276,7 @@ def constant_shift_section(out: Path) -> list[str]:
     lines += ["", "Trained state adversaries whose b does not depend on the state at all (spread below 1 % of ε: "
               "one fixed vector in every state), by the run they belong to: "
               + (", ".join(f"{sc} {m} s{sd} (group {g})" for sc, m, sd, g in sorted(
-                  constant, key=lambda c: (CORE_SCENARIOS.index(c[0]) if c[0] in CORE_SCENARIOS else 99, c[1:])))
+                  constant, key=lambda c: (_scenario_rank(c[0]), c[1:])))
                  if constant else "none") + ".", ""]
     return lines
 
@@ -557,6 +561,14 @@ def _costs(out: Path) -> dict[tuple[str, str], list[float]]:
     return costs
 
 
+def _by_kind(costs: Mapping[tuple[str, str], Sequence[float]]) -> dict[str, list[float]]:
+    """The wall times of :func:`_costs` per job kind, every scenario together."""
+    by_kind: dict[str, list[float]] = defaultdict(list)
+    for (k, _), v in costs.items():
+        by_kind[k] += list(v)
+    return by_kind
+
+
 def price_grid(costs: Mapping[tuple[str, str], Sequence[float]], jobs: Iterable[tuple[str, str]]) -> tuple[float, int]:
     """``(seconds, jobs left out)`` of ``jobs`` (``(kind, scenario)`` each), each priced at the mean of
     its kind in its scenario (scenarios differ several-fold in cost), else of its kind anywhere, else
@@ -564,9 +576,7 @@ def price_grid(costs: Mapping[tuple[str, str], Sequence[float]], jobs: Iterable[
     def mean(xs):
         return sum(xs) / len(xs)
 
-    by_kind: dict[str, list[float]] = defaultdict(list)
-    for (k, _), v in costs.items():
-        by_kind[k] += list(v)
+    by_kind = _by_kind(costs)
     est, unknown = 0.0, 0
     for kind, scen in jobs:
         for k in (kind, "train rmaac-linear") if kind.startswith("train ") else (kind,):
@@ -611,9 +621,11 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     L += [f"State of the grid: {n_train} training runs finished; {len(base_rows)} test rows; "
           f"{len(failures)} failed or skipped jobs. Package commit(s) of the results: "
           + ", ".join(f"`{c[:10]}`" for c in commits) + ".", ""]
+    # The jobs the next run would do, read once: the finished count, the stale rows and the cost left.
+    pending = pending_jobs(out, grid_jobs) if grid_jobs is not None else []
     if grid_jobs is not None:
-        total, pending = len(grid_jobs), len(pending_jobs(out, grid_jobs))
-        L += [f"Jobs of the core grid finished at its current options: {total - pending} of {total}.", ""]
+        L += [f"Jobs of the core grid finished at its current options: {len(grid_jobs) - len(pending)} of "
+              f"{len(grid_jobs)}.", ""]
     L += ["Protocol (Table tab_para): 10,000 training episodes of 25 steps, Adam lr 0.01 (state adversaries 0.005), "
           "γ 0.95, batch 1024, τ 0.01, 20 iteration steps per round, ε 0.5 (L∞), buffer 1e6, openai/maddpg's schedule "
           "(first round when the 25,600-frame warm-up ends, then one every 100 frames: 2,245 rounds). Every trained "
@@ -776,7 +788,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     if stops:
         L += ["", "Best response's budget: " + ", ".join(f"stopped by {k}: {v}" for k, v in stops.items())
               + " (" + _br_rule(brs) + ")."]
-        stale = stale_jobs(out, grid_jobs or [], "best-response")
+        stale = stale_jobs(out, pending, "best-response")  # a stale job is a pending one
         if stale:
             budget = (stale[0].attack_options or {}).get("max_episodes")
             L += ["", f"**{len(stale)} of these best-response rows were made with other options than the grid's "
@@ -881,26 +893,24 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
           "side by side on this workplace's 2-core x86-64 CPU, beside other work):", "",
           "| job kind | jobs | mean s | total s |", "|---|---|---|---|"]
     costs = _costs(out)
-    by_kind: dict[str, list[float]] = defaultdict(list)
-    for (k, _), v in costs.items():
-        by_kind[k] += v
+    by_kind = _by_kind(costs)
     for k in sorted(by_kind):
         v = by_kind[k]
         L.append(f"| {k} | {len(v)} | {sum(v) / len(v):.0f} | {sum(v):.0f} |")
     L += [""]
     if grid_jobs is not None:
-        est, unknown = price_grid(costs, [(_job_kind(j.kind, j.variant, j.condition, j.attack_options), j.scenario)
-                                          for j in grid_jobs])
+        def kinds(jobs):
+            return [(_job_kind(j.kind, j.variant, j.condition, j.attack_options), j.scenario) for j in jobs]
+
+        est, unknown = price_grid(costs, kinds(grid_jobs))
         L += [f"The whole core grid ({len(grid_jobs)} jobs), each priced at the mean of its kind in its scenario "
               f"(else of its kind): **{est / 3600:.1f} core-hours** "
               f"({unknown} jobs of kinds not measured yet left out): {est / 3600 / 2:.1f} h on this 2-core machine, "
               f"{est / 3600 / 16:.1f} h on 16 Ray workers, {est / 3600 / 64:.1f} h on 64 (each job is one core). "
               "These are wall times of jobs that shared the 2 cores with other work (the load changed from "
               "session to session), so they overstate a job alone; docs/performance.md times runs alone."]
-        left = pending_jobs(out, grid_jobs)
-        est_left, _ = price_grid(costs, [(_job_kind(j.kind, j.variant, j.condition, j.attack_options), j.scenario)
-                                         for j in left])
-        L += ["", f"Left to run ({len(left)} jobs, the stale best-response rows included): about "
+        est_left, _ = price_grid(costs, kinds(pending))
+        L += ["", f"Left to run ({len(pending)} jobs, the stale best-response rows included): about "
               f"**{est_left / 3600:.1f} core-hours**, {est_left / 3600 / 2:.1f} h with two workers.", ""]
     if failures:
         L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]

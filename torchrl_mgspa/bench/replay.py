@@ -31,6 +31,8 @@ def replay_clean_rows(out_dir: str | Path, *, job_ids: Iterable[str] | None = No
     """Runs every finished clean test of the store at ``out_dir`` again (those among ``job_ids`` when
     given) and returns one entry per (test, team): ``id``, ``team``, ``stored``, ``replayed``,
     ``se`` (the stored row's standard error) and ``agrees`` (``|replayed - stored| <= se``)."""
+    from torchrl_mgspa.bench.grid import Job
+    from torchrl_mgspa.bench.runner import eval_arguments
     from torchrl_mgspa.evaluation import evaluate
 
     out = Path(out_dir)
@@ -39,8 +41,8 @@ def replay_clean_rows(out_dir: str | Path, *, job_ids: Iterable[str] | None = No
     rows = []
     for rec in _clean_records(out, job_ids):
         job = rec["job"]
-        res = evaluate(out / (job.get("weights") or job["run_dir"]), attack="none", episodes=job["episodes"],
-                       seed=10_000 + job["seed"], num_envs=job.get("eval_envs", 1))
+        run, kwargs = eval_arguments(Job.from_dict(job), out)  # the runner's own call, without its log
+        res = evaluate(run, **kwargs)
         for team, stored in sorted(rec["result"]["teams"].items()):
             se = math.sqrt(stored["var_reward"] / job["episodes"])
             got = res["teams"][team]["mean_reward"]

@@ -26,7 +26,7 @@ from typing import Any
 
 from torchrl_mgspa.bench.grid import Job
 
-__all__ = ["BACKENDS", "job_file", "package_commit", "read_record", "run_job", "run_jobs", "versions"]
+__all__ = ["BACKENDS", "eval_arguments", "job_file", "package_commit", "read_record", "run_job", "run_jobs", "versions"]
 
 BACKENDS = ("local", "ray")
 
@@ -109,19 +109,26 @@ def _train(job: Job, out: Path) -> dict[str, Any]:
     return result
 
 
+def eval_arguments(job: Job, out: str | Path) -> tuple[Path, dict[str, Any]]:
+    """``(run, kwargs)`` of an eval job's :func:`~torchrl_mgspa.evaluation.evaluate` call (without its
+    log and opponents): what a probe replaying the job's test from the store passes too."""
+    out = Path(out)
+    cond = job.condition or {}
+    kwargs = dict(attack=cond["attack"], epsilon=cond.get("epsilon"), sigma=cond.get("sigma"), episodes=job.episodes,
+                  seed=10_000 + job.seed, adversary_from=out / job.adversary_from if job.adversary_from else None,
+                  attack_options=job.attack_options, num_envs=job.eval_envs)
+    return out / (job.weights or job.run_dir), kwargs
+
+
 def _eval(job: Job, out: Path) -> dict[str, Any]:
     from torchrl_mgspa.evaluation import evaluate
 
-    cond = job.condition or {}
     log = out / job.log if job.log else None
     if log is not None:
         log.parent.mkdir(parents=True, exist_ok=True)
         if log.exists():
             log.unlink()  # a retried job rewrites its log
-    run = out / (job.weights or job.run_dir)
-    kwargs = dict(attack=cond["attack"], epsilon=cond.get("epsilon"), sigma=cond.get("sigma"), episodes=job.episodes,
-                  seed=10_000 + job.seed, adversary_from=out / job.adversary_from if job.adversary_from else None,
-                  attack_options=job.attack_options, num_envs=job.eval_envs)
+    run, kwargs = eval_arguments(job, out)
     if job.opponents_from is None:
         res = evaluate(run, log_path=log, **kwargs)
     else:
