@@ -64,7 +64,11 @@ def test_paired_difference_and_verdicts():
     assert _sign(m3) == 0  # the interval includes 0
     assert verdict({"cn": [1, 1]}, ["cn"]) == "reproduced"
     assert verdict({"cn": [1, 0]}, ["cn"]) == "not reproduced (intervals include 0 in: cn)"
-    assert verdict({"cn": [1, -1], "pd": [1, 1]}, ["cn", "pd"]) == "refuted (against it: cn)"
+    assert verdict({"cn": [1, -1], "pd": [1, 0]}, ["cn", "pd"]) == "refuted (against it: cn)"
+    # The scenarios that support a claim are named beside those that do not.
+    assert verdict({"cn": [1, -1], "pd": [1, 1]}, ["cn", "pd"]) == "refuted (against it: cn; supported in: pd)"
+    assert verdict({"cc": [1, 1], "cn": [1, 0], "pd": [0, 0]}, ["cc", "cn", "pd"]) == \
+        "not reproduced (intervals include 0 in: cn, pd; supported in: cc)"
     assert verdict({"cn": [1, None]}, ["cn"]).startswith("undecided")
     # One counterexample refutes a claim while other scenarios are still open; without one it waits.
     assert verdict({"cn": [-1, 0], "pd": [1, None]}, ["cn", "pd", "pp"]) == \

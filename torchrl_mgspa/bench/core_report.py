@@ -133,24 +133,28 @@ def verdict(signs_claimed: Mapping[str, Sequence[int | None]], claimed: Iterable
     claim is *refuted* as soon as some claimed scenario contradicts it (one counterexample is enough,
     whatever the scenarios still open), *undecided* while some claimed scenario has not run or has
     fewer than two seeds, *reproduced* when every claimed scenario supports it and *not reproduced*
-    otherwise (the intervals include 0 somewhere). The parenthesis names the scenarios behind it.
+    otherwise (the intervals include 0 somewhere). The parenthesis names the scenarios behind it,
+    and those that support the claim where it is refuted or not reproduced.
     """
     claimed = list(claimed)
     not_run = [s for s in claimed if s not in signs_claimed]
     few = [s for s in claimed if s in signs_claimed and any(x is None for x in signs_claimed[s])]
     against = [s for s in claimed if -1 in signs_claimed.get(s, ())]
+    supported = [s for s in claimed if s in signs_claimed and all(x == 1 for x in signs_claimed[s])]
+    with_support = f"; supported in: {', '.join(supported)}" if supported else ""
     still_open = "; ".join(([f"not run yet: {', '.join(not_run)}"] if not_run else [])
                            + ([f"fewer than two seeds: {', '.join(few)}"] if few else []))
     if against:
-        return f"refuted (against it: {', '.join(against)}" + (f"; {still_open}" if still_open else "") + ")"
+        return (f"refuted (against it: {', '.join(against)}" + with_support
+                + (f"; {still_open}" if still_open else "") + ")")
     if not_run:
         return f"undecided (scenarios not run yet: {', '.join(not_run)})"
     if few:
         return f"undecided (fewer than two seeds in some claimed scenario: {', '.join(few)})"
-    if all(all(x == 1 for x in signs_claimed[s]) for s in claimed):
+    if len(supported) == len(claimed):
         return "reproduced"
     return "not reproduced (intervals include 0 in: " + ", ".join(
-        s for s in claimed if not all(x == 1 for x in signs_claimed[s])) + ")"
+        s for s in claimed if s not in supported) + with_support + ")"
 
 
 def _fmt(mean: float | None, half: float | None, digits: int = 2) -> str:
