@@ -101,6 +101,29 @@ def test_best_response_adversary_stays_in_eps(crafted_run):
     assert sums == pytest.approx(info["adversary_returns"], rel=1e-5, abs=1e-5)
 
 
+def test_best_response_on_round_sees_each_round_and_a_budget_is_a_prefix(crafted_run):
+    # A budget's training is the prefix of a larger budget's: the adversaries after round 2 of a 3-round run
+    # equal those of a 2-round run (same computation replayed, so bitwise).
+    from torchrl_mgspa.evaluation.attacks import train_best_response
+
+    run = load_run(crafted_run)
+    cfg = run.config.replace(num_envs=2)
+    base = {"episodes_per_round": 2, "updates_per_round": 2, "batch_size": 16, "min_rounds": 100}
+    seen = []
+
+    def on_round(advs, episodes):
+        seen.append((episodes, {k: v.clone() for k, v in advs["agent"].state_dict().items()}))
+
+    _, info = train_best_response(run, cfg, options=BestResponseOptions(max_episodes=6, **base), seed=1,
+                                  on_round=on_round)
+    assert [e for e, _ in seen] == [2, 4, 6] and info["rounds"] == 3
+    short, _ = train_best_response(load_run(crafted_run), cfg, options=BestResponseOptions(max_episodes=4, **base),
+                                   seed=1)
+    for k, v in short["agent"].state_dict().items():
+        assert torch.equal(v, seen[1][1][k]), k
+    assert any(not torch.equal(v, seen[2][1][k]) for k, v in short["agent"].state_dict().items())
+
+
 def _toy_loss():
     from torchrl.data import Bounded
 

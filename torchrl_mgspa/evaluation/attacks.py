@@ -31,7 +31,7 @@ response works with them: its state adversary acts before the frame stacking).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -299,7 +299,8 @@ def _plateaued(returns: list[float], opts: BestResponseOptions) -> bool:
 
 
 def train_best_response(run, config, *, options: BestResponseOptions | None = None, seed: int = 0,
-                        logger=None) -> tuple[dict, dict[str, Any]]:
+                        logger=None, on_round: Callable[[dict, int], None] | None = None
+                        ) -> tuple[dict, dict[str, Any]]:
     """Trains fresh state adversaries (one per group, f1 within the run's ε-set) against the frozen agents.
 
     Args:
@@ -310,6 +311,10 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
         options: :class:`BestResponseOptions` (budget, plateau rule).
         seed: seeds the adversaries' initialisation, the env and the exploration noise.
         logger: optional MCAP logger: one ``/attack/best_response`` record per round.
+        on_round: called as ``on_round(adversaries, episodes)`` after each round's updates, e.g. to test
+            the attack at several budgets in one run (a budget's training is a prefix of a larger one's:
+            the options fix the schedule). It must leave the global RNG state as it found it, or the
+            training that follows differs from a run without it.
 
     Returns:
         ``(adversaries, info)`` with ``info`` = episodes, rounds, stop reason ("plateau"/"budget"), the
@@ -409,6 +414,8 @@ def train_best_response(run, config, *, options: BestResponseOptions | None = No
             if logger is not None:
                 logger.log_record("/attack/best_response", {"round": len(returns), "episodes": episodes,
                                                             "adversary_return": returns[-1]})
+            if on_round is not None:
+                on_round(advs, episodes)
             if episodes >= opts.max_episodes:
                 break  # the budget is spent: "budget" even if the plateau rule would also stop here
             if _plateaued(returns, opts):
