@@ -5,7 +5,8 @@ way. With the plateau rule off, the options fix the schedule, so the adversaries
 those of a fresh run with budget B: each checkpoint is tested exactly as the grid tests a best response
 (400 episodes, 50 side by side, test seed 10,000 + the run's seed), and the 4,000-episode checkpoint
 must equal the store's best-response row. The test runs inside the training's `on_round` callback with
-the RNG states saved and restored, so it does not change the training that follows.
+the RNG states saved and restored, so it does not change the training that follows. Its rows have the
+keys of `benchmarks/br_budget.py`'s, so the record can go into the store's `br_budget/`.
 
 For pp's prey it also splits the attacked prey's episode reward into simple_tag's boundary penalty (from
 the prey's true position) and the rest, and measures how often the prey is outside the [-1, 1] box.
@@ -83,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     seed = 10_000 + run.config.seed
     budgets = sorted(set(args.budgets))
     out = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "command": " ".join(sys.argv),
-           "run": args.run, "test_seed": seed, "checkpoints": []}
+           "run": args.run, "test_seed": seed, "rows": []}
     t0 = time.monotonic()
 
     def on_round(advs, episodes):
@@ -91,13 +92,15 @@ def main(argv: list[str] | None = None) -> int:
             return
         states = torch.get_rng_state(), np.random.get_state(), random.getstate()
         try:
-            row = {"budget": episodes, **test(run, cfg, advs, seed, args.episodes),
-                   "wall_s": round(time.monotonic() - t0, 1)}
+            # The keys of benchmarks/br_budget.py's rows, so the store's br_budget/ can hold this record.
+            row = {"run": args.run, "budget": episodes, "rule": "fixed", "br_episodes": episodes,
+                   "stopped": "budget", **test(run, cfg, advs, seed, args.episodes),
+                   "wall_s_since_start": round(time.monotonic() - t0, 1)}
         finally:
             torch.set_rng_state(states[0])
             np.random.set_state(states[1])
             random.setstate(states[2])
-        out["checkpoints"].append(row)
+        out["rows"].append(row)
         print(json.dumps(row), flush=True)
         Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
 
