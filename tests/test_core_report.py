@@ -184,6 +184,13 @@ def test_budget_study_reads_the_stores_br_budget_records(tmp_path):
     (tmp_path / "br_budget" / "a.json").write_text(json.dumps({"rows": rows}))
     steps = [(g["from"], g["to"], g["n"]) for g in budget_study(tmp_path)["gains"]]
     assert steps == [(1000, 4000, 3), (1000, 8000, 1), (4000, 8000, 1)]
+    assert budget_study(tmp_path)["prey"] == {}
+    # br_long.py's rows also split pp's prey reward; they are kept per run and budget.
+    split = {"boundary_penalty": -38.0, "rest": -7.0, "share_of_steps_outside_box": 0.5}
+    rows.append({"run": "w/pp/m3ddpg-s0", "budget": 4000, "stopped": "budget", "teams": {"agent": -45.0},
+                 "prey": split})
+    (tmp_path / "br_budget" / "a.json").write_text(json.dumps({"rows": rows}))
+    assert budget_study(tmp_path)["prey"] == {("pp", "m3ddpg-s0"): {4000: split}}
 
 
 def test_team_games_are_checked_per_team_against_untrained_opponents(tmp_path):

@@ -499,13 +499,16 @@ def budget_study(out: Path) -> dict[str, Any] | None:
     """The best response's attacked test reward against its training budget, from the records of
     ``benchmarks/br_budget.py`` kept in the store's ``br_budget/`` folder (none: None).
 
-    Returns ``{"budgets", "runs": {(scenario, run, team): {budget: reward}}, "gains"}``: per step
+    Returns ``{"budgets", "runs": {(scenario, run, team): {budget: reward}}, "prey", "gains"}``:
+    ``prey`` = ``{(scenario, run): {budget: split}}`` for the rows that split pp's attacked prey reward
+    into simple_tag's boundary penalty and the rest (``docs/records/2026-12-24/br_long/br_long.py``); per step
     (from the smallest budget to each larger one, and from the second largest to the largest), the
     mean and 95 % half-width over the (run, team) pairs that have both budgets of the reward at the
     larger minus that at the smaller, and the lowest such difference (``min``). Negative with an
     interval that excludes 0 means the longer-trained attack hurts more (no plateau yet).
     """
     runs: dict[tuple[str, str, str], dict[int, float]] = defaultdict(dict)
+    prey: dict[tuple[str, str], dict[int, dict[str, float]]] = defaultdict(dict)
     for p in sorted((out / "br_budget").glob("*.json")):
         try:
             rec = json.loads(p.read_text())
@@ -517,6 +520,8 @@ def budget_study(out: Path) -> dict[str, Any] | None:
             scen, run = Path(r["run"]).parts[-2:]
             for team, reward in r["teams"].items():
                 runs[(scen, run, team)][int(r["budget"])] = float(reward)
+            if "prey" in r:
+                prey[(scen, run)][int(r["budget"])] = r["prey"]
     if not runs:
         return None
     budgets = sorted({b for v in runs.values() for b in v})
@@ -533,7 +538,7 @@ def budget_study(out: Path) -> dict[str, Any] | None:
             low = min(diffs, key=diffs.get)
             gains.append({"n": len(diffs), "mean": m, "ci95": h, "min": diffs[low], "min_at": low, "from": lo,
                           "to": hi})
-    return {"budgets": budgets, "runs": dict(runs), "gains": gains}
+    return {"budgets": budgets, "runs": dict(runs), "prey": dict(prey), "gains": gains}
 
 
 def _job_kind(kind: str, variant: str | None, condition: Mapping[str, Any] | None,
@@ -836,6 +841,18 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                       f"mean {_fmt(gain['mean'], gain['ci95'])} ({plateau}); lowest {gain['min']:.2f} "
                       f"({scen} {run}, team {team}). A large drop in one run-team means that run had not "
                       "plateaued at the smaller budget, whatever the mean."]
+            if study["prey"]:
+                L += ["", "pp's prey under these attacks: its reward split into simple_tag's "
+                      "boundary penalty, from the prey's true position (at most 10 per coordinate and step, so "
+                      "at least -500 an episode), and the rest (collisions with the predators), with the share of "
+                      "steps the prey spends outside the [-1, 1] box.", "",
+                      "| run | budget (episodes) | prey reward | boundary penalty | rest | steps outside the box |",
+                      "|---|---|---|---|---|---|"]
+                for (scen, run), by in sorted(study["prey"].items()):
+                    for b, sp in sorted(by.items()):
+                        reward = sp["boundary_penalty"] + sp["rest"]
+                        L.append(f"| {scen} {run} | {b:,} | {reward:.2f} | {sp['boundary_penalty']:.2f} | "
+                                 f"{sp['rest']:.2f} | {100 * sp['share_of_steps_outside_box']:.1f} % |")
         if "best response" in rel:
             L += ["", f"![best response]({rel['best response']})"]
     L += [""]
