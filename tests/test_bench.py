@@ -154,6 +154,13 @@ def test_grid_dependencies_and_profiles(tmp_path):
     paper = build_grid(PROFILES["paper"], tmp_path)
     assert {j.train["episodes"] for j in paper if j.kind == "train"} == {10_000}
     assert {j.episodes for j in paper if j.kind == "eval"} == {400}
+    # core: pp's best response has its own budget; a caller's override (--br-episodes) wins over both.
+    core = {j.id: j for j in build_grid(PROFILES["core"], tmp_path, seeds=1, conditions=["best-response"])}
+    assert core["eval__pp__maddpg__s0__best-response"].attack_options == {"max_episodes": 8000, "min_rounds": 800}
+    assert core["eval__cn__maddpg__s0__best-response"].attack_options == {"max_episodes": 4000, "min_rounds": 400}
+    over = build_grid(PROFILES["core"], tmp_path, seeds=1, conditions=["best-response"],
+                      best_response={"max_episodes": 50})
+    assert {j.attack_options["max_episodes"] for j in over if j.id.endswith("best-response")} == {50}
     with pytest.raises(ValueError, match="conditions"):
         build_grid(PROFILES["quick"], tmp_path, conditions=["nope"])
     with pytest.raises(ValueError, match="scenario"):

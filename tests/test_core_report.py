@@ -280,9 +280,14 @@ def test_grid_pricing_uses_the_scenario_and_the_best_response_budget():
         ("train rmaac-linear", "ka"),            # not run in ka: the kind's mean anywhere, 1300 / 3
         ("train rmaac-linear-qsa", "pp"),        # an ablation not run yet: RM1's training in pp, 1000
         ("eval best-response (4,000 episodes)", "pp"),  # 40
-        ("eval best-response (8,000 episodes)", "pp"),  # never measured: left out
+        ("eval best-response (8,000 episodes)", "pp"),  # never measured: the 4,000 budget's, scaled: 80
+        ("eval laplace", "pp"),                  # never measured: left out
     ])
-    assert est == pytest.approx(150 + 1300 / 3 + 1000 + 40) and unknown == 1
+    assert est == pytest.approx(150 + 1300 / 3 + 1000 + 40 + 80) and unknown == 1
+    # In its own scenario the largest measured budget wins over other scenarios'.
+    costs[("eval best-response (1,000 episodes)", "pp")] = [30.0]
+    est, _ = price_grid(costs, [("eval best-response (8,000 episodes)", "pp")])
+    assert est == pytest.approx(240)
 
 
 def test_constant_shift_section_pairs_rewards_by_seed_and_names_constant_adversaries(tmp_path):

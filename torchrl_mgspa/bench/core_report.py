@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -578,12 +579,21 @@ def _by_kind(costs: Mapping[tuple[str, str], Sequence[float]]) -> dict[str, list
     return by_kind
 
 
+_BR_KIND = re.compile(r"eval best-response \(([\d,]+) episodes\)")  # _job_kind's name of a budget
+
+
 def price_grid(costs: Mapping[tuple[str, str], Sequence[float]], jobs: Iterable[tuple[str, str]]) -> tuple[float, int]:
     """``(seconds, jobs left out)`` of ``jobs`` (``(kind, scenario)`` each), each priced at the mean of
     its kind in its scenario (scenarios differ several-fold in cost), else of its kind anywhere, else
-    (an ablation's training not run yet) of RM1's training in that scenario or anywhere."""
+    (an ablation's training not run yet) of RM1's training in that scenario or anywhere, else (a
+    best-response budget not run yet) the largest measured budget's mean in that scenario or anywhere,
+    scaled by the ratio of budgets (its rounds have a fixed size, so its cost grows with the episodes)."""
     def mean(xs):
         return sum(xs) / len(xs)
+
+    def budget(kind: str) -> int | None:
+        m = _BR_KIND.fullmatch(kind)
+        return int(m[1].replace(",", "")) if m else None
 
     by_kind = _by_kind(costs)
     est, unknown = 0.0, 0
@@ -596,7 +606,16 @@ def price_grid(costs: Mapping[tuple[str, str], Sequence[float]], jobs: Iterable[
                 est += mean(by_kind[k])
                 break
         else:
-            unknown += 1
+            n = budget(kind)
+            pools = ({k: v for (k, sc), v in costs.items() if sc == scen}, by_kind) if n else ()
+            for pool in pools:
+                measured = [(b, v) for k, v in pool.items() if v and (b := budget(k))]
+                if measured:
+                    b, v = max(measured)
+                    est += mean(v) * n / b
+                    break
+            else:
+                unknown += 1
     return est, unknown
 
 
@@ -799,9 +818,14 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               + " (" + _br_rule(brs) + ")."]
         stale = stale_jobs(out, pending, "best-response")  # a stale job is a pending one
         if stale:
-            budget = (stale[0].attack_options or {}).get("max_episodes")
+            by_budget: dict[int, set[str]] = defaultdict(set)
+            for j in stale:
+                if (j.attack_options or {}).get("max_episodes"):
+                    by_budget[j.attack_options["max_episodes"]].add(j.scenario)
+            now = "; ".join(f"{b:,} episodes in {', '.join(sorted(sc, key=_scenario_rank))}"
+                            for b, sc in sorted(by_budget.items()))
             L += ["", f"**{len(stale)} of these best-response rows were made with other options than the grid's "
-                  "current ones**" + (f" (its budget is now {budget:,} episodes)" if budget else "")
+                  "current ones**" + (f" (its budget is now {now})" if now else "")
                   + ": the next `mgspa bench` run redoes them, and the worst-case rows above change with them."]
         late = _late_gain(brs)
         if late is not None:

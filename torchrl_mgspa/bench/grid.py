@@ -114,6 +114,8 @@ class Profile:
         eval_episodes: test episodes per condition.
         conditions: test conditions (names of :data:`CONDITIONS`).
         best_response: :class:`~torchrl_mgspa.evaluation.attacks.BestResponseOptions` overrides.
+        best_response_by_scenario: ``{scenario: overrides}`` on top of ``best_response`` (a scenario
+            whose attack needs a larger budget to reach its plateau).
         history: h of the history ablation (RMAAC-linear trained with ``history=h`` beside h = 1);
             0 disables it.
         history_conditions: conditions of the history ablation's evaluations.
@@ -134,6 +136,7 @@ class Profile:
     eval_episodes: int
     conditions: tuple[str, ...]
     best_response: Mapping[str, Any] = field(default_factory=dict)
+    best_response_by_scenario: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     history: int = 4
     history_conditions: tuple[str, ...] = ("clean", "trained")
     history_seeds: int | None = None
@@ -188,8 +191,10 @@ PROFILES: dict[str, Profile] = {
         # harder (docs/records/2026-12-19/br_budget_cc_s0.json), and 1,000 episodes were not a plateau
         # in the team games (ka RM1's adversary team -3.2 at 1,000, -9.3 at 4,000, -9.8 at 8,000; pp
         # M3's prey -15.1 at 1,000, -45.1 at 4,000, -69.6 at 8,000: the store's br_budget/ records).
-        # pp's prey has no plateau even at 8,000; 4,000 is a cost compromise, not a proven plateau.
         best_response={"max_episodes": 4000, "min_rounds": 400},
+        # pp's prey keeps falling past 4,000 and levels off from 8,000 (M3 s0: -45.1 at 4,000, -69.6 at
+        # 8,000, -74.5 at 12,000, -70.9 at 16,000; RM2 s0 -8.8, -9.1, -10.2, the store's br_budget/).
+        best_response_by_scenario={"pp": {"max_episodes": 8000, "min_rounds": 800}},
         history=4,
         history_conditions=("clean", "trained"),
         history_seeds=3,
@@ -296,11 +301,14 @@ def build_grid(
     if isinstance(h, bool) or not isinstance(h, int) or h < 0 or h == 1:
         raise ValueError(f"history must be 0 (no ablation) or an integer >= 2; got {h!r}")
     train_cfg = {**profile.train, **dict(train_overrides or {})}
-    br_options = {**profile.best_response, **dict(best_response or {})}
-    if br_options:
+    # The profile's options, its scenario's, then the caller's (e.g. --br-episodes), later ones winning.
+    br_options = {s: {**profile.best_response, **dict(profile.best_response_by_scenario.get(s, {})),
+                      **dict(best_response or {})} for s in scenarios}
+    if any(br_options.values()):
         from torchrl_mgspa.evaluation.attacks import BestResponseOptions
 
-        BestResponseOptions(**br_options)  # ValueError now rather than in every job
+        for opts in br_options.values():
+            BestResponseOptions(**opts)  # ValueError now rather than in every job
 
     jobs: dict[str, Job] = {}  # insertion order = the order the runner starts them in
 
@@ -330,7 +338,8 @@ def build_grid(
                 # Every other method is attacked by the RMAAC run's state adversaries; that run by its own.
                 needs.append(attacker.id)
                 adversary_from = attacker.weights
-        options = dict(br_options) if cond.attack == "best-response" and br_options else None
+        br = br_options[run.scenario]
+        options = dict(br) if cond.attack == "best-response" and br else None
         safe = cond_name.replace("=", "")
         jid = f"eval__{run.scenario}__{run.variant}__s{run.seed}__{safe}"
         jobs[jid] = Job(
