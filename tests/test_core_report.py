@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -191,6 +192,11 @@ def test_budget_study_reads_the_stores_br_budget_records(tmp_path):
                  "prey": split})
     (tmp_path / "br_budget" / "a.json").write_text(json.dumps({"rows": rows}))
     assert budget_study(tmp_path)["prey"] == {("pp", "m3ddpg-s0"): {4000: split}}
+    # The figure of reward against budget: made from these records alone.
+    from torchrl_mgspa.bench.core_report import _figures
+
+    figs = _figures(tmp_path, [], tmp_path / "figs")
+    assert Path(figs["best-response budget"]).stat().st_size > 0
 
 
 def test_team_games_are_checked_per_team_against_untrained_opponents(tmp_path):

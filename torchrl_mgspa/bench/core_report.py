@@ -430,6 +430,29 @@ def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
         fig.savefig(path, dpi=110)
         plt.close(fig)
         figs["best response"] = str(path)
+    # The attacked test reward against the best response's budget (the br_budget/ records): a plateau
+    # is where a line goes flat.
+    study = budget_study(out)
+    if study is not None:
+        fig, ax = plt.subplots(figsize=(7.0, 3.2))
+        cmap = plt.get_cmap("tab20")
+        for i, ((scen, run, team), by) in enumerate(sorted(study["runs"].items())):
+            if len(by) < 2:
+                continue
+            bs = sorted(by)
+            ax.plot(bs, [by[b] for b in bs], marker="o", ms=3, lw=1, color=cmap(i % 20),
+                    label=f"{scen} {run} ({team})")
+        ax.set_xscale("log")
+        ax.set_xlabel("best-response training budget (episodes)", fontsize=7)
+        ax.set_ylabel("attacked test reward (400 episodes)", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.legend(fontsize=5, loc="center left", bbox_to_anchor=(1.01, 0.5))
+        fig.suptitle("the best response trained longer: the store's br_budget/ records", fontsize=8)
+        fig.tight_layout()
+        path = fig_dir / "core_br_budget.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        figs["best-response budget"] = str(path)
     return figs
 
 
@@ -879,6 +902,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                                  f"{sp['rest']:.2f} | {100 * sp['share_of_steps_outside_box']:.1f} % |")
         if "best response" in rel:
             L += ["", f"![best response]({rel['best response']})"]
+        if "best-response budget" in rel:
+            L += ["", f"![best-response budget]({rel['best-response budget']})"]
     L += [""]
     # ---- q(s, a) ablation
     L += ["## Ablation: RM1-qsa (RMAAC whose critic is q(s, a), no b input)", ""]
