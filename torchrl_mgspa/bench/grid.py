@@ -192,8 +192,8 @@ PROFILES: dict[str, Profile] = {
         # in the team games (ka RM1's adversary team -3.2 at 1,000, -9.3 at 4,000, -9.8 at 8,000; pp
         # M3's prey -15.1 at 1,000, -45.1 at 4,000, -69.6 at 8,000: the store's br_budget/ records).
         best_response={"max_episodes": 4000, "min_rounds": 400},
-        # pp's prey keeps falling past 4,000 and levels off from 8,000 (M3 s0: -45.1 at 4,000, -69.6 at
-        # 8,000, -74.5 at 12,000, -70.9 at 16,000; RM2 s0 -8.8, -9.1, -10.2, the store's br_budget/).
+        # pp's prey keeps falling past 4,000 and levels off from 8,000: M3 s0 -45.1 at 4,000, then -69.6
+        # to -74.5 from 8,000 to 24,000; RM2 s0 -8.8 at 4,000, -11.7 at 16,000 (the store's br_budget/).
         best_response_by_scenario={"pp": {"max_episodes": 8000, "min_rounds": 800}},
         history=4,
         history_conditions=("clean", "trained"),
