@@ -195,7 +195,7 @@ def test_budget_study_reads_the_stores_br_budget_records(tmp_path):
     # The figure of reward against budget: made from these records alone.
     from torchrl_mgspa.bench.core_report import _figures
 
-    figs = _figures(tmp_path, [], tmp_path / "figs")
+    figs = _figures(tmp_path, [], tmp_path / "figs", study=budget_study(tmp_path))
     assert Path(figs["best-response budget"]).stat().st_size > 0
 
 

@@ -325,7 +325,7 @@ def _all_agents_curve(scen: str, curve: Mapping[str, Any]) -> list[float]:
     return [sum(counts.get(t, 0) * teams[t][i] for t in teams) / n for i in range(length)]
 
 
-def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
+def _figures(out: Path, rows, fig_dir: Path, *, study: Mapping[str, Any] | None = None) -> dict[str, str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -430,9 +430,8 @@ def _figures(out: Path, rows, fig_dir: Path) -> dict[str, str]:
         fig.savefig(path, dpi=110)
         plt.close(fig)
         figs["best response"] = str(path)
-    # The attacked test reward against the best response's budget (the br_budget/ records): a plateau
-    # is where a line goes flat.
-    study = budget_study(out)
+    # The attacked test reward against the best response's budget (``budget_study``): a plateau is
+    # where a line goes flat.
     if study is not None:
         fig, ax = plt.subplots(figsize=(7.0, 3.2))
         cmap = plt.get_cmap("tab20")
@@ -663,7 +662,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     seeds_by_cell = {k: sorted(v) for k, v in idx.items()}
     scen = [s for s in CORE_SCENARIOS if any(k[0] == s for k in idx)]
     methods = [m for m in ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg") if any(k[1] == m for k in idx)]
-    figs = _figures(out, rows, fig_dir)
+    study = budget_study(out)  # read once: the figure and the worst-case section both use it
+    figs = _figures(out, rows, fig_dir, study=study)
     rel = {k: os.path.relpath(Path(v).resolve(), md_path.parent.resolve()) for k, v in figs.items()}
     L: list[str] = ["# Results: the paper's RMAAC experiments at the paper's scale", ""]
     L += ["Generated from the committed store `benchmarks/results/core/` alone by", "", f"```bash\n{command}\n```", ""]
@@ -869,7 +869,6 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                       if g["ci95"] is not None and g["mean"] - g["ci95"] > 0]
             L += ["", "Still rising at the end of the budget, with 95 % confidence: "
                   + (", ".join(rising) if rising else "none") + "."]
-        study = budget_study(out)
         if study is not None:
             bs = study["budgets"]
             L += ["", "The same attack trained longer (`benchmarks/br_budget.py`, a fixed budget each, the grid's "

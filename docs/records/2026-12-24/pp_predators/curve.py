@@ -13,7 +13,7 @@ import argparse
 import json
 from pathlib import Path
 
-from torchrl_mgspa.bench.results import _t975
+from torchrl_mgspa.bench.core_report import _fmt, interval
 
 
 def main() -> None:
@@ -27,12 +27,9 @@ def main() -> None:
         for team in ("adversary", "agent"):
             first = [sum(c[team][:5]) / 5 for c in curves]
             last = [sum(c[team][-5:]) / 5 for c in curves]
-            d = [y - x for x, y in zip(first, last)]
-            n = len(d)
-            mean = sum(d) / n
-            sd = (sum((x - mean) ** 2 for x in d) / (n - 1)) ** 0.5 if n > 1 else float("nan")
-            half = _t975(n - 1) * sd / n ** 0.5 if n > 1 else float("nan")
-            print(f"| {m} | {team} | {n} | {sum(first) / n:.2f} | {sum(last) / n:.2f} | {mean:.2f} ± {half:.2f} |")
+            mean, half = interval([y - x for x, y in zip(first, last)])
+            n = len(curves)
+            print(f"| {m} | {team} | {n} | {sum(first) / n:.2f} | {sum(last) / n:.2f} | {_fmt(mean, half)} |")
 
 
 if __name__ == "__main__":
