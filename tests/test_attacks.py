@@ -207,3 +207,27 @@ def test_cli_attack_choices_match_and_history_refused(crafted_run, tmp_path):
 
     with pytest.raises(ValueError, match="history"):
         build_attack_env(run, cfg, "critic", seed=0)
+
+
+def test_play_episodes_gives_exactly_the_asked_episodes_in_order(crafted_run):
+    # 5 episodes from 2 side-by-side envs: three rollout calls, the last one's second episode dropped;
+    # the same seed replayed gives the same episodes, and evaluate() scores exactly these.
+    from torchrl_mgspa.evaluation.protocol import play_episodes, team_returns
+    from torchrl_mgspa.training.build import build_env, build_psets
+
+    run = load_run(crafted_run)
+    cfg = run.config.replace(num_envs=2)
+
+    def play():
+        torch.manual_seed(3)
+        env = build_env(cfg, psets=build_psets(cfg, run.parts.specs), attack="none", seed=3)
+        eps = list(play_episodes(env, run.parts.policy, 5, max_steps=cfg.max_steps))
+        env.close()
+        return eps
+
+    eps = play()
+    assert [e.batch_size for e in eps] == [torch.Size([cfg.max_steps])] * 5
+    assert torch.equal(torch.stack(eps).get(("next", "agent", "reward")),
+                       torch.stack(play()).get(("next", "agent", "reward")))
+    mean = sum(float(team_returns(e, ["agent"])["agent"]) for e in eps) / 5
+    assert evaluate(crafted_run, attack="none", episodes=5, seed=3, num_envs=2)["teams"]["agent"]["mean_reward"] == pytest.approx(mean, rel=1e-12)

@@ -26,10 +26,13 @@ Worst-case attacks within the same ε-set, implemented in :mod:`torchrl_mgspa.ev
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_mgspa.training.build import build_components, build_env, build_psets
@@ -38,7 +41,8 @@ from torchrl_mgspa.training.checkpoint import (
 )
 from torchrl_mgspa.training.config import TrainConfig
 
-__all__ = ["ATTACK_CHOICES", "LoadedRun", "PAPER_ATTACKS", "WORST_CASE_ATTACKS", "evaluate", "load_run"]
+__all__ = ["ATTACK_CHOICES", "LoadedRun", "PAPER_ATTACKS", "WORST_CASE_ATTACKS", "evaluate", "load_run",
+           "play_episodes", "team_returns"]
 
 PAPER_ATTACKS = ("none", "random", "trained", "trained-gaussian", "uniform", "fixed-gaussian", "laplace", "non-optimal")
 #: The worst-case attacks of :mod:`torchrl_mgspa.evaluation.attacks` (same ε-set, no one trained against them).
@@ -138,13 +142,30 @@ def _take_opponents(run: LoadedRun, opponents: LoadedRun, team: str) -> None:
                              f"({str(err).splitlines()[0]})") from None
 
 
-def _team_returns(rollout, groups) -> dict[str, torch.Tensor]:
+def team_returns(rollout: TensorDictBase, groups: Iterable[str]) -> dict[str, torch.Tensor]:
     """Episode reward per team: Σ_t mean over the team's agents, one value per env."""
     out = {}
     for g in groups:
         r = rollout.get(("next", g, "reward"))  # (*B, T, n, 1)
         out[g] = r.squeeze(-1).mean(-1).sum(-1).reshape(-1)
     return out
+
+
+def play_episodes(env: EnvBase, policy: Callable | None, episodes: int, *, max_steps: int) -> Iterator[TensorDictBase]:
+    """The test protocol's episodes, in order: exactly ``episodes`` rollouts of shape ``(T,)``.
+
+    Actions are deterministic (the exploration modules are identity in that mode) and no gradient is
+    kept. ``env`` may play E episodes side by side; the surplus of the last batch is dropped. With
+    ``policy=None`` torchrl's rollout draws ``env.rand_action()``.
+    """
+    ep = 0
+    while ep < episodes:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            batch = env.rollout(max_steps, policy, break_when_any_done=True)
+        # (E, T) for E side-by-side envs: build_env batches every env, one mpe2 env as E = 1
+        for e in range(min(batch.shape[0], episodes - ep)):
+            yield batch[e]
+            ep += 1
 
 
 def evaluate(
@@ -248,7 +269,6 @@ def evaluate(
     if attack == "trained-gaussian":
         noise_sigma = source.config.sigma if sigma is None else sigma
     torch.manual_seed(seed)
-    # Deterministic agents (paper's test protocol): the exploration modules are identity in this mode.
     policy = None if random_actions else run.parts.policy  # None: torchrl's rollout draws env.rand_action()
     groups = list(run.parts.specs)
     returns: dict[str, list[float]] = {g: [] for g in groups}
@@ -279,30 +299,23 @@ def evaluate(
             from tqdm import tqdm
 
             bar = tqdm(total=episodes, unit="ep", desc=f"test ({attack})", dynamic_ncols=True, leave=False)
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            ep = 0
-            while ep < episodes:
-                batch = env.rollout(cfg.max_steps, policy, break_when_any_done=True)
-                # (E, T) for E side-by-side envs: build_env batches every env, one mpe2 env as E = 1
-                rollouts = [batch[e] for e in range(batch.shape[0])]
-                for rollout in rollouts[:episodes - ep]:
-                    for g, v in _team_returns(rollout, groups).items():
-                        returns[g].append(float(v))
-                    if logger is not None:
-                        from torchrl_mgspa.loggers import episode_record_from_tensordict
+        for ep, rollout in enumerate(play_episodes(env, policy, episodes, max_steps=cfg.max_steps)):
+            for g, v in team_returns(rollout, groups).items():
+                returns[g].append(float(v))
+            if logger is not None:
+                from torchrl_mgspa.loggers import episode_record_from_tensordict
 
-                        logger.log_episode(episode_record_from_tensordict(
-                            rollout, episode=ep, frames=(ep + 1) * rollout.shape[0], groups=groups,
-                            perturbation_norm=cfg.norm), topic="/eval/episode")
-                        if trajectories:
-                            from torchrl_mgspa.loggers import trajectory_record_from_tensordict
+                logger.log_episode(episode_record_from_tensordict(
+                    rollout, episode=ep, frames=(ep + 1) * rollout.shape[0], groups=groups,
+                    perturbation_norm=cfg.norm), topic="/eval/episode")
+                if trajectories:
+                    from torchrl_mgspa.loggers import trajectory_record_from_tensordict
 
-                            for t in range(rollout.shape[0]):
-                                logger.log_trajectory(trajectory_record_from_tensordict(
-                                    rollout[t], episode=ep, step=t, scenario=_mpe2_module(cfg), groups=groups))
-                    ep += 1
-                    if bar is not None:
-                        bar.update(1)
+                    for t in range(rollout.shape[0]):
+                        logger.log_trajectory(trajectory_record_from_tensordict(
+                            rollout[t], episode=ep, step=t, scenario=_mpe2_module(cfg), groups=groups))
+            if bar is not None:
+                bar.update(1)
     finally:
         if bar is not None:
             bar.close()

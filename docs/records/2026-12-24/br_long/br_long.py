@@ -27,10 +27,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_mgspa.evaluation.attacks import BestResponseOptions, train_best_response
-from torchrl_mgspa.evaluation.protocol import _team_returns, load_run
+from torchrl_mgspa.evaluation.protocol import load_run, play_episodes, team_returns
 from torchrl_mgspa.training.build import build_env
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "2026-12-23" / "pp_prey"))
@@ -38,27 +37,16 @@ from pp_prey import boundary_penalty  # noqa: E402  (simple_tag's `bound`, one d
 
 
 def test(run, cfg, advs, seed: int, episodes: int) -> dict:
-    """The grid's best-response test of `advs` (evaluate()'s loop), plus the prey's position statistics."""
+    """The grid's best-response test of `advs` (evaluate()'s episodes), plus the prey's position statistics."""
     env = build_env(cfg.replace(perturbation="linear"), psets={g: a.pset for g, a in advs.items()},
                     adversaries=advs, attack="adversary", seed=seed)
     groups = list(run.parts.specs)
-    returns = {g: [] for g in groups}
-    batches = []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        ep = 0
-        while ep < episodes:
-            batch = env.rollout(cfg.max_steps, run.parts.policy, break_when_any_done=True)
-            batches.append(batch)
-            for e in range(batch.shape[0]):
-                if ep >= episodes:
-                    break
-                for g, v in _team_returns(batch[e], groups).items():
-                    returns[g].append(float(v))
-                ep += 1
+    rollouts = list(play_episodes(env, run.parts.policy, episodes, max_steps=cfg.max_steps))
     env.close()
+    returns = {g: [float(team_returns(r, [g])[g]) for r in rollouts] for g in groups}
     out = {"teams": {g: float(np.mean(v)) for g, v in returns.items()}}
     if cfg.scenario == "pp":
-        batch = torch.cat(batches)[:episodes]
+        batch = torch.stack(rollouts)
         pos = batch.get(("agent", "true_observation"))[..., 0, 2:4]  # the prey's true position (E, T, 2)
         reward = batch.get(("next", "agent", "reward"))[..., 0, 0].sum(-1)
         pen = boundary_penalty(pos).sum(-1)
