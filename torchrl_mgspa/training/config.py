@@ -83,7 +83,9 @@ class TrainConfig:
         warmup_frames: frames collected before the first update.
         action_noise: std of the agents' Gaussian exploration noise (in action units).
         adversary_noise: std of the state adversaries' exploration noise, as a fraction of ε.
-        max_grad_norm: gradient-norm clip per optimiser step (``0`` disables it).
+        max_grad_norm: clip of the global gradient norm of each optimiser step, over all its parameters
+            (every group's actors together, every critic together); the public code clips each
+            variable of each agent instead (docs/algorithms.md). ``0`` disables it.
         eps_opp / eps_team: M3DDPG's step sizes for opponents' and teammates' actions.
         reg: RMAAC's regulariser path through the agent's policy (``False`` = the public code).
         critic_perturbation: the RMAAC critic reads every state adversary's b, q_i(s, a, b), as in
