@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -307,3 +309,64 @@ def test_in_keys_leave_out_what_rmaac_recomputes_and_losses_do_not_need_it():
     critics = make_critics(MIXED, with_perturbation=True, state_key="observation")
     own = RMAACLoss(make_actors(MIXED), critics, advs)
     assert ("agent", "observation") in own.in_keys and ("next", "agent", "observation") in own.in_keys
+
+
+@pytest.mark.parametrize("joint", [True, False])
+def test_rmaac_with_b_zero_is_maddpg(joint):
+    """With every b ≡ 0 and critics that ignore b, RMAAC's losses and gradients are MADDPG's.
+
+    The mechanics RMAAC adds (b in the critic, s̃ = f(s, ρ(s)) recomputed, the joint step's gradient
+    reversal and its regulariser correction) must cost nothing where the perturbation is zero: the
+    critic, actor and TD-target computations are MADDPG's. Regulariser on, as the trainer runs it.
+    """
+    from torchrl_mgspa.modules.adversary import StateAdversary
+    from torchrl_mgspa.objectives import MADDPGLoss
+
+    torch.manual_seed(0)
+    specs = MIXED
+    actors = make_actors(specs, num_cells=(16, 16))
+    critics = make_critics(specs, num_cells=(16, 16))
+    ma = MADDPGLoss(actors, critics, actor_reg=1e-3).double()
+    rm_actors = make_actors(specs, num_cells=(16, 16))
+    rm_critics = make_critics(specs, with_perturbation=True, num_cells=(16, 16))
+    advs = {g: StateAdversary(PerturbationSet(EPS), group=g, n_agents=s.n_agents, obs_dim=s.obs_dim, num_cells=(8,))
+            for g, s in specs.items()}
+    with torch.no_grad():
+        for g in specs:
+            rm_actors[g].load_state_dict(actors[g].state_dict())
+            for (name, p), q in zip(rm_critics[g].named_parameters(), critics[g].parameters()):
+                if name.endswith("0.weight"):  # [states | actions | b]: MADDPG's columns, then zeros for b
+                    p.zero_()[..., :q.shape[-1]] = q
+                else:
+                    p.copy_(q)
+            last = [p for p in advs[g].parameters()][-2:]  # the output layer: b = squash(0) = 0
+            for p in last:
+                p.zero_()
+    rm = RMAACLoss(rm_actors, rm_critics, advs, perturbation="linear", actor_reg=1e-3).double()
+    for loss in (ma, rm):
+        loss.make_value_estimator(gamma=0.95)
+    td = random_batch(specs, 64, epsilon=EPS, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    for g in specs:
+        for pre in ((), ("next",)):
+            td.set((*pre, g, "observation"), td.get((*pre, g, "true_observation")))
+        td.set((g, "perturbation"), torch.zeros_like(td.get((g, "perturbation"))))
+
+    def grads(value, params):
+        return torch.autograd.grad(value, params, allow_unused=True)
+
+    v_ma, _ = ma.loss_value(td)
+    v_rm, _ = rm.loss_value(td)
+    torch.testing.assert_close(v_rm, v_ma)
+    g_ma = grads(v_ma, list(ma.critic_parameters()))
+    g_rm = grads(v_rm, list(rm.critic_parameters()))
+    for a, b in zip(g_ma, g_rm):
+        torch.testing.assert_close(b[..., :a.shape[-1]], a)  # (the b columns' gradient is b times something: 0)
+    # outside and inside the trainer's frozen-critic round (its first-layer reuse)
+    for frozen in (False, True):
+        with ma.frozen_critic(td) if frozen else contextlib.nullcontext():
+            a_ma, _ = ma.loss_actor(td)
+        with rm.frozen_critic(td) if frozen else contextlib.nullcontext():
+            a_rm, _ = rm.loss_actor_and_adversary(td) if joint else rm.loss_actor(td)
+        torch.testing.assert_close(a_rm, a_ma)
+        for a, b in zip(grads(a_ma, list(ma.actor_parameters())), grads(a_rm, list(rm.actor_parameters()))):
+            torch.testing.assert_close(b, a)
