@@ -222,6 +222,20 @@ def test_team_games_are_checked_per_team_against_untrained_opponents(tmp_path):
     assert "pd/M3, team agent: trained, but its vs-untrained test has not run yet" in findings
     assert "pd/MA, team adversary: vs-untrained − untrained = -0.17" in findings
     assert "pd/MA, team agent" not in findings and "pd/MA: clean" not in findings
+    assert "Investigated" not in findings
+    # A finding that was looked into carries the store's conclusion and record; the others do not.
+    (store / "investigations.json").write_text(json.dumps({"findings": [
+        {"finding": "pd/MA, team adversary", "conclusion": "seed noise", "record": "docs/records/x/"},
+        {"finding": "cn/RM1", "conclusion": "no longer a finding", "record": "docs/records/y/"}]}))
+    findings = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures",
+                                 command="x").split("Findings")[1].split("\n\n")[1]
+    line = [x for x in findings.splitlines() if x.startswith("- pd/MA, team adversary")][0]
+    assert line.endswith(". Investigated: seed noise (`docs/records/x/`)")
+    assert findings.count("Investigated") == 1
+    (store / "investigations.json").write_text(json.dumps({"findings": [{"finding": "pd/MA, team adversary"}]}))
+    with pytest.raises(ValueError, match=r"lacks \['conclusion', 'record'\]"):
+        write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
+    (store / "investigations.json").unlink()
     # No `all` row is made of two teams' separate tests.
     from torchrl_mgspa.bench.core_report import derived_rows
 

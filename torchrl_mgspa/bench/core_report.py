@@ -286,6 +286,21 @@ def constant_shift_section(out: Path) -> list[str]:
     return lines
 
 
+def investigations(out: Path) -> dict[str, dict[str, str]]:
+    """The store's ``investigations.json``: what was found when a learning-check finding was looked
+    into, ``{"findings": [{"finding", "conclusion", "record"}]}``, keyed by the finding's name as the
+    report writes it (``"pp/RM1, team adversary"``). Hand-written; its numbers live in the record."""
+    path = out / "investigations.json"
+    if not path.exists():
+        return {}
+    entries = json.loads(path.read_text())["findings"]
+    for e in entries:
+        missing = {"finding", "conclusion", "record"} - set(e)
+        if missing:
+            raise ValueError(f"{path}: an entry lacks {sorted(missing)}: {e}")
+    return {e["finding"]: e for e in entries}
+
+
 def stale_jobs(out: Path, grid_jobs: Iterable[Any], condition: str) -> list[Any]:
     """The grid's jobs of test ``condition`` whose finished record in the store was made for another job
     of the same id (other options, e.g. another best-response budget): the runner's skip test fails for
@@ -751,7 +766,11 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     if flags:
         L += ["Findings (a method whose clean reward, in a team game each team's reward against untrained "
               "opponents, does not beat the untrained networks with 95 % confidence):", ""]
-        L += [f"- {f}" for f in flags] + [""]
+        looked_into = investigations(out)
+        for f in flags:
+            e = looked_into.get(f.split(":", 1)[0])
+            L.append(f"- {f}" + ("" if e is None else f". Investigated: {e['conclusion']} (`{e['record']}`)"))
+        L += [""]
     if "learning curves" in rel:
         L += ["Training curves: the mean episode reward of all agents per 100 training episodes, mean ± 95 % interval "
               "over seeds. RMAAC trains under its own state adversaries (its curve is an attacked reward), MADDPG and "
