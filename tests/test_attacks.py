@@ -212,7 +212,7 @@ def test_cli_attack_choices_match_and_history_refused(crafted_run, tmp_path):
 def test_play_episodes_gives_exactly_the_asked_episodes_in_order(crafted_run):
     # 5 episodes from 2 side-by-side envs: three rollout calls, the last one's second episode dropped;
     # the same seed replayed gives the same episodes, and evaluate() scores exactly these.
-    from torchrl_mgspa.evaluation.protocol import play_episodes, team_returns
+    from torchrl_mgspa.evaluation import play_episodes, team_returns
     from torchrl_mgspa.training.build import build_env, build_psets
 
     run = load_run(crafted_run)

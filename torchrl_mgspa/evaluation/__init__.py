@@ -8,6 +8,9 @@ from torchrl_mgspa.evaluation.protocol import (
     LoadedRun,
     evaluate,
     load_run,
+    play_episodes,
+    team_returns,
 )
 
-__all__ = ["ATTACK_CHOICES", "PAPER_ATTACKS", "WORST_CASE_ATTACKS", "LoadedRun", "evaluate", "load_run"]
+__all__ = ["ATTACK_CHOICES", "PAPER_ATTACKS", "WORST_CASE_ATTACKS", "LoadedRun", "evaluate", "load_run", "play_episodes",
+           "team_returns"]

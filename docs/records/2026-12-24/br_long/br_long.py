@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from torchrl_mgspa.evaluation.attacks import BestResponseOptions, train_best_response
-from torchrl_mgspa.evaluation.protocol import load_run, play_episodes, team_returns
+from torchrl_mgspa.evaluation import load_run, play_episodes, team_returns
 from torchrl_mgspa.training.build import build_env
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "2026-12-23" / "pp_prey"))
