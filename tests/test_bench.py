@@ -69,6 +69,7 @@ def test_failing_job_is_recorded_and_others_go_on(tmp_path):
     assert recs["train__cn__bad__s0"]["status"] == "error" and "lr must be" in recs["train__cn__bad__s0"]["error"]
     assert recs["eval__cn__bad__s0__clean"]["status"] == "skipped"
     assert all(recs[j.id]["status"] == "ok" for j in jobs)
+    assert all(recs[j.id]["cpu_s"] > 0 for j in jobs)  # each record has its job's CPU time beside its wall time
     rows, failures = collect_rows(out)
     assert len(rows) == 1 and {f["id"] for f in failures} == {bad_train.id, bad_eval.id}
     assert "lr must be" in report_markdown(out, rows, failures)

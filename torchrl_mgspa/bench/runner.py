@@ -192,7 +192,7 @@ def run_job(job: dict[str, Any], out_dir: str) -> dict[str, Any]:
 
     torch.set_num_threads(1)  # one core per job: the pool's workers are the parallelism
     j = Job.from_dict(job)
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     record: dict[str, Any] = {"id": j.id, "job": j.to_dict(), "commit": package_commit(), "versions": versions(),
                               "host_cpus": os.cpu_count()}
     out = Path(out_dir)
@@ -202,6 +202,9 @@ def run_job(job: dict[str, Any], out_dir: str) -> dict[str, Any]:
     except Exception as err:  # noqa: BLE001 - a failed job is recorded, the grid goes on
         record.update(status="error", error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc())
     record["wall_s"] = round(time.monotonic() - t0, 3)
+    # The job's own CPU time (this process runs one job at a time): unlike the wall time it does not
+    # grow when other work shares the cores or the grid is paused.
+    record["cpu_s"] = round(time.process_time() - c0, 3)
     _write_json(job_file(out_dir, j.id), record)
     return record
 
