@@ -2,7 +2,7 @@
 
 Each job writes ``OUT/jobs/<job id>.json`` when it ends: ``{"status": "ok", "result": ...}`` or
 ``{"status": "error", "error": ..., "traceback": ...}``, with the package commit it ran at, the
-versions of the stack and its wall time. A job whose file says ``ok`` for the same job is never
+versions of the stack, its wall time and its CPU time. A job whose file says ``ok`` for the same job is never
 redone; a failed job is retried on the next invocation; a failure never stops the other jobs. The
 runner starts the first job of the grid's order whose training jobs have all succeeded; a job whose
 training failed is recorded as ``skipped``.
