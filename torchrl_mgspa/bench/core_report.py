@@ -715,7 +715,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
           "agent i to landmark i). Δ untrained = paired difference to the untrained networks of the same seed.", ""]
     L += ["| scenario | " + " | ".join(LABELS.get(m, m) for m in methods) + " | untrained | random-actions | go-to-landmark |",
           "|" + "---|" * (4 + len(methods))]
-    flags = []
+    flags: list[tuple[str, str]] = []  # (the finding's name, as investigations.json keys it; what was found)
     for s in scen:
         cells = []
         for m in methods:
@@ -728,7 +728,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                     if m.startswith("rmaac") else None
                 tail = "" if own is None else (f"; under its own training perturbation (`{OWN_ATTACK[m]}`) − "
                                                f"untrained clean = {_fmt(own['mean'], own['ci95'])} (n={own['n']})")
-                flags.append(f"{s}/{LABELS.get(m, m)}: clean − untrained = {_not_above(d)}{tail}")
+                flags.append((f"{s}/{LABELS.get(m, m)}", f"clean − untrained = {_not_above(d)}{tail}"))
         refs = [_cell(idx, s, r, "clean") for r in ("untrained", "random-actions", "go-to-landmark")]
         cells += [_fmt(c[0], c[1]) + (f" (n={c[2]})" if c[0] is not None else "") if c[0] is not None else "–" for c in refs]
         L.append(f"| {s} | " + " | ".join(cells) + " |")
@@ -753,12 +753,12 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                     tag = "" if d is None else f"; Δ untrained {_fmt(d['mean'], d['ci95'])}"
                     cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
                     if d is not None and _sign(d) != 1:
-                        flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: vs-untrained − untrained = {_not_above(d)}")
+                        flags.append((f"{s}/{LABELS.get(m, m)}, team {team}", f"vs-untrained − untrained = {_not_above(d)}"))
                     elif mean is not None and d is None:
-                        flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: no untrained reference of the same seed")
+                        flags.append((f"{s}/{LABELS.get(m, m)}, team {team}", "no untrained reference of the same seed"))
                     elif mean is None and _cell(idx, s, m, "clean", team)[0] is not None:
-                        flags.append(f"{s}/{LABELS.get(m, m)}, team {team}: trained, but its vs-untrained test "
-                                     "has not run yet")
+                        flags.append((f"{s}/{LABELS.get(m, m)}, team {team}",
+                                      "trained, but its vs-untrained test has not run yet"))
                 ref = _cell(idx, s, "untrained", "clean", team)
                 cells.append("–" if ref[0] is None else f"{_fmt(ref[0], ref[1])} (n={ref[2]})")
                 L.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
@@ -767,9 +767,9 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += ["Findings (a method whose clean reward, in a team game each team's reward against untrained "
               "opponents, does not beat the untrained networks with 95 % confidence):", ""]
         looked_into = investigations(out)
-        for f in flags:
-            e = looked_into.get(f.split(":", 1)[0])
-            L.append(f"- {f}" + ("" if e is None else f". Investigated: {e['conclusion']} (`{e['record']}`)"))
+        for name, what in flags:
+            e = looked_into.get(name)
+            L.append(f"- {name}: {what}" + ("" if e is None else f". Investigated: {e['conclusion']} (`{e['record']}`)"))
         L += [""]
     if "learning curves" in rel:
         L += ["Training curves: the mean episode reward of all agents per 100 training episodes, mean ± 95 % interval "

@@ -43,8 +43,8 @@ def test(run, cfg, advs, seed: int, episodes: int) -> dict:
     groups = list(run.parts.specs)
     rollouts = list(play_episodes(env, run.parts.policy, episodes, max_steps=cfg.max_steps))
     env.close()
-    returns = {g: [float(team_returns(r, [g])[g]) for r in rollouts] for g in groups}
-    out = {"teams": {g: float(np.mean(v)) for g, v in returns.items()}}
+    returns = [team_returns(r, groups) for r in rollouts]
+    out = {"teams": {g: float(np.mean([float(r[g]) for r in returns])) for g in groups}}
     if cfg.scenario == "pp":
         batch = torch.stack(rollouts)
         pos = batch.get(("agent", "true_observation"))[..., 0, 2:4]  # the prey's true position (E, T, 2)

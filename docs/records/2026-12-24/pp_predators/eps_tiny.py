@@ -28,12 +28,10 @@ def _curve_ends(team_rewards: dict[str, list[float]]) -> dict[str, tuple[float, 
     return {g: (sum(v[:500]) / 500, sum(v[-500:]) / 500) for g, v in team_rewards.items()}
 
 
-def _store_row(method: str, seed: int, condition: str, team: str) -> float:
-    for line in (STORE / "results.jsonl").read_text().splitlines():
-        r = json.loads(line)
-        if (r["scenario"], r["method"], r["seed"], r["condition"], r["team"]) == ("pp", method, seed, condition, team):
-            return r["mean_reward"]
-    raise KeyError((method, seed, condition, team))
+def _store_rows() -> dict[tuple, float]:
+    """pp's rows of the store, ``(method, seed, condition, team) -> mean reward``."""
+    rows = (json.loads(line) for line in (STORE / "results.jsonl").read_text().splitlines())
+    return {(r["method"], r["seed"], r["condition"], r["team"]): r["mean_reward"] for r in rows if r["scenario"] == "pp"}
 
 
 def _store_curve(method: str, seed: int) -> dict[str, tuple[float, float]]:
@@ -46,6 +44,7 @@ def main() -> None:
     p.add_argument("runs", nargs="+")
     a = p.parse_args()
     torch.set_num_threads(1)
+    store = _store_rows()
     print("| run | ε | seed | predators' training reward, first → last 500 ep. | prey's | predators vs untrained prey | "
           "prey vs untrained predators | clean: predators, prey |\n|---|---|---|---|---|---|---|---|")
     for run_dir in a.runs:
@@ -60,8 +59,8 @@ def main() -> None:
         rows = [(Path(run_dir).name, f"{eps:g}", ends, vs, {t: clean[t]["mean_reward"] for t in clean})]
         for m, label in (("rmaac-linear", "store RM1"), ("maddpg", "store MA")):
             rows.append((label, "0.5" if m.startswith("rmaac") else "–", _store_curve(m, seed),
-                         {t: _store_row(m, seed, "vs-untrained", t) for t in ("adversary", "agent")},
-                         {t: _store_row(m, seed, "clean", t) for t in ("adversary", "agent")}))
+                         {t: store[m, seed, "vs-untrained", t] for t in ("adversary", "agent")},
+                         {t: store[m, seed, "clean", t] for t in ("adversary", "agent")}))
         for name, e, en, v, c in rows:
             print(f"| {name} | {e} | {seed} | {en['adversary'][0]:.2f} → {en['adversary'][1]:.2f} | "
                   f"{en['agent'][0]:.2f} → {en['agent'][1]:.2f} | {v['adversary']:.2f} | {v['agent']:.2f} | "
