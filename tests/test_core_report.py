@@ -310,6 +310,21 @@ def test_grid_pricing_uses_the_scenario_and_the_best_response_budget():
     assert est == pytest.approx(240)
 
 
+def test_costs_take_a_records_cpu_time_where_it_has_one(tmp_path):
+    from torchrl_mgspa.bench.core_report import _costs
+
+    store = tmp_path / "store"
+    (store / "jobs").mkdir(parents=True)
+    _write_record(store, "cn", "eval__cn__maddpg__s0__clean", "eval", "maddpg", 0, "clean", -19.0)  # wall 5.0
+    _write_record(store, "cn", "eval__cn__maddpg__s1__clean", "eval", "maddpg", 1, "clean", -19.0)
+    p = store / "jobs" / "eval__cn__maddpg__s1__clean.json"
+    rec = json.loads(p.read_text())
+    rec.update(wall_s=90.0, cpu_s=4.0)  # a job paused for most of its wall time
+    p.write_text(json.dumps(rec))
+    costs, n_cpu = _costs(store)
+    assert sorted(costs[("eval clean", "cn")]) == [4.0, 5.0] and n_cpu == 1
+
+
 def test_constant_shift_section_pairs_rewards_by_seed_and_names_constant_adversaries(tmp_path):
     from torchrl_mgspa.bench.core_report import constant_shift_section
 

@@ -592,9 +592,12 @@ def _job_kind(kind: str, variant: str | None, condition: Mapping[str, Any] | Non
     return f"eval {name} ({budget:,} episodes)" if name == "best-response" and budget else f"eval {name}"
 
 
-def _costs(out: Path) -> dict[tuple[str, str], list[float]]:
-    """Wall times of the store's finished jobs per ``(job kind, scenario)``."""
+def _costs(out: Path) -> tuple[dict[tuple[str, str], list[float]], int]:
+    """``(costs, n_cpu)``: the seconds of the store's finished jobs per ``(job kind, scenario)``, and how many
+    of them are CPU time. A record's own CPU time (``cpu_s``, kept from 5e2aa04 on) is used where it has one:
+    unlike its wall time, neither a paused grid nor a process beside it inflates it."""
     costs: dict[tuple[str, str], list[float]] = defaultdict(list)
+    n_cpu = 0
     for p in (out / "jobs").glob("*.json"):
         try:
             rec = json.loads(p.read_text())
@@ -604,12 +607,16 @@ def _costs(out: Path) -> dict[tuple[str, str], list[float]]:
             continue
         job = rec["job"]
         kind = _job_kind(job["kind"], job.get("variant"), job.get("condition"), job.get("attack_options"))
-        costs[(kind, job["scenario"])].append(float(rec.get("wall_s") or 0))
-    return costs
+        if rec.get("cpu_s") is not None:
+            n_cpu += 1
+            costs[(kind, job["scenario"])].append(float(rec["cpu_s"]))
+        else:
+            costs[(kind, job["scenario"])].append(float(rec.get("wall_s") or 0))
+    return costs, n_cpu
 
 
 def _by_kind(costs: Mapping[tuple[str, str], Sequence[float]]) -> dict[str, list[float]]:
-    """The wall times of :func:`_costs` per job kind, every scenario together."""
+    """The seconds of :func:`_costs` per job kind, every scenario together."""
     by_kind: dict[str, list[float]] = defaultdict(list)
     for (k, _), v in costs.items():
         by_kind[k] += list(v)
@@ -977,11 +984,14 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               "within one standard error of its 400 test episodes), by", "",
               "```bash", "mgspa bench --profile core --out benchmarks/results/core --replay-clean", "```", ""]
     # ---- costs
-    L += ["## Measured cost of each job kind", "", "Wall time of the finished jobs (one torch thread each, two workers "
-          "side by side on this workplace's 2-core x86-64 CPU, beside other work):", "",
-          "| job kind | jobs | mean s | total s |", "|---|---|---|---|"]
-    costs = _costs(out)
+    costs, n_cpu = _costs(out)
     by_kind = _by_kind(costs)
+    n_jobs = sum(len(v) for v in by_kind.values())
+    L += ["## Measured cost of each job kind", "", "Seconds of the finished jobs (one torch thread each, two workers "
+          "side by side on this workplace's 2-core x86-64 CPU, beside other work): a job's own CPU time where its "
+          f"record has it ({n_cpu} of {n_jobs} jobs: the runner keeps it from commit 5e2aa04 on), else its wall "
+          "time, which a paused grid or a process beside it inflates:", "",
+          "| job kind | jobs | mean s | total s |", "|---|---|---|---|"]
     for k in sorted(by_kind):
         v = by_kind[k]
         L.append(f"| {k} | {len(v)} | {sum(v) / len(v):.0f} | {sum(v):.0f} |")
@@ -995,7 +1005,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               f"(else of its kind): **{est / 3600:.1f} core-hours** "
               f"({unknown} jobs of kinds not measured yet left out): {est / 3600 / 2:.1f} h on this 2-core machine, "
               f"{est / 3600 / 16:.1f} h on 16 Ray workers, {est / 3600 / 64:.1f} h on 64 (each job is one core). "
-              "These are wall times of jobs that shared the 2 cores with other work (the load changed from "
+              "Most of these are wall times of jobs that shared the 2 cores with other work (the load changed from "
               "session to session), so they overstate a job alone; docs/performance.md times runs alone."]
         est_left, _ = price_grid(costs, kinds(pending))
         L += ["", f"Left to run ({len(pending)} jobs, the stale best-response rows included): about "
