@@ -52,8 +52,13 @@ def test_core_grid_order_references_and_attackers(tmp_path):
     assert f2.adversary_from == "weights/pd/rmaac-gaussian-s1" and f2.condition["attack"] == "trained-gaussian"
     assert by_id["eval__pd__rmaac-gaussian__s1__trained-f2"].adversary_from is None  # its own
     assert {j.variant for j in jobs if j.kind == "ref" and j.scenario == "cn"} == {"untrained", "random-actions",
-                                                                                     "go-to-landmark"}
-    assert {j.variant for j in jobs if j.kind == "ref" and j.scenario == "pp"} == {"untrained", "random-actions"}
+                                                                                     "go-to-landmark", "untrained@h4"}
+    assert {j.variant for j in jobs if j.kind == "ref" and j.scenario == "pp"} == {"untrained", "random-actions",
+                                                                                     "untrained@h4"}
+    assert {j.seed for j in jobs if j.variant == "untrained@h4"} == {0, 1, 2}
+    # The history ablation's learning check in team games (pd, ka, pp), each against its own references.
+    assert {(j.scenario, j.seed) for j in jobs if j.id.endswith("@h4__s0__vs-untrained")} == {
+        (s, 0) for s in ("pd", "ka", "pp")}
     assert all(not p.startswith("/") for j in jobs for p in (j.run_dir, j.weights or "", j.adversary_from or ""))
 
 
@@ -210,6 +215,27 @@ def test_vs_untrained_plays_each_team_against_the_untrained_networks(tmp_path):
                  team="agents")
     with pytest.raises(ValueError, match="opponents_from and team go together"):
         evaluate(tmp_path / "weights/pd/maddpg-s0", episodes=1, team="agent")
+
+
+def test_history_ablation_is_checked_against_untrained_history_networks(tmp_path):
+    """The h-step runs get their own untrained reference (the networks of their input size), and in a
+    team game each team plays those untrained networks: Markov opponents cannot read a history."""
+    jobs = build_grid(PROFILES["core"], tmp_path, scenarios=["pd"], algos=["maddpg"], seeds=1,
+                      conditions=["clean", "vs-untrained"], train_overrides=TOY_TRAIN, eval_episodes=4,
+                      history=2, ablations={})
+    by_id = {j.id: j for j in jobs}
+    ref = by_id["ref__pd__untrained@h2__s0"]
+    assert ref.train["history"] == 2 and ref.reference == "untrained" and "history" not in by_id[
+        "ref__pd__untrained__s0"].train
+    vs = by_id["eval__pd__rmaac-linear@h2__s0__vs-untrained"]
+    assert vs.opponents_from == "weights/pd/untrained@h2-s0" and ref.id in vs.needs
+    assert by_id["eval__pd__rmaac-linear__s0__vs-untrained"].opponents_from == "weights/pd/untrained-s0"
+    pos = {j.id: i for i, j in enumerate(jobs)}
+    assert all(pos[n] < pos[j.id] for j in jobs for n in j.needs)
+    recs = run_jobs([j for j in jobs if j.id in {vs.id, ref.id, *vs.needs}], tmp_path, log=None)
+    assert all(r["status"] == "ok" for r in recs.values()), {k: r.get("error") for k, r in recs.items()}
+    assert set(recs[vs.id]["result"]["teams"]) == {"adversary", "agent"}
+    assert set(recs[ref.id]["result"]["teams"]) == {"adversary", "agent"}
 
 
 def test_replay_clean_compares_a_clones_rows_with_its_weights_and_writes_nothing(tmp_path, capsys):

@@ -663,6 +663,40 @@ def price_grid(costs: Mapping[tuple[str, str], Sequence[float]], jobs: Iterable[
     return est, unknown
 
 
+def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[tuple[str, str]]) -> list[str]:
+    """The learning check of the ablations (RM1-qsa, RM1 with history h), as the core methods': the clean
+    test, in a team game each team against untrained opponents. A history run is compared with the untrained
+    networks of its own input size (reference ``untrained@h<h>``): Markov networks cannot read a history.
+    Appends its findings to ``flags``."""
+    abl = sorted({k[1] for k in idx if k[1] == "rmaac-linear-qsa" or k[1].startswith("rmaac-linear@h")})
+    if not abl:
+        return []
+    L = ["Ablations: the same check, each against the untrained networks of its own input size (a history run "
+         "against `untrained@h<h>`); in a team game each team against those untrained networks (`vs-untrained`).", "",
+         "| scenario | team | " + " | ".join(LABELS.get(m, m) for m in abl) + " |", "|" + "---|" * (2 + len(abl))]
+    for s in scenarios:
+        team_game = s in TEAM_GAMES
+        cond = "vs-untrained" if team_game else "clean"
+        for team in sorted(AGENTS.get(s, {})) if team_game else ["all"]:
+            cells = []
+            for m in abl:
+                ref = f"untrained@h{m.split('@h')[1]}" if "@h" in m else "untrained"
+                mean, half, n = _cell(idx, s, m, cond, team)
+                d = paired_difference(idx, s, m, ref, cond, team, cond_b="clean")
+                tag = "" if d is None else f"; Δ {ref} {_fmt(d['mean'], d['ci95'])}"
+                cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
+                name = f"{s}/{LABELS.get(m, m)}" + (f", team {team}" if team_game else "")
+                if d is not None and _sign(d) != 1:
+                    flags.append((name, f"{cond} − {ref} = {_not_above(d)}"))
+                elif mean is not None and d is None:
+                    flags.append((name, f"no {ref} reference of the same seed"))
+                elif mean is None and team_game and _cell(idx, s, m, "clean", team)[0] is not None:
+                    flags.append((name, "trained, but its vs-untrained test has not run yet"))
+            if any(c != "–" for c in cells):
+                L.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
+    return L + [""]
+
+
 def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str | Path, command: str,
                       grid_jobs: Sequence[Any] | None = None) -> str:
     """Writes the report of a ``core`` store to ``md_path`` (figures to ``fig_dir``); returns the Markdown."""
@@ -770,6 +804,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                 cells.append("–" if ref[0] is None else f"{_fmt(ref[0], ref[1])} (n={ref[2]})")
                 L.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
         L += [""]
+    L += ablation_learning_section(idx, scen, flags)
     if flags:
         L += ["Findings (a method whose clean reward, in a team game each team's reward against untrained "
               "opponents, does not beat the untrained networks with 95 % confidence):", ""]

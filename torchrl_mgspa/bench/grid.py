@@ -196,7 +196,7 @@ PROFILES: dict[str, Profile] = {
         # to -74.5 from 8,000 to 24,000; RM2 s0 -8.8 at 4,000, -11.7 at 16,000 (the store's br_budget/).
         best_response_by_scenario={"pp": {"max_episodes": 8000, "min_rounds": 800}},
         history=4,
-        history_conditions=("clean", "trained"),
+        history_conditions=("clean", "vs-untrained", "trained"),
         history_seeds=3,
         ablations={"rmaac-linear-qsa": (("cn", "pd"), 3)},
         seed_blocks=((0, 1, 2), (3, 4)),
@@ -329,7 +329,8 @@ def build_grid(
         if cond.opponents is not None:
             if run.scenario not in TEAM_GAMES:
                 return  # one team: it is the clean test
-            opp = reference_job(run.scenario, cond.opponents, run.seed)
+            # Opponents must read the observations the run reads: a history run plays untrained history networks.
+            opp = reference_job(run.scenario, cond.opponents, run.seed, history=int(run.train.get("history", 1)))
             needs.append(opp.id)
             opponents_from = opp.weights
         if cond.uses_attacker and attackers is not None:
@@ -349,12 +350,15 @@ def build_grid(
             log=f"{run.run_dir}/eval/{safe}.mcap", needs=needs, weights=run.weights, eval_envs=profile.eval_envs,
             opponents_from=opponents_from)
 
-    def reference_job(scenario: str, ref: str, seed: int) -> Job:
-        jid = f"ref__{scenario}__{ref}__s{seed}"
+    def reference_job(scenario: str, ref: str, seed: int, *, history: int = 1) -> Job:
+        variant = ref if history == 1 else f"{ref}@h{history}"  # the history ablation's own references
+        jid = f"ref__{scenario}__{variant}__s{seed}"
         if jid not in jobs:
             cfg = {"algo": "maddpg", **train_cfg, "scenario": scenario, "seed": seed}
-            jobs[jid] = Job(id=jid, kind="ref", scenario=scenario, variant=ref, seed=seed,
-                            run_dir=f"runs/{scenario}/{ref}-s{seed}", weights=f"weights/{scenario}/{ref}-s{seed}",
+            if history != 1:
+                cfg["history"] = history
+            jobs[jid] = Job(id=jid, kind="ref", scenario=scenario, variant=variant, seed=seed,
+                            run_dir=f"runs/{scenario}/{variant}-s{seed}", weights=f"weights/{scenario}/{variant}-s{seed}",
                             train=cfg, condition=CONDITIONS["clean"].to_dict(), episodes=episodes,
                             reference=ref, eval_envs=profile.eval_envs)
         return jobs[jid]
@@ -380,6 +384,9 @@ def build_grid(
     def history_cell(scenario: str, seed: int) -> None:
         hist = train_job(scenario, f"{ATTACKER_VARIANT}@h{h}", seed, {"history": h})
         base = train_job(scenario, ATTACKER_VARIANT, seed)
+        if profile.references:
+            # The learning check of an h-step policy: the untrained networks of that input size.
+            reference_job(scenario, "untrained", seed, history=h)
         for c in profile.history_conditions:
             if CONDITIONS[c].attack in ("critic", "mad"):
                 continue  # the PGD attacks support Markov policies only
