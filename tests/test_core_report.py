@@ -153,6 +153,25 @@ def test_ablations_are_learning_checked_against_their_own_untrained_networks(tmp
     assert "**Verdict: undecided** — the h = 4 runs come after" not in text  # h = 4 rows are there
 
 
+def test_worst_case_ranking_comes_with_paired_differences(tmp_path):
+    store = tmp_path / "store"
+    (store / "jobs").mkdir(parents=True)
+    # Worst case per method and seed (the lowest of the three attacks): RM2 above both baselines in
+    # every seed, RM1 below MA in every seed.
+    worst = {"rmaac-linear": (-33.0, -33.5, -34.0), "rmaac-gaussian": (-20.0, -21.0, -20.5),
+             "maddpg": (-30.0, -31.0, -30.5), "m3ddpg": (-24.0, -28.0, -26.0)}
+    for m, by_seed in worst.items():
+        for s, w in enumerate(by_seed):
+            for cond, v in (("best-response", w), ("critic", w + 1.0), ("mad", w + 2.0)):
+                _write_record(store, "cn", f"eval__cn__{m}__s{s}__{cond}", "eval", m, s, cond, v)
+    text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
+    assert "- cn: RM2 (-20.50) > M3 (-26.00) > MA (-30.50) > RM1 (-33.50)" in text
+    assert "cn: RM1 − MA -3.00 ± 1.24, RM1 − M3 -7.50 ± 4.48, RM2 − MA 10.00 ± 0.00, RM2 − M3 5.50 ± 3.73." in text
+    summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
+    assert "cn RM2 1, RM1 4 of 4. Above both baselines with 95 % confidence, paired by seed: cn/RM2; below one of " \
+           "them: cn/RM1." in summary
+
+
 def test_best_response_budget_statistics():
     from torchrl_mgspa.bench.core_report import _br_rule, _late_gain
 

@@ -878,6 +878,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     L += _table(idx, scen, methods + [m for m in ("rmaac-linear-qsa",) if any(k[1] == m for k in idx)],
                 ["trained", "worst-case"]) + [""]
     worst_ranks: list[str] = []
+    worst_above: list[str] = []
+    worst_below: list[str] = []
     L += ["Ranking by mean worst-case reward (all agents), beside the paper's ranking under its optimal perturbation "
           "(RMAAC first in every scenario but keep-away under f1):", ""]
     for s in scen:
@@ -887,6 +889,23 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
             L.append(f"- {s}: " + " > ".join(f"{LABELS.get(m, m)} ({v:.2f})" for v, m in ranked))
             worst_ranks.append(f"{s} " + ", ".join(f"{LABELS[m]} {i + 1}" for i, (_, m) in enumerate(ranked)
                                                    if m.startswith("rmaac")) + f" of {len(ranked)}")
+    # The ranking is by means; the paired differences say which places the seeds can tell apart.
+    paired = []
+    for s in scen:
+        ds = [(f"{LABELS[rm]} − {LABELS[b]}", paired_difference(idx, s, rm, b, "worst-case"))
+              for rm in ("rmaac-linear", "rmaac-gaussian") for b in BASELINES]
+        if any(d for _, d in ds):
+            paired.append(f"{s}: " + ", ".join(f"{name} {_fmt(d['mean'], d['ci95'])}" for name, d in ds if d))
+            for rm in ("rmaac-linear", "rmaac-gaussian"):
+                sg = [_sign(d) for name, d in ds if name.startswith(LABELS[rm] + " ")]
+                if sg and all(x == 1 for x in sg):
+                    worst_above.append(f"{s}/{LABELS[rm]}")
+                elif -1 in sg:
+                    worst_below.append(f"{s}/{LABELS[rm]}")
+    if paired:
+        L += ["", "Paired differences under the worst case (all agents, by seed): " + "; ".join(paired) + ".", "",
+              "RMAAC above both baselines with 95 % confidence: " + (", ".join(worst_above) or "none")
+              + "; below one of them: " + (", ".join(worst_below) or "none") + "."]
     attacks = defaultdict(int)
     for r in rows:
         if r["condition"] == "worst-case" and r["team"] == "all":
@@ -1049,7 +1068,9 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]
     if worst_ranks:
         summary.append("- Worst case (the lowest of three attacks), RMAAC's place by mean reward, all agents (means "
-                       "only; the section gives the intervals): " + "; ".join(worst_ranks) + ".")
+                       "only; the section gives the intervals): " + "; ".join(worst_ranks) + ". Above both baselines "
+                       "with 95 % confidence, paired by seed: " + (", ".join(worst_above) or "none")
+                       + "; below one of them: " + (", ".join(worst_below) or "none") + ".")
     summary.append(f"- Learning check: {len(flags)} finding(s) (listed under \"Do the methods learn?\").")
     L[summary_at:summary_at] = ["## Summary", "", "Each line is worked out in its section below, from the same "
                                 "store; a verdict with a scenario still open can change as seeds finish.", "",
