@@ -172,6 +172,28 @@ def test_worst_case_ranking_comes_with_paired_differences(tmp_path):
            "them: cn/RM1." in summary
 
 
+def test_sensitivity_section_pairs_the_action_measures_by_seed(tmp_path):
+    from torchrl_mgspa.bench.core_report import sensitivity_section
+
+    assert sensitivity_section(tmp_path) == ([], None)  # no records: no section
+    (tmp_path / "sensitivity").mkdir()
+
+    def row(method, seed, spread, mad):
+        return {"scenario": "cn", "method": method, "seed": seed, "teams": {"agent": {
+            "spread": spread, "mad_change": mad, "clean_reward": -20.0, "store_row": -20.0}}}
+
+    rows = [row("maddpg", s, 0.35 + 0.01 * s, 0.55) for s in range(3)]
+    rows += [row("rmaac-gaussian", s, 0.15 + 0.02 * s, 0.60 + 0.01 * s) for s in range(3)]
+    (tmp_path / "sensitivity" / "a.json").write_text(json.dumps({"rows": rows}))
+    # A later file's row replaces the earlier one of the same run.
+    (tmp_path / "sensitivity" / "b.json").write_text(json.dumps({"rows": [row("maddpg", 2, 0.37, 0.55)]}))
+    lines, summary = sensitivity_section(tmp_path)
+    text = "\n".join(lines)
+    assert "| cn | agent | 0.17 ± 0.05 (n=3) | 0.36 ± 0.02 (n=3) |" in text  # the spread: RM2, then MA
+    assert summary == ("With 95 % confidence, paired by seed: RM2's spread below MA's in 1 of 1 scenario-teams, "
+                       "above it in 0; RM2's change under MAD below MA's in 0 of 1 scenario-teams, above it in 1.")
+
+
 def test_best_response_budget_statistics():
     from torchrl_mgspa.bench.core_report import _br_rule, _late_gain
 

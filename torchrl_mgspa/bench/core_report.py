@@ -286,6 +286,59 @@ def constant_shift_section(out: Path) -> list[str]:
     return lines
 
 
+def sensitivity_section(out: Path) -> tuple[list[str], str | None]:
+    """``(lines, summary)`` from the records of ``benchmarks/sensitivity.py`` in the store's
+    ``sensitivity/`` folder (a later file's row replaces an earlier one of the same run): how much each
+    policy's action depends on its observation, and how far the MAD attack moves it, per team, mean ±
+    95 % over seeds; ``summary`` counts the scenario-teams where RMAAC's is below MADDPG's."""
+    runs: dict[tuple, dict] = {}
+    for path in sorted((out / "sensitivity").glob("*.json")):
+        for r in json.loads(path.read_text())["rows"]:
+            runs[(r["scenario"], r["method"], int(r["seed"]))] = r
+    if not runs:
+        return [], None
+    by: dict[tuple, dict[int, dict]] = defaultdict(dict)  # (scenario, team, method) -> seed -> metrics
+    check = 0.0
+    for (scen, method, seed), r in runs.items():
+        for g, t in r["teams"].items():
+            by[(scen, g, method)][seed] = t
+            check = max(check, abs(t["clean_reward"] - t["store_row"]))
+    methods = [m for m in METHOD_ORDER if any(k[2] == m for k in by)]
+    cells = sorted({(k[0], k[1]) for k in by}, key=lambda c: (_scenario_rank(c[0]), c[1]))
+    lines = ["### How much do the actions depend on the observation?", "",
+             "`benchmarks/sensitivity.py` (records in the store's `sensitivity/`) replays each run's clean test (its "
+             f"rewards equal the store's rows: largest difference {check:.2g}) and, on every true observation s of "
+             "it, measures the deterministic action π(s) (tanh-squashed, in [-1, 1]; means over agents, states and "
+             "coordinates): its spread (standard deviation over the visited states: how much the action depends "
+             "on the state at all) and its change |π(s + b) − π(s)| under the grid's MAD attack b (10 PGD steps of "
+             "0.25 ε maximising the change). Mean ± 95 % over seeds.", ""]
+    summary = []
+    for metric, title, name in (("spread", "Spread of π(s) over the visited states", "spread"),
+                                ("mad_change", "Change of π(s) under the MAD attack", "change under MAD")):
+        lines += [f"{title}:", "", "| scenario | team | " + " | ".join(LABELS.get(m, m) for m in methods) + " |",
+                  "|" + "---|" * (2 + len(methods))]
+        for scen, g in cells:
+            row = []
+            for m in methods:
+                vals = [t[metric] for t in by.get((scen, g, m), {}).values()]
+                row.append("–" if not vals else f"{_fmt(*interval(vals))} (n={len(vals)})")
+            lines.append(f"| {scen} | {g} | " + " | ".join(row) + " |")
+        lines += [""]
+        for rm in (m for m in ("rmaac-linear", "rmaac-gaussian") if m in methods):
+            below = above = 0
+            for scen, g in cells:
+                a, b = by.get((scen, g, rm), {}), by.get((scen, g, "maddpg"), {})
+                diffs = [a[k][metric] - b[k][metric] for k in sorted(set(a) & set(b))]
+                if len(diffs) > 1:
+                    mean, half = interval(diffs)
+                    below += mean + half < 0
+                    above += mean - half > 0
+            summary.append(f"{LABELS[rm]}'s {name} below MA's in {below} of {len(cells)} scenario-teams, "
+                           f"above it in {above}")
+    text = "With 95 % confidence, paired by seed: " + "; ".join(summary) + "."
+    return lines + [text, ""], text
+
+
 def investigations(out: Path) -> dict[str, dict[str, str]]:
     """The store's ``investigations.json``: what was found when a learning-check finding was looked
     into, ``{"findings": [{"finding", "conclusion", "record"}]}``, keyed by the finding's name as the
@@ -984,6 +1037,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         if "best-response budget" in rel:
             L += ["", f"![best-response budget]({rel['best-response budget']})"]
     L += [""]
+    lines, sens = sensitivity_section(out)
+    L += lines
     # ---- q(s, a) ablation
     L += ["## Ablation: RM1-qsa (RMAAC whose critic is q(s, a), no b input)", ""]
     if any(k[1] == "rmaac-linear-qsa" for k in idx):
@@ -1071,6 +1126,9 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                        "only; the section gives the intervals): " + "; ".join(worst_ranks) + ". Above both baselines "
                        "with 95 % confidence, paired by seed: " + (", ".join(worst_above) or "none")
                        + "; below one of them: " + (", ".join(worst_below) or "none") + ".")
+    if sens:
+        summary.append(f"- How much the actions depend on the observation (spread over the visited states; change "
+                       f"under the MAD attack): {sens[0].lower()}{sens[1:]}")
     summary.append(f"- Learning check: {len(flags)} finding(s) (listed under \"Do the methods learn?\").")
     L[summary_at:summary_at] = ["## Summary", "", "Each line is worked out in its section below, from the same "
                                 "store; a verdict with a scenario still open can change as seeds finish.", "",

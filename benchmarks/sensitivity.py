@@ -1,0 +1,120 @@
+"""How much do the trained actions depend on the observation, and how far can an attack move them?
+
+RM2's policies hold up best under the worst-case attack in cc, cn and pp, while their clean reward is
+below MADDPG's (docs/results.md). A policy whose action hardly depends on its observation cannot be
+moved by a state perturbation either, so robustness can come from ignoring the state. This probe
+measures that on the store's weights.
+
+For each trained run of the store (the four core methods and RM1-qsa; Markov policies only, as the
+MAD attack needs), it replays the grid's clean test (400 episodes, 50 side by side, test seed 10,000 +
+seed, the arguments of the store's `clean` record; its team rewards must equal the store's row) and,
+on every true observation s of those episodes, per group (means over agents, steps and action
+coordinates; actions are tanh-squashed into [-1, 1]):
+- `mean_abs_action`: |π(s)|;
+- `spread`: the standard deviation of π(s) over the visited states (how much the action depends on
+  the state at all);
+- `random_change`: |π(s + u) − π(s)|, u uniform in the run's ε box;
+- `mad_change`: |π(s + b) − π(s)|, b the grid's MAD attack (`GradientAttack(objective="mad")`: 10
+  PGD steps of 0.25 ε maximising ‖π(s + b) − π(s)‖², random start), on the states of the clean test
+  (the grid's `mad` test attacks the states of its own attacked episodes instead).
+
+    python benchmarks/sensitivity.py --out benchmarks/results/core/sensitivity/DATE.json [--scenarios cn,pp]
+
+docs/results.md reads the records of the store's ``sensitivity/`` folder ("How much do the actions
+depend on the observation?"); a later file's row replaces an earlier one of the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from torchrl_mgspa.bench.grid import Job
+from torchrl_mgspa.bench.runner import eval_arguments, package_commit
+from torchrl_mgspa.evaluation import load_run, play_episodes, team_returns
+from torchrl_mgspa.evaluation.attacks import GradientAttack
+from torchrl_mgspa.training.build import build_env, build_psets
+
+METHODS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa")
+
+
+def _actions(actors, g: str, obs: torch.Tensor) -> torch.Tensor:
+    return actors[g](TensorDict({(g, "observation"): obs}, batch_size=obs.shape[:-2])).get((g, "action"))
+
+
+def probe(store: Path, scen: str, method: str, seed: int) -> dict:
+    rec = json.loads((store / "jobs" / f"eval__{scen}__{method}__s{seed}__clean.json").read_text())
+    run_dir, kwargs = eval_arguments(Job.from_dict(rec["job"]), store)
+    if kwargs["attack"] != "none" or kwargs["epsilon"] is not None or rec["job"].get("opponents_from"):
+        raise SystemExit(f"{rec['id']}: not a plain clean test")
+    run = load_run(run_dir)
+    cfg = run.config.replace(num_envs=kwargs["num_envs"])
+    if cfg.history != 1:
+        raise SystemExit(f"{run_dir}: history={cfg.history}; the MAD attack supports Markov policies only")
+    # evaluate()'s clean test, step for step (its rewards are checked against the store's row below).
+    psets = build_psets(cfg, run.parts.specs)
+    torch.manual_seed(kwargs["seed"])
+    env = build_env(cfg, psets=psets, attack="none", sigma=1.0, seed=kwargs["seed"])
+    groups = list(run.parts.specs)
+    rollouts = list(play_episodes(env, run.parts.policy, kwargs["episodes"], max_steps=cfg.max_steps))
+    env.close()
+    returns = {g: torch.tensor([float(team_returns(r, [g])[g]) for r in rollouts], dtype=torch.float64).mean()
+               for g in groups}
+    batch = torch.stack(rollouts)
+    s = {g: batch.get((g, "true_observation")).reshape(-1, *batch.get((g, "true_observation")).shape[-2:])
+         for g in groups}  # (states, n_agents, obs_dim)
+    actors = run.parts.actors
+    mad = GradientAttack(psets, actors, objective="mad", seed=kwargs["seed"]).attack(s)
+    gen = torch.Generator().manual_seed(kwargs["seed"])
+    teams = {}
+    with torch.no_grad():
+        for g in groups:
+            a = _actions(actors, g, s[g])
+            u = psets[g].project((torch.rand(s[g].shape, generator=gen) * 2 - 1) * psets[g].max_epsilon)
+            teams[g] = {
+                "mean_abs_action": float(a.abs().mean()),
+                "spread": float(a.std(0).mean()),
+                "random_change": float((_actions(actors, g, s[g] + u) - a).abs().mean()),
+                "mad_change": float((_actions(actors, g, s[g] + mad[g]) - a).abs().mean()),
+                "states": int(s[g].shape[0]),
+                "clean_reward": float(returns[g]),
+                "store_row": float(rec["result"]["teams"][g]["mean_reward"]),
+            }
+    return {"scenario": scen, "method": method, "seed": seed, "teams": teams}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--store", default="benchmarks/results/core")
+    p.add_argument("--scenarios", default="cc,cn,pd,ka,pp")
+    p.add_argument("--out", required=True, help="JSON file: machine, command, package commit and the rows")
+    a = p.parse_args()
+    store = Path(a.store)
+    torch.set_num_threads(1)
+    rows: list[dict] = []
+    record = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "command": " ".join(sys.argv),
+              "commit": package_commit(), "rows": rows}
+    for scen in a.scenarios.split(","):
+        for method in METHODS:
+            for w in sorted((store / "weights" / scen).glob(f"{method}-s*")):
+                seed = int(w.name.rsplit("-s", 1)[1])
+                if not (store / "jobs" / f"eval__{scen}__{method}__s{seed}__clean.json").is_file():
+                    continue
+                r = probe(store, scen, method, seed)
+                rows.append(r)
+                Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+                Path(a.out).write_text(json.dumps(record, indent=1) + "\n")
+                for g, t in r["teams"].items():
+                    print(f"{scen} {method} s{seed} {g}: |a| {t['mean_abs_action']:.3f} spread {t['spread']:.3f} "
+                          f"random {t['random_change']:.3f} mad {t['mad_change']:.3f} "
+                          f"(clean {t['clean_reward']:.4f}, store {t['store_row']:.4f})", flush=True)
+
+
+if __name__ == "__main__":
+    main()
