@@ -311,7 +311,9 @@ def sensitivity_section(out: Path) -> tuple[list[str], str | None]:
              "it, measures the deterministic action π(s) (tanh-squashed, in [-1, 1]; means over agents, states and "
              "coordinates): its spread (standard deviation over the visited states: how much the action depends "
              "on the state at all) and its change |π(s + b) − π(s)| under the grid's MAD attack b (10 PGD steps of "
-             "0.25 ε maximising the change). Mean ± 95 % over seeds.", ""]
+             "0.25 ε maximising the change). Mean ± 95 % over seeds. A policy whose action does not depend on its "
+             "observation cannot be moved by any state perturbation: a small spread buys robustness by ignoring the "
+             "state, and the clean test rewards above show what that costs.", ""]
     summary = []
     for metric, title, name in (("spread", "Spread of π(s) over the visited states", "spread"),
                                 ("mad_change", "Change of π(s) under the MAD attack", "change under MAD")):
