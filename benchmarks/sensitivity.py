@@ -5,7 +5,7 @@ below MADDPG's (docs/results.md). A policy whose action hardly depends on its ob
 moved by a state perturbation either, so robustness can come from ignoring the state. This probe
 measures that on the store's weights.
 
-For each trained run of the store (the four core methods and RM1-qsa; Markov policies only, as the
+For each trained run of the store (the four core methods, RM1-qsa and MA-noise; Markov policies only, as the
 MAD attack needs), it replays the grid's clean test (400 episodes, 50 side by side, test seed 10,000 +
 seed, the arguments of the store's `clean` record; its team rewards must equal the store's row) and,
 on every true observation s of those episodes, per group (means over agents, steps and action
@@ -41,7 +41,7 @@ from torchrl_mgspa.evaluation import load_run, play_episodes, team_returns
 from torchrl_mgspa.evaluation.attacks import GradientAttack
 from torchrl_mgspa.training.build import build_env, build_psets
 
-METHODS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa")
+METHODS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa", "maddpg-noise")
 
 
 def _actions(actors, g: str, obs: torch.Tensor) -> torch.Tensor:

@@ -137,6 +137,9 @@ def test_ablations_are_learning_checked_against_their_own_untrained_networks(tmp
         _write_record(store, "cn", f"ref__cn__untrained__s{s}", "ref", "untrained", s, "clean", -24.0 - 0.1 * s)
         _write_record(store, "cn", f"eval__cn__rmaac-linear-qsa__s{s}__clean", "eval", "rmaac-linear-qsa", s,
                       "clean", -20.0 + 0.1 * s)
+        _write_record(store, "cn", f"eval__cn__maddpg-noise__s{s}__clean", "eval", "maddpg-noise", s, "clean", -21.0)
+        _write_record(store, "cn", f"eval__cn__rmaac-gaussian__s{s}__clean", "eval", "rmaac-gaussian", s, "clean",
+                      -20.5 - 0.1 * s)
         # pd: the h = 4 run's agents learn against the untrained h = 4 networks, its adversary does not.
         _write_record(store, "pd", f"ref__pd__untrained@h4__s{s}", "ref", "untrained@h4", s, "clean",
                       {"adversary": -20.0, "agent": 5.0 + 0.1 * s})
@@ -145,11 +148,13 @@ def test_ablations_are_learning_checked_against_their_own_untrained_networks(tmp
         _write_record(store, "pd", f"eval__pd__rmaac-linear@h4__s{s}__vs-untrained", "eval", "rmaac-linear@h4", s,
                       "vs-untrained", {"adversary": -20.5 + 0.3 * s, "agent": 9.0 + 0.2 * s})
     text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
-    assert "| cn | all | -19.90 ± 0.25 (n=3; Δ untrained 4.20 ± 0.50) | – |" in text
-    assert "| pd | agent | – | 9.20 ± 0.50 (n=3; Δ untrained@h4 4.10 ± 0.25) |" in text
+    assert "| cn | all | -19.90 ± 0.25 (n=3; Δ untrained 4.20 ± 0.50) | -21.00 ± 0.00 (n=3; Δ untrained 3.10 ± 0.25) | – |" in text
+    # The noise-only control of RM2, paired by seed.
+    assert "- cn: RM2 − MA-noise clean 0.40 ± 0.25 (n=3)" in text
+    assert "| pd | agent | – | – | 9.20 ± 0.50 (n=3; Δ untrained@h4 4.10 ± 0.25) |" in text
     findings = text.split("Findings", 1)[1].split("\n\n", 2)[1]
     assert findings.startswith("- pd/RM1-h4, team adversary: vs-untrained − untrained@h4 = -0.20 ± 0.75")
-    assert "RM1-qsa" not in findings and "team agent" not in findings
+    assert "RM1-qsa" not in findings and "MA-noise" not in findings and "team agent" not in findings
     assert "**Verdict: undecided** — the h = 4 runs come after" not in text  # h = 4 rows are there
 
 

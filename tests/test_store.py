@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from torchrl_mgspa.bench import PROFILES, build_grid, run_jobs
+from torchrl_mgspa.bench.grid import METHODS
 from torchrl_mgspa.cli import main
 
 TOY_TRAIN = {"episodes": 3, "warmup_frames": 50, "batch_size": 16, "iterations": 1, "frames_per_update": 25,
@@ -32,16 +33,22 @@ def _clone(src, dst):
 def test_core_grid_order_references_and_attackers(tmp_path):
     jobs = build_grid(PROFILES["core"], tmp_path)
     ids = [j.id for j in jobs]
+    by_id_all = set(ids)
     kinds = {j.kind for j in jobs}
     assert kinds == {"train", "eval", "ref"}
     train = [j for j in jobs if j.kind == "train"]
-    core = [j for j in train if "@" not in j.variant and j.variant != "rmaac-linear-qsa"]
+    core = [j for j in train if j.variant in METHODS]
     assert len(core) == 5 * 4 * 5 and {j.train["episodes"] for j in train} == {10_000}
     # Seed blocks: seeds 0-2 of every core cell, then the ablations, then seeds 3-4.
     last_block0 = max(ids.index(j.id) for j in core if j.seed < 3)
-    ablations = [j for j in train if "@" in j.variant or j.variant == "rmaac-linear-qsa"]
+    ablations = [j for j in train if j.variant not in METHODS]
     assert {(j.scenario, j.seed) for j in ablations if j.variant == "rmaac-linear-qsa"} == {
         (s, k) for s in ("cn", "pd") for k in range(3)}
+    noise = [j for j in ablations if j.variant == "maddpg-noise"]
+    assert {(j.scenario, j.seed) for j in noise} == {(s, k) for s in ("cc", "cn") for k in range(3)}
+    assert all(j.train["algo"] == "maddpg" and j.train["observation_noise"] == 1.0 for j in noise)
+    assert {c.split("__")[-1] for c in by_id_all if c.startswith("eval__cn__maddpg-noise__s0__")} == {
+        "clean", "random", "trained", "trained-f2", "best-response", "critic", "mad"}
     assert {j.seed for j in ablations if "@h4" in j.variant} == {0, 1, 2}
     assert all(last_block0 < ids.index(j.id) < min(ids.index(c.id) for c in core if c.seed >= 3) for j in ablations)
     by_id = {j.id: j for j in jobs}

@@ -40,8 +40,11 @@ WORST = ("best-response", "critic", "mad")
 PER_TEAM_ONLY = ("vs-untrained",)
 BASELINES = ("maddpg", "m3ddpg")
 #: The methods in the order of the tables (and the colours of the figures).
-METHOD_ORDER = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa", "rmaac-linear@h4")
+METHOD_ORDER = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa", "maddpg-noise",
+                "rmaac-linear@h4")
 CORE_SCENARIOS = ("cc", "cn", "pd", "ka", "pp")
+#: The ablations tested under every core condition (the history runs are named ``rmaac-linear@h<h>``).
+ABLATIONS = ("rmaac-linear-qsa", "maddpg-noise")
 
 #: The paper's claims checked here: (id, what the paper says, RMAAC variant, condition, the scenarios it claims).
 CLAIMS: tuple[tuple[str, str, str, str, tuple[str, ...]], ...] = (
@@ -719,11 +722,12 @@ def price_grid(costs: Mapping[tuple[str, str], Sequence[float]], jobs: Iterable[
 
 
 def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[tuple[str, str]]) -> list[str]:
-    """The learning check of the ablations (RM1-qsa, RM1 with history h), as the core methods': the clean
+    """The learning check of the ablations (RM1-qsa, MA-noise, RM1 with history h), as the core methods': the clean
     test, in a team game each team against untrained opponents. A history run is compared with the untrained
     networks of its own input size (reference ``untrained@h<h>``): Markov networks cannot read a history.
     Appends its findings to ``flags``."""
-    abl = sorted({k[1] for k in idx if k[1] == "rmaac-linear-qsa" or k[1].startswith("rmaac-linear@h")})
+    abl = [m for m in METHOD_ORDER if m in ABLATIONS and any(k[1] == m for k in idx)]
+    abl += sorted({k[1] for k in idx if k[1].startswith("rmaac-linear@h")} - set(abl))
     if not abl:
         return []
     L = ["Ablations: the same check, each against the untrained networks of its own input size (a history run "
@@ -930,7 +934,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
 
     # ---- worst case
     L += ["## Worst case: the lowest of best response, critic and MAD attacks", ""]
-    L += _table(idx, scen, methods + [m for m in ("rmaac-linear-qsa",) if any(k[1] == m for k in idx)],
+    L += _table(idx, scen, methods + [m for m in ABLATIONS if any(k[1] == m for k in idx)],
                 ["trained", "worst-case"]) + [""]
     worst_ranks: list[str] = []
     worst_above: list[str] = []
@@ -1051,6 +1055,22 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += [""]
     else:
         L += ["Not run yet: its jobs follow seeds 0-2 of every core cell.", ""]
+    # ---- the noise-only control of RM2
+    L += ["## Ablation: MA-noise (MADDPG whose actors train on s + N(0, I), RM2's noise without b)", "",
+          "Does RM2's robustness come from its state adversaries or from the N(0, I) noise of f2 alone? Paired by "
+          "seed, all agents:", ""]
+    noise_scen = [s for s in scen if any(k[:2] == (s, "maddpg-noise") for k in idx)]
+    for s in noise_scen:
+        parts = []
+        for a, b in (("rmaac-gaussian", "maddpg-noise"), ("maddpg-noise", "maddpg")):
+            for cond in ("clean", "worst-case"):
+                d = paired_difference(idx, s, a, b, cond)
+                if d:
+                    parts.append(f"{LABELS[a]} − {LABELS[b]} {cond} {_fmt(d['mean'], d['ci95'])} (n={d['n']})")
+        L.append(f"- {s}: " + ("; ".join(parts) if parts else "no paired rows yet"))
+    if not noise_scen:
+        L.append("Not run yet: its jobs follow seeds 0-2 of every core cell.")
+    L += [""]
     # ---- state adversaries
     L += ["## State-adversary diagnostics", ""]
     probes = []

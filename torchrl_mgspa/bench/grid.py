@@ -35,6 +35,10 @@ ALGO_VARIANTS: dict[str, dict[str, Any]] = {
     "m3ddpg": {"algo": "m3ddpg"},
     # The ablation none of the anchors has: RMAAC whose critic is q(s, a), no b input (RM1-qsa).
     "rmaac-linear-qsa": {"algo": "rmaac", "perturbation": "linear", "critic_perturbation": False},
+    # The control of RM2: MADDPG whose actors train on s + N(0, I), f2's noise without the state
+    # adversaries' b (MA-noise). RM2's actions depend on the observation far less than MADDPG's
+    # (benchmarks/sensitivity.py); this asks whether the noise alone does that.
+    "maddpg-noise": {"algo": "maddpg", "observation_noise": 1.0},
 }
 #: The paper's four methods (the grid's default); the other variants are ablations.
 METHODS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg")
@@ -198,7 +202,7 @@ PROFILES: dict[str, Profile] = {
         history=4,
         history_conditions=("clean", "vs-untrained", "trained"),
         history_seeds=3,
-        ablations={"rmaac-linear-qsa": (("cn", "pd"), 3)},
+        ablations={"rmaac-linear-qsa": (("cn", "pd"), 3), "maddpg-noise": (("cc", "cn"), 3)},
         seed_blocks=((0, 1, 2), (3, 4)),
         references=True,
         eval_envs=50,

@@ -22,7 +22,7 @@ from torchrl_mgspa.bench.grid import ALGO_VARIANTS, CONDITIONS, EPSILONS, SIGMAS
 __all__ = ["aggregate", "collect_rows", "report_markdown", "write_figures", "write_rows"]
 
 LABELS = {"rmaac-linear": "RM1", "rmaac-gaussian": "RM2", "maddpg": "MA", "m3ddpg": "M3",
-          "rmaac-linear-qsa": "RM1-qsa", "rmaac-linear@h4": "RM1-h4"}
+          "rmaac-linear-qsa": "RM1-qsa", "rmaac-linear@h4": "RM1-h4", "maddpg-noise": "MA-noise"}
 ROW_FIELDS = ["kind", "commit", "scenario", "method", "seed", "condition", "team", "mean_reward", "var_reward",
               "episodes", "attack",
               "epsilon", "sigma", "adversary_from", "run_dir", "train_log", "eval_log", "eval_wall_s",

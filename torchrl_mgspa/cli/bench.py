@@ -11,7 +11,7 @@ __all__ = ["register"]
 
 # Listed here (checked against torchrl_mgspa.bench by a test) so that `mgspa --help` does not import torch.
 PROFILES = ("quick", "paper", "core")
-ALGOS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa")
+ALGOS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa", "maddpg-noise")
 
 
 def register(subparsers, name: str) -> None:

@@ -24,6 +24,7 @@ __all__ = ["config_from_args", "register", "resumed_config"]
 _FIELDS = {
     "algo": "algo", "scenario": "scenario", "backend": "backend", "num_envs": "num_envs",
     "perturbation": "perturbation", "epsilon": "epsilon", "sigma": "sigma", "norm": "norm",
+    "observation_noise": "observation_noise",
     "episodes": "episodes", "max_steps": "max_steps", "seed": "seed", "history": "history",
     "lr": "lr", "adv_lr": "adv_lr", "gamma": "gamma", "batch_size": "batch_size",
     "buffer_size": "buffer_size", "tau": "tau", "iterations": "iterations", "hidden": "hidden",
@@ -63,6 +64,8 @@ def register(subparsers, name: str) -> None:
     p.add_argument("--perturbation", choices=PERTURBATIONS, default=d.perturbation, help="RMAAC's format: f1 linear or f2 gaussian")
     p.add_argument("--epsilon", type=float, default=d.epsilon, help="radius of the state adversaries' set")
     p.add_argument("--sigma", type=float, default=d.sigma, help="σ of the gaussian format")
+    p.add_argument("--observation-noise", type=float, default=d.observation_noise,
+                   help="maddpg, m3ddpg: train the actors on s + N(0, σ²I) (f2's noise without state adversaries); 0 = clean")
     p.add_argument("--norm", choices=NORMS, default=d.norm, help="the ε-set: linf box or l2 ball")
     p.add_argument("--episodes", type=int, default=d.episodes, help="training episodes")
     p.add_argument("--max-steps", type=int, default=d.max_steps, help="steps per episode")

@@ -168,8 +168,12 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
             for g, s in base_specs.items()
         }
     if env is None:
-        env = build_env(config, psets=psets, adversaries=adversaries,
-                        attack="adversary" if adversaries else "none")
+        if adversaries:
+            env = build_env(config, psets=psets, adversaries=adversaries, attack="adversary")
+        elif config.observation_noise > 0:
+            env = build_env(config, psets=psets, attack="fixed-gaussian", sigma=config.observation_noise)
+        else:
+            env = build_env(config, psets=psets, attack="none")
     # Actors read the perturbed observation (stacked for history policies); critics the true one.
     obs_key = "observation_history" if config.history > 1 else "observation"
     actor_specs = group_specs(env, obs_key=obs_key)

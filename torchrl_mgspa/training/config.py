@@ -63,6 +63,11 @@ class TrainConfig:
         perturbation: RMAAC's training format, ``"linear"`` (f1) or ``"gaussian"`` (f2).
         epsilon: radius of the state adversaries' set B(ε, s).
         sigma: σ of the Gaussian format f2.
+        observation_noise: σ of Gaussian noise on the agents' observations in training, s + N(0, σ²I),
+            for the algorithms without state adversaries (0 = clean, the default). It is the noise of
+            RMAAC's f2 without the state adversaries' b (benchmark method ``MA-noise``, MADDPG at
+            σ = 1): the actors read s + N(0, σ²I), the critics the true s, as RMAAC's do. Tests are
+            unaffected (their condition sets their observations).
         norm: ``"linf"`` (box, the public code's choice) or ``"l2"`` (ball).
         episodes: training episodes.
         max_steps: steps per episode.
@@ -115,6 +120,7 @@ class TrainConfig:
     perturbation: str = "linear"
     epsilon: float = 0.5
     sigma: float = 1.0
+    observation_noise: float = 0.0
     norm: str = "linf"
     episodes: int = 10_000
     max_steps: int = 25
@@ -174,6 +180,11 @@ class TrainConfig:
             raise ValueError(f"seed must be an integer >= 0; got {self.seed!r}")
         _finite("epsilon", self.epsilon, low=0, low_open=True)
         _finite("sigma", self.sigma, low=0)
+        _finite("observation_noise", self.observation_noise, low=0)
+        if self.observation_noise > 0 and self.algo == "rmaac":
+            raise ValueError(f"observation_noise={self.observation_noise!r} is for the algorithms without state "
+                             f"adversaries (maddpg, m3ddpg); RMAAC's observations come from its state adversaries "
+                             f"(--perturbation gaussian adds N(b, sigma^2 I)); leave observation_noise=0")
         _finite("lr", self.lr, low=0, low_open=True)
         _finite("adv_lr", self.adv_lr, low=0, low_open=True)
         _finite("gamma", self.gamma, low=0, high=1, high_open=True)
