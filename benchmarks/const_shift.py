@@ -25,9 +25,7 @@ a constant shift?").
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
 import sys
 from pathlib import Path
 
@@ -38,6 +36,9 @@ from torchrl_mgspa.bench.runner import eval_arguments
 from torchrl_mgspa.evaluation import evaluate
 from torchrl_mgspa.modules.adversary import StateAdversary
 from torchrl_mgspa.training import TrainConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _store_probe  # noqa: E402  (benchmarks/_store_probe.py: the probes' command line and record)
 
 #: method -> the grid's test condition whose state adversaries it meets (MADDPG: the same seed's RM1's)
 CONDITION = {"rmaac-linear": "trained", "rmaac-gaussian": "trained-f2", "maddpg": "trained"}
@@ -97,30 +98,8 @@ def probe(store: Path, scen: str, method: str, seed: int) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--store", default="benchmarks/results/core")
-    p.add_argument("--scenarios", default="cc,cn,pd,ka,pp")
-    p.add_argument("--out", required=True, help="JSON file: machine, command, package commit and the rows")
-    a = p.parse_args()
-    store = Path(a.store)
-    torch.set_num_threads(1)
-    from torchrl_mgspa.bench.runner import package_commit
-
-    rows: list[dict] = []
-    record = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "command": " ".join(sys.argv),
-              "commit": package_commit(), "rows": rows}
-    for scen in a.scenarios.split(","):
-        for method in CONDITION:
-            for w in sorted((store / "weights" / scen).glob(f"{method}-s*")):
-                seed = int(w.name.rsplit("-s", 1)[1])
-                if not all((store / "jobs" / f"eval__{scen}__{method}__s{seed}__{c}.json").is_file()
-                           for c in ("clean", CONDITION[method])):
-                    continue
-                r = probe(store, scen, method, seed)
-                rows.append(r)
-                print(json.dumps(r), flush=True)
-                Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-                Path(a.out).write_text(json.dumps(record, indent=1) + "\n")
+    rows = _store_probe.run(__doc__.splitlines()[0], CONDITION, lambda m: ("clean", CONDITION[m]), probe,
+                            lambda r: print(json.dumps(r), flush=True))
     print("\n| scenario | method | seed | team | saturated | sign constancy | spread / ε | clean | under b | "
           "under mean b̄ | store row |\n|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:

@@ -26,9 +26,7 @@ depend on the observation?"); a later file's row replaces an earlier one of the 
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
 import sys
 from pathlib import Path
 
@@ -36,10 +34,13 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_mgspa.bench.grid import Job
-from torchrl_mgspa.bench.runner import eval_arguments, package_commit
+from torchrl_mgspa.bench.runner import eval_arguments
 from torchrl_mgspa.evaluation import load_run, play_episodes, team_returns
 from torchrl_mgspa.evaluation.attacks import GradientAttack
 from torchrl_mgspa.training.build import build_env, build_psets
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _store_probe  # noqa: E402  (benchmarks/_store_probe.py: the probes' command line and record)
 
 METHODS = ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg", "rmaac-linear-qsa", "maddpg-noise")
 
@@ -89,31 +90,15 @@ def probe(store: Path, scen: str, method: str, seed: int) -> dict:
     return {"scenario": scen, "method": method, "seed": seed, "teams": teams}
 
 
+def _show(r: dict) -> None:
+    for g, t in r["teams"].items():
+        print(f"{r['scenario']} {r['method']} s{r['seed']} {g}: |a| {t['mean_abs_action']:.3f} spread {t['spread']:.3f} "
+              f"random {t['random_change']:.3f} mad {t['mad_change']:.3f} "
+              f"(clean {t['clean_reward']:.4f}, store {t['store_row']:.4f})", flush=True)
+
+
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--store", default="benchmarks/results/core")
-    p.add_argument("--scenarios", default="cc,cn,pd,ka,pp")
-    p.add_argument("--out", required=True, help="JSON file: machine, command, package commit and the rows")
-    a = p.parse_args()
-    store = Path(a.store)
-    torch.set_num_threads(1)
-    rows: list[dict] = []
-    record = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "command": " ".join(sys.argv),
-              "commit": package_commit(), "rows": rows}
-    for scen in a.scenarios.split(","):
-        for method in METHODS:
-            for w in sorted((store / "weights" / scen).glob(f"{method}-s*")):
-                seed = int(w.name.rsplit("-s", 1)[1])
-                if not (store / "jobs" / f"eval__{scen}__{method}__s{seed}__clean.json").is_file():
-                    continue
-                r = probe(store, scen, method, seed)
-                rows.append(r)
-                Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-                Path(a.out).write_text(json.dumps(record, indent=1) + "\n")
-                for g, t in r["teams"].items():
-                    print(f"{scen} {method} s{seed} {g}: |a| {t['mean_abs_action']:.3f} spread {t['spread']:.3f} "
-                          f"random {t['random_change']:.3f} mad {t['mad_change']:.3f} "
-                          f"(clean {t['clean_reward']:.4f}, store {t['store_row']:.4f})", flush=True)
+    _store_probe.run(__doc__.splitlines()[0], METHODS, lambda m: ("clean",), probe, _show)
 
 
 if __name__ == "__main__":

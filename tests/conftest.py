@@ -80,3 +80,15 @@ def assert_tensordicts_close(a, b, where=None) -> None:
     assert a.batch_size == b.batch_size, where
     for key in a.keys(True, True):
         assert_close_f32(a.get(key), b.get(key), msg=(where, key) if where is not None else key)
+
+
+def load_benchmark(name: str):
+    """A script of benchmarks/ as a module (its helpers next to it importable), for tests that call
+    its functions rather than its command line."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

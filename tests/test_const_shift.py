@@ -4,26 +4,17 @@ they were."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
+from conftest import load_benchmark
 from torchrl_mgspa.bench import PROFILES, build_grid, run_jobs
 from torchrl_mgspa.modules.adversary import StateAdversary
 
 TOY_TRAIN = {"episodes": 3, "warmup_frames": 50, "batch_size": 16, "iterations": 1, "frames_per_update": 25,
              "hidden": 16, "buffer_size": 2_000}
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "const_shift.py"
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("const_shift", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.mark.slow
@@ -33,7 +24,7 @@ def test_const_shift_reproduces_the_store_row_and_holds_b_fixed(tmp_path, monkey
                       conditions=["clean", "trained"], train_overrides=TOY_TRAIN, eval_episodes=4, history=0,
                       ablations={})
     run_jobs(jobs, out, log=None)
-    mod = _script()
+    mod = load_benchmark("const_shift")
     original = StateAdversary.perturbation
     passes: list[torch.Tensor] = []  # every b the state adversaries gave, one tensor per evaluate call
 

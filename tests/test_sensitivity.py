@@ -4,25 +4,16 @@ spread and is not moved by any attack."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
+from conftest import load_benchmark
 from torchrl_mgspa.bench import PROFILES, build_grid, run_jobs
 
 TOY_TRAIN = {"episodes": 3, "warmup_frames": 50, "batch_size": 16, "iterations": 1, "frames_per_update": 25,
              "hidden": 16, "buffer_size": 2_000}
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sensitivity.py"
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("sensitivity", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.mark.slow
@@ -31,7 +22,7 @@ def test_sensitivity_replays_the_clean_row_and_a_blind_policy_does_not_move(tmp_
     jobs = build_grid(PROFILES["core"], out, scenarios=["cn"], algos=["maddpg"], seeds=1, conditions=["clean"],
                       train_overrides=TOY_TRAIN, eval_episodes=4, history=0, ablations={})
     run_jobs(jobs, out, log=None)
-    mod = _script()
+    mod = load_benchmark("sensitivity")
     t = mod.probe(out, "cn", "maddpg", 0)["teams"]["agent"]
     assert t["clean_reward"] == t["store_row"]  # the grid's own clean test, replayed
     assert t["states"] == 4 * 25 and 0 <= t["mean_abs_action"] <= 1
