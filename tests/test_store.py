@@ -45,7 +45,7 @@ def test_core_grid_order_references_and_attackers(tmp_path):
     assert {(j.scenario, j.seed) for j in ablations if j.variant == "rmaac-linear-qsa"} == {
         (s, k) for s in ("cn", "pd") for k in range(3)}
     noise = [j for j in ablations if j.variant == "maddpg-noise"]
-    assert {(j.scenario, j.seed) for j in noise} == {(s, k) for s in ("cc", "cn") for k in range(3)}
+    assert {(j.scenario, j.seed) for j in noise} == {(s, k) for s in ("cc", "cn", "pp") for k in range(3)}
     assert all(j.train["algo"] == "maddpg" and j.train["observation_noise"] == 1.0 for j in noise)
     assert {c.split("__")[-1] for c in by_id_all if c.startswith("eval__cn__maddpg-noise__s0__")} == {
         "clean", "random", "trained", "trained-f2", "best-response", "critic", "mad"}
