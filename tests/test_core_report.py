@@ -164,12 +164,18 @@ def test_worst_case_ranking_comes_with_paired_differences(tmp_path):
     # Worst case per method and seed (the lowest of the three attacks): RM2 above both baselines in
     # every seed, RM1 below MA in every seed.
     worst = {"rmaac-linear": (-33.0, -33.5, -34.0), "rmaac-gaussian": (-20.0, -21.0, -20.5),
-             "maddpg": (-30.0, -31.0, -30.5), "m3ddpg": (-24.0, -28.0, -26.0)}
+             "maddpg": (-30.0, -31.0, -30.5), "m3ddpg": (-24.0, -28.0, -26.0), "maddpg-noise": (-22.0, -23.0, -21.0)}
+    # The best response's training curve: the budget check reads it.
+    curve = {"best_response": {"adversary_returns": [float(k) for k in range(60)], "options": {"episodes_per_round": 10, "max_episodes": 600, "min_rounds": 60}}}
     for m, by_seed in worst.items():
         for s, w in enumerate(by_seed):
             for cond, v in (("best-response", w), ("critic", w + 1.0), ("mad", w + 2.0)):
-                _write_record(store, "cn", f"eval__cn__{m}__s{s}__{cond}", "eval", m, s, cond, v)
+                _write_record(store, "cn", f"eval__cn__{m}__s{s}__{cond}", "eval", m, s, cond, v,
+                              **(curve if cond == "best-response" else {}))
     text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
+    assert "| cn | agent | 600 | 15 |" in text.split("Is the budget enough?", 1)[1]  # one curve per run
+    # The ablation against RM2's noise alone, after the budget check (which once reused the scenario list's name).
+    assert "- cn: RM2 − MA-noise worst-case 1.50 ± 2.15 (n=3); MA-noise − MA worst-case 8.50 ± 2.15 (n=3)" in text
     assert "- cn: RM2 (-20.50) > M3 (-26.00) > MA (-30.50) > RM1 (-33.50)" in text
     assert "cn: RM1 − MA -3.00 ± 1.24, RM1 − M3 -7.50 ± 4.48, RM2 − MA 10.00 ± 0.00, RM2 − M3 5.50 ± 3.73." in text
     summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]

@@ -756,66 +756,19 @@ def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[tuple[s
     return L + [""]
 
 
-def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str | Path, command: str,
-                      grid_jobs: Sequence[Any] | None = None) -> str:
-    """Writes the report of a ``core`` store to ``md_path`` (figures to ``fig_dir``); returns the Markdown."""
-    out, md_path, fig_dir = Path(out_dir), Path(md_path), Path(fig_dir)
-    base_rows, failures = collect_rows(out)
-    # Best-response curves for the plateau figure, from the records (not kept in the flat rows).
-    for r in base_rows:
-        if r["condition"] == "best-response":
-            rec = json.loads((out / "jobs" / f"eval__{r['scenario']}__{r['method']}__s{r['seed']}__best-response.json")
-                             .read_text())
-            br = rec["result"].get("best_response") or {}
-            r["br_returns"] = br.get("adversary_returns")
-            r["br_group_returns"] = br.get("group_returns")
-            r["br_episodes_per_round"] = (br.get("options") or {}).get("episodes_per_round")
-            r["br_options"] = br.get("options") or {}
-    rows = derived_rows(base_rows)
-    idx = _index(rows)
-    commits = sorted({r["commit"] for r in base_rows if r.get("commit")})
-    seeds_by_cell = {k: sorted(v) for k, v in idx.items()}
-    scen = [s for s in CORE_SCENARIOS if any(k[0] == s for k in idx)]
-    methods = [m for m in ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg") if any(k[1] == m for k in idx)]
-    study = budget_study(out)  # read once: the figure and the worst-case section both use it
-    figs = _figures(out, rows, fig_dir, study=study)
-    rel = {k: os.path.relpath(Path(v).resolve(), md_path.parent.resolve()) for k, v in figs.items()}
-    L: list[str] = ["# Results: the paper's RMAAC experiments at the paper's scale", ""]
-    L += ["Generated from the committed store `benchmarks/results/core/` alone by", "", f"```bash\n{command}\n```", ""]
-    n_train = sum(1 for p in (out / "jobs").glob("train__*.json") if json.loads(p.read_text()).get("status") == "ok")
-    done = {k for k in seeds_by_cell}
-    L += [f"State of the grid: {n_train} training runs finished; {len(base_rows)} test rows; "
-          f"{len(failures)} failed or skipped jobs. Package commit(s) of the results: "
-          + ", ".join(f"`{c[:10]}`" for c in commits) + ".", ""]
-    # The jobs the next run would do, read once: the finished count, the stale rows and the cost left.
-    pending = pending_jobs(out, grid_jobs) if grid_jobs is not None else []
-    if grid_jobs is not None:
-        L += [f"Jobs of the core grid finished at its current options: {len(grid_jobs) - len(pending)} of "
-              f"{len(grid_jobs)}.", ""]
-    L += ["Protocol (Table tab_para): 10,000 training episodes of 25 steps, Adam lr 0.01 (state adversaries 0.005), "
-          "γ 0.95, batch 1024, τ 0.01, 20 iteration steps per round, ε 0.5 (L∞), buffer 1e6, openai/maddpg's schedule "
-          "(first round when the 25,600-frame warm-up ends, then one every 100 frames: 2,245 rounds). Every trained "
-          "policy is tested for 400 episodes (the paper's 10,000 steps), 50 side by side, test seed 10,000 + the "
-          "training seed, under: `clean`; `random` s + N(0, I); `trained` = the same seed's RM1 state adversaries "
-          "(f1, s + b); `trained-f2` = the same seed's RM2 state adversaries (f2, s + N(b, I)); and `worst-case` = the "
-          "lowest of a fresh best-response state adversary (trained against the frozen policy; budget below), "
-          "the critic attack and the MAD attack (10 PGD steps of 0.25 ε), all within "
-          "the same ε = 0.5 box.", ""]
-    L += ["**Offset convention.** Rewards are raw: Σ over the 25 steps of the team's mean agent reward. The paper adds "
-          "+100 to every figure; add 100 to compare with its plots. `all` = the mean over every agent of the "
-          "scenario (teams weighted by agent count). A cell is mean ± 95 % Student-t half-width over seeds (n = "
-          "seeds); comparisons are paired by seed and count as a difference only when the paired 95 % interval "
-          "excludes 0.", ""]
-    summary_at, summary = len(L), []  # the summary goes here once the sections below have computed it
-
-    # ---- learning: each method against the references
-    L += ["## Do the methods learn? Clean test reward beside the references", "",
+def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str],
+                     rel: Mapping[str, str]) -> tuple[list[str], list[tuple[str, str]]]:
+    """"Do the methods learn?": each method's clean test beside the references, per team in a team game,
+    the ablations, the findings (with what investigating them found), the learning curves, and how the
+    policies fare under their own training perturbation. Returns the lines and the findings, each
+    ``(name, what was found)`` with the name as ``investigations.json`` keys it."""
+    flags: list[tuple[str, str]] = []
+    L = ["## Do the methods learn? Clean test reward beside the references", "",
           "References, tested clean on the same test seeds: `untrained` (the networks a run of that seed starts from), "
           "`random-actions` (uniform in the action box) and, on cn, `go-to-landmark` (a hand-written controller, "
           "agent i to landmark i). Δ untrained = paired difference to the untrained networks of the same seed.", ""]
     L += ["| scenario | " + " | ".join(LABELS.get(m, m) for m in methods) + " | untrained | random-actions | go-to-landmark |",
           "|" + "---|" * (4 + len(methods))]
-    flags: list[tuple[str, str]] = []  # (the finding's name, as investigations.json keys it; what was found)
     for s in scen:
         cells = []
         for m in methods:
@@ -880,9 +833,12 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
               "above).", "", f"![learning curves]({rel['learning curves']})", ""]
     L += own_attack_section(idx, scen, methods)
     L += constant_shift_section(out)
+    return L, flags
 
-    # ---- the paper's claims
-    L += ["## The paper's claims, one verdict each", ""]
+def claims_section(idx, scen: Sequence[str], methods: Sequence[str]) -> tuple[list[str], list[str]]:
+    """One verdict per claim of the paper (fig_test_mean's four conditions, tab_test_var, tab_hisotry),
+    with its table and paired differences; returns the lines and the summary's line of each."""
+    L, summary = ["## The paper's claims, one verdict each", ""], []
     for cid, text, rm, cond, claimed in CLAIMS:
         L += [f"### {cid}", "", f"Paper: {text}", ""]
         L += _table(idx, scen, methods, [cond])
@@ -920,7 +876,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     # history
     L += ["### tab_hisotry", "", "Paper: history-dependent RM1 (h = 4) beats Markov RM1 in all five scenarios "
           "(each under its own state adversaries).", ""]
-    hist = [m for m in sorted({k[1] for k in idx}) if "@h" in m]
+    hist = [m for m in sorted({k[1] for k in idx}) if m.startswith("rmaac-linear@h")]  # not their references
     if hist:
         L += _table(idx, scen, ["rmaac-linear", *hist], ["clean", "trained"]) + [""]
         signs = {s: [_sign(paired_difference(idx, s, hist[0], "rmaac-linear", "trained"))] for s in scen
@@ -931,9 +887,15 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         v = "undecided (the h = 4 runs come after seeds 0-2 of every core cell and have not run yet)"
         L += ["**Verdict: undecided** — the h = 4 runs come after seeds 0-2 of every core cell and have not run yet.", ""]
     summary.append(f"- tab_hisotry: **{v}**.")
+    return L, summary
 
-    # ---- worst case
-    L += ["## Worst case: the lowest of best response, critic and MAD attacks", ""]
+def worst_case_section(out: Path, idx, rows, base_rows, scen: Sequence[str], methods: Sequence[str],
+                       pending: Sequence[Any], study: Mapping[str, Any] | None,
+                       rel: Mapping[str, str]) -> tuple[list[str], str | None]:
+    """The worst case (the lowest of best response, critic and MAD attacks): its table, the ranking beside
+    the paper's with paired differences, which attack was worst, and whether the best response's budget
+    reached a plateau. Returns the lines and the summary's line (None before any worst-case row)."""
+    L = ["## Worst case: the lowest of best response, critic and MAD attacks", ""]
     L += _table(idx, scen, methods + [m for m in ABLATIONS if any(k[1] == m for k in idx)],
                 ["trained", "worst-case"]) + [""]
     worst_ranks: list[str] = []
@@ -1000,11 +962,11 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                   "a team game partly cancels):", "",
                   "| scenario | team | budget (episodes) | curves | last 20 − 20 before | last 20 − first 20 |",
                   "|---|---|---|---|---|---|"]
-            for (scen, team, budget), g in late["by"].items():
-                L.append(f"| {scen} | {team} | {f'{budget:,}' if budget else '–'} | {g['n']} | "
+            for (sc, team, budget), g in late["by"].items():
+                L.append(f"| {sc} | {team} | {f'{budget:,}' if budget else '–'} | {g['n']} | "
                          f"{_fmt(g['mean'], g['ci95'])} | {_fmt(g['total'], g['total_ci95'])} |")
-            rising = [f"{scen}/{team} at {budget:,}" if budget else f"{scen}/{team}"
-                      for (scen, team, budget), g in late["by"].items()
+            rising = [f"{sc}/{team} at {budget:,}" if budget else f"{sc}/{team}"
+                      for (sc, team, budget), g in late["by"].items()
                       if g["ci95"] is not None and g["mean"] - g["ci95"] > 0]
             L += ["", "Still rising at the end of the budget, with 95 % confidence: "
                   + (", ".join(rising) if rising else "none") + "."]
@@ -1014,17 +976,17 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                   "test episodes and seeds; records in the store's `br_budget/`): the attacked test reward per team.",
                   "", "| scenario | run | team | " + " | ".join(f"{b:,} episodes" for b in bs) + " |",
                   "|---|---|---|" + "---|" * len(bs)]
-            for (scen, run, team), v in sorted(study["runs"].items()):
-                L.append(f"| {scen} | {run} | {team} | " + " | ".join(f"{v[b]:.2f}" if b in v else "–" for b in bs)
+            for (sc, run, team), v in sorted(study["runs"].items()):
+                L.append(f"| {sc} | {run} | {team} | " + " | ".join(f"{v[b]:.2f}" if b in v else "–" for b in bs)
                          + " |")
             for gain in study["gains"]:
                 plateau = ("the mean drop excludes 0 at 95 %: no plateau at the smaller budget"
                            if gain["ci95"] is not None and gain["mean"] + gain["ci95"] < 0 else
                            "the mean's 95 % interval includes 0" if gain["ci95"] is not None else "one pair, no interval")
-                scen, run, team = gain["min_at"]
+                sc, run, team = gain["min_at"]
                 L += ["", f"Reward at {gain['to']:,} minus at {gain['from']:,} episodes, over {gain['n']} run-teams: "
                       f"mean {_fmt(gain['mean'], gain['ci95'])} ({plateau}); lowest {gain['min']:.2f} "
-                      f"({scen} {run}, team {team}). A large drop in one run-team means that run had not "
+                      f"({sc} {run}, team {team}). A large drop in one run-team means that run had not "
                       "plateaued at the smaller budget, whatever the mean."]
             if study["prey"]:
                 L += ["", "pp's prey under these attacks: its reward split into simple_tag's "
@@ -1033,20 +995,27 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
                       "steps the prey spends outside the [-1, 1] box.", "",
                       "| run | budget (episodes) | prey reward | boundary penalty | rest | steps outside the box |",
                       "|---|---|---|---|---|---|"]
-                for (scen, run), by in sorted(study["prey"].items()):
+                for (sc, run), by in sorted(study["prey"].items()):
                     for b, sp in sorted(by.items()):
                         reward = sp["boundary_penalty"] + sp["rest"]
-                        L.append(f"| {scen} {run} | {b:,} | {reward:.2f} | {sp['boundary_penalty']:.2f} | "
+                        L.append(f"| {sc} {run} | {b:,} | {reward:.2f} | {sp['boundary_penalty']:.2f} | "
                                  f"{sp['rest']:.2f} | {100 * sp['share_of_steps_outside_box']:.1f} % |")
         if "best response" in rel:
             L += ["", f"![best response]({rel['best response']})"]
         if "best-response budget" in rel:
             L += ["", f"![best-response budget]({rel['best-response budget']})"]
     L += [""]
-    lines, sens = sensitivity_section(out)
-    L += lines
-    # ---- q(s, a) ablation
-    L += ["## Ablation: RM1-qsa (RMAAC whose critic is q(s, a), no b input)", ""]
+    if not worst_ranks:
+        return L, None
+    return L, ("- Worst case (the lowest of three attacks), RMAAC's place by mean reward, all agents (means "
+               "only; the section gives the intervals): " + "; ".join(worst_ranks) + ". Above both baselines "
+               "with 95 % confidence, paired by seed: " + (", ".join(worst_above) or "none")
+               + "; below one of them: " + (", ".join(worst_below) or "none") + ".")
+
+def ablation_sections(idx, scen: Sequence[str]) -> list[str]:
+    """RM1-qsa against RM1 under the worst case; MA-noise against RM2 and MA, clean and under the worst case."""
+    # The q(s, a) ablation
+    L = ["## Ablation: RM1-qsa (RMAAC whose critic is q(s, a), no b input)", ""]
     if any(k[1] == "rmaac-linear-qsa" for k in idx):
         for s in ("cn", "pd"):
             d = paired_difference(idx, s, "rmaac-linear-qsa", "rmaac-linear", "worst-case")
@@ -1055,7 +1024,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += [""]
     else:
         L += ["Not run yet: its jobs follow seeds 0-2 of every core cell.", ""]
-    # ---- the noise-only control of RM2
+    # The noise-only control of RM2
     L += ["## Ablation: MA-noise (MADDPG whose actors train on s + N(0, I), RM2's noise without b)", "",
           "Does RM2's robustness come from its state adversaries or from the N(0, I) noise of f2 alone? Paired by "
           "seed, all agents:", ""]
@@ -1071,8 +1040,11 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     if not noise_scen:
         L.append("Not run yet: its jobs follow seeds 0-2 of every core cell.")
     L += [""]
-    # ---- state adversaries
-    L += ["## State-adversary diagnostics", ""]
+    return L
+
+def diagnostics_section(out: Path, rel: Mapping[str, str]) -> list[str]:
+    """|b|/ε, saturation and sign flips of every RMAAC run's state adversaries over training."""
+    L = ["## State-adversary diagnostics", ""]
     probes = []
     for rec in _training_records(out):
         pr = rec["result"]["curve"].get("state_adversary") or []
@@ -1096,29 +1068,36 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += [""]
         if "state adversaries" in rel:
             L += [f"![state adversaries]({rel['state adversaries']})", ""]
-    # ---- reproduce
+    return L
+
+def reproduce_section(base_rows) -> list[str]:
+    """How to replay a clean row from the committed weights, one row at a time or all of them."""
     clean = sorted((r for r in base_rows if r["kind"] == "eval" and r["condition"] == "clean"),
                    key=lambda r: (r["scenario"], r["method"], r["seed"], r["team"]))
-    if clean:
-        r = clean[0]
-        L += ["## Reproducing a row from the committed weights", "",
-              "Every evaluation reads only `weights/<scenario>/<method>-s<seed>/` (`config.json` + `weights.pt`, "
-              "loaded with `torch.load(weights_only=True)`). The clean row of "
-              f"{r['scenario']}/{LABELS.get(r['method'], r['method'])}/seed {r['seed']} (team `{r['team']}`: "
-              f"{float(r['mean_reward']):.4f}) is replayed by", "",
-              "```bash",
-              f"mgspa eval benchmarks/results/core/weights/{r['scenario']}/{r['method']}-s{r['seed']} "
-              f"--episodes {r['episodes']} --seed {10_000 + int(r['seed'])} --num-envs {PROFILES['core'].eval_envs}",
-              "```", "",
-              "(the same computation: tests/test_store.py checks that it gives the row's number). Every clean row "
-              "of the store is replayed from the weights alone, and compared with its committed value (agreeing "
-              "within one standard error of its 400 test episodes), by", "",
-              "```bash", "mgspa bench --profile core --out benchmarks/results/core --replay-clean", "```", ""]
-    # ---- costs
+    if not clean:
+        return []
+    r = clean[0]
+    return ["## Reproducing a row from the committed weights", "",
+           "Every evaluation reads only `weights/<scenario>/<method>-s<seed>/` (`config.json` + `weights.pt`, "
+           "loaded with `torch.load(weights_only=True)`). The clean row of "
+           f"{r['scenario']}/{LABELS.get(r['method'], r['method'])}/seed {r['seed']} (team `{r['team']}`: "
+           f"{float(r['mean_reward']):.4f}) is replayed by", "",
+           "```bash",
+           f"mgspa eval benchmarks/results/core/weights/{r['scenario']}/{r['method']}-s{r['seed']} "
+           f"--episodes {r['episodes']} --seed {10_000 + int(r['seed'])} --num-envs {PROFILES['core'].eval_envs}",
+           "```", "",
+           "(the same computation: tests/test_store.py checks that it gives the row's number). Every clean row "
+           "of the store is replayed from the weights alone, and compared with its committed value (agreeing "
+           "within one standard error of its 400 test episodes), by", "",
+           "```bash", "mgspa bench --profile core --out benchmarks/results/core --replay-clean", "```", ""]
+
+
+def cost_section(out: Path, grid_jobs: Sequence[Any] | None, pending: Sequence[Any]) -> list[str]:
+    """Each job kind's measured cost, and the price of the whole grid and of what is left of it."""
     costs, n_cpu = _costs(out)
     by_kind = _by_kind(costs)
     n_jobs = sum(len(v) for v in by_kind.values())
-    L += ["## Measured cost of each job kind", "", "Seconds of the finished jobs (one torch thread each, two workers "
+    L = ["## Measured cost of each job kind", "", "Seconds of the finished jobs (one torch thread each, two workers "
           "side by side on this workplace's 2-core x86-64 CPU, beside other work): a job's own CPU time where its "
           f"record has it ({n_cpu} of {n_jobs} jobs: the runner keeps it from commit 5e2aa04 on), else its wall "
           "time, which a paused grid or a process beside it inflates:", "",
@@ -1141,13 +1120,76 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         est_left, _ = price_grid(costs, kinds(pending))
         L += ["", f"Left to run ({len(pending)} jobs, the stale best-response rows included): about "
               f"**{est_left / 3600:.1f} core-hours**, {est_left / 3600 / 2:.1f} h with two workers.", ""]
+    return L
+
+
+def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str | Path, command: str,
+                      grid_jobs: Sequence[Any] | None = None) -> str:
+    """Writes the report of a ``core`` store to ``md_path`` (figures to ``fig_dir``); returns the Markdown."""
+    out, md_path, fig_dir = Path(out_dir), Path(md_path), Path(fig_dir)
+    base_rows, failures = collect_rows(out)
+    # Best-response curves for the plateau figure, from the records (not kept in the flat rows).
+    for r in base_rows:
+        if r["condition"] == "best-response":
+            rec = json.loads((out / "jobs" / f"eval__{r['scenario']}__{r['method']}__s{r['seed']}__best-response.json")
+                             .read_text())
+            br = rec["result"].get("best_response") or {}
+            r["br_returns"] = br.get("adversary_returns")
+            r["br_group_returns"] = br.get("group_returns")
+            r["br_episodes_per_round"] = (br.get("options") or {}).get("episodes_per_round")
+            r["br_options"] = br.get("options") or {}
+    rows = derived_rows(base_rows)
+    idx = _index(rows)
+    commits = sorted({r["commit"] for r in base_rows if r.get("commit")})
+    scen = [s for s in CORE_SCENARIOS if any(k[0] == s for k in idx)]
+    methods = [m for m in ("rmaac-linear", "rmaac-gaussian", "maddpg", "m3ddpg") if any(k[1] == m for k in idx)]
+    study = budget_study(out)  # read once: the figure and the worst-case section both use it
+    figs = _figures(out, rows, fig_dir, study=study)
+    rel = {k: os.path.relpath(Path(v).resolve(), md_path.parent.resolve()) for k, v in figs.items()}
+    L: list[str] = ["# Results: the paper's RMAAC experiments at the paper's scale", ""]
+    L += ["Generated from the committed store `benchmarks/results/core/` alone by", "", f"```bash\n{command}\n```", ""]
+    n_train = sum(1 for p in (out / "jobs").glob("train__*.json") if json.loads(p.read_text()).get("status") == "ok")
+    L += [f"State of the grid: {n_train} training runs finished; {len(base_rows)} test rows; "
+          f"{len(failures)} failed or skipped jobs. Package commit(s) of the results: "
+          + ", ".join(f"`{c[:10]}`" for c in commits) + ".", ""]
+    # The jobs the next run would do, read once: the finished count, the stale rows and the cost left.
+    pending = pending_jobs(out, grid_jobs) if grid_jobs is not None else []
+    if grid_jobs is not None:
+        L += [f"Jobs of the core grid finished at its current options: {len(grid_jobs) - len(pending)} of "
+              f"{len(grid_jobs)}.", ""]
+    L += ["Protocol (Table tab_para): 10,000 training episodes of 25 steps, Adam lr 0.01 (state adversaries 0.005), "
+          "γ 0.95, batch 1024, τ 0.01, 20 iteration steps per round, ε 0.5 (L∞), buffer 1e6, openai/maddpg's schedule "
+          "(first round when the 25,600-frame warm-up ends, then one every 100 frames: 2,245 rounds). Every trained "
+          "policy is tested for 400 episodes (the paper's 10,000 steps), 50 side by side, test seed 10,000 + the "
+          "training seed, under: `clean`; `random` s + N(0, I); `trained` = the same seed's RM1 state adversaries "
+          "(f1, s + b); `trained-f2` = the same seed's RM2 state adversaries (f2, s + N(b, I)); and `worst-case` = the "
+          "lowest of a fresh best-response state adversary (trained against the frozen policy; budget below), "
+          "the critic attack and the MAD attack (10 PGD steps of 0.25 ε), all within "
+          "the same ε = 0.5 box.", ""]
+    L += ["**Offset convention.** Rewards are raw: Σ over the 25 steps of the team's mean agent reward. The paper adds "
+          "+100 to every figure; add 100 to compare with its plots. `all` = the mean over every agent of the "
+          "scenario (teams weighted by agent count). A cell is mean ± 95 % Student-t half-width over seeds (n = "
+          "seeds); comparisons are paired by seed and count as a difference only when the paired 95 % interval "
+          "excludes 0.", ""]
+    summary_at, summary = len(L), []  # the summary goes here once the sections below have computed it
+
+    lines, flags = learning_section(out, idx, scen, methods, rel)
+    L += lines
+    lines, claim_lines = claims_section(idx, scen, methods)
+    L += lines
+    summary += claim_lines
+    lines, worst_line = worst_case_section(out, idx, rows, base_rows, scen, methods, pending, study, rel)
+    L += lines
+    lines, sens = sensitivity_section(out)
+    L += lines
+    L += ablation_sections(idx, scen)
+    L += diagnostics_section(out, rel)
+    L += reproduce_section(base_rows)
+    L += cost_section(out, grid_jobs, pending)
     if failures:
         L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]
-    if worst_ranks:
-        summary.append("- Worst case (the lowest of three attacks), RMAAC's place by mean reward, all agents (means "
-                       "only; the section gives the intervals): " + "; ".join(worst_ranks) + ". Above both baselines "
-                       "with 95 % confidence, paired by seed: " + (", ".join(worst_above) or "none")
-                       + "; below one of them: " + (", ".join(worst_below) or "none") + ".")
+    if worst_line:
+        summary.append(worst_line)
     if sens:
         summary.append(f"- How much the actions depend on the observation (spread over the visited states; change "
                        f"under the MAD attack): {sens[0].lower()}{sens[1:]}")
