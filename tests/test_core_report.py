@@ -179,6 +179,9 @@ def test_worst_case_ranking_comes_with_paired_differences(tmp_path):
     assert "- cn: RM2 (-20.50) > M3 (-26.00) > MA (-30.50) > RM1 (-33.50)" in text
     assert "cn: RM1 − MA -3.00 ± 1.24, RM1 − M3 -7.50 ± 4.48, RM2 − MA 10.00 ± 0.00, RM2 − M3 5.50 ± 3.73." in text
     summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
+    assert ("- MA-noise, RM2's noise without its state adversaries: under the worst case, with 95 % confidence, RM2 "
+            "above MA-noise (its state adversaries add to the noise) in: none; MA-noise above MA (the noise alone "
+            "helps) in: cn; of cn.") in summary
     assert "cn RM2 1, RM1 4 of 4. Above both baselines with 95 % confidence, paired by seed: cn/RM2; below one of " \
            "them: cn/RM1." in summary
 

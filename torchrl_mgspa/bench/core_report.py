@@ -1012,8 +1012,9 @@ def worst_case_section(out: Path, idx, rows, base_rows, scen: Sequence[str], met
                "with 95 % confidence, paired by seed: " + (", ".join(worst_above) or "none")
                + "; below one of them: " + (", ".join(worst_below) or "none") + ".")
 
-def ablation_sections(idx, scen: Sequence[str]) -> list[str]:
-    """RM1-qsa against RM1 under the worst case; MA-noise against RM2 and MA, clean and under the worst case."""
+def ablation_sections(idx, scen: Sequence[str]) -> tuple[list[str], str | None]:
+    """RM1-qsa against RM1 under the worst case; MA-noise against RM2 and MA, clean and under the worst case.
+    Returns the lines and the summary's line of MA-noise (None before its first paired row)."""
     # The q(s, a) ablation
     L = ["## Ablation: RM1-qsa (RMAAC whose critic is q(s, a), no b input)", ""]
     if any(k[1] == "rmaac-linear-qsa" for k in idx):
@@ -1029,6 +1030,8 @@ def ablation_sections(idx, scen: Sequence[str]) -> list[str]:
           "Does RM2's robustness come from its state adversaries or from the N(0, I) noise of f2 alone? Paired by "
           "seed, all agents:", ""]
     noise_scen = [s for s in scen if any(k[:2] == (s, "maddpg-noise") for k in idx)]
+    # Under the worst case: where the state adversaries add to the noise, and where the noise alone helps.
+    adds, noise_helps = [], []
     for s in noise_scen:
         parts = []
         for a, b in (("rmaac-gaussian", "maddpg-noise"), ("maddpg-noise", "maddpg")):
@@ -1036,11 +1039,18 @@ def ablation_sections(idx, scen: Sequence[str]) -> list[str]:
                 d = paired_difference(idx, s, a, b, cond)
                 if d:
                     parts.append(f"{LABELS[a]} − {LABELS[b]} {cond} {_fmt(d['mean'], d['ci95'])} (n={d['n']})")
+                    if cond == "worst-case" and _sign(d) == 1:
+                        (adds if a == "rmaac-gaussian" else noise_helps).append(s)
         L.append(f"- {s}: " + ("; ".join(parts) if parts else "no paired rows yet"))
     if not noise_scen:
-        L.append("Not run yet: its jobs follow seeds 0-2 of every core cell.")
-    L += [""]
-    return L
+        L += ["Not run yet: its jobs follow seeds 0-2 of every core cell.", ""]
+        return L, None
+    text = (f"under the worst case, with 95 % confidence, RM2 above MA-noise (its state adversaries add to the noise) "
+            f"in: {', '.join(adds) or 'none'}; MA-noise above MA (the noise alone helps) in: "
+            f"{', '.join(noise_helps) or 'none'}; of {', '.join(noise_scen)}")
+    L += ["", text[0].upper() + text[1:] + ".", ""]
+    return L, text
+
 
 def diagnostics_section(out: Path, rel: Mapping[str, str]) -> list[str]:
     """|b|/ε, saturation and sign flips of every RMAAC run's state adversaries over training."""
@@ -1182,7 +1192,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     L += lines
     lines, sens = sensitivity_section(out)
     L += lines
-    L += ablation_sections(idx, scen)
+    lines, noise_line = ablation_sections(idx, scen)
+    L += lines
     L += diagnostics_section(out, rel)
     L += reproduce_section(base_rows)
     L += cost_section(out, grid_jobs, pending)
@@ -1190,6 +1201,8 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]
     if worst_line:
         summary.append(worst_line)
+    if noise_line:
+        summary.append(f"- MA-noise, RM2's noise without its state adversaries: {noise_line}.")
     if sens:
         summary.append(f"- How much the actions depend on the observation (spread over the visited states; change "
                        f"under the MAD attack): {sens[0].lower()}{sens[1:]}")
