@@ -827,8 +827,8 @@ def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str]
         L += [""]
     if "learning curves" in rel:
         L += ["Training curves: the mean episode reward of all agents per 100 training episodes, mean ± 95 % interval "
-              "over seeds. RMAAC trains under its own state adversaries (its curve is an attacked reward), MADDPG and "
-              "M3DDPG on clean observations. Each axis spans the means (a band of two seeds can reach past it). In a team "
+              "over seeds. RMAAC trains under its own state adversaries (its curve is an attacked reward), the ablation "
+              "MA-noise under s + N(0, I), MADDPG and M3DDPG on clean observations. Each axis spans the means (a band of two seeds can reach past it). In a team "
               "game the all-agents curve mixes two teams that learn against each other (see the per-team check "
               "above).", "", f"![learning curves]({rel['learning curves']})", ""]
     L += own_attack_section(idx, scen, methods)
