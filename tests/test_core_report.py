@@ -175,7 +175,8 @@ def test_worst_case_ranking_comes_with_paired_differences(tmp_path):
     text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
     assert "| cn | agent | 600 | 15 |" in text.split("Is the budget enough?", 1)[1]  # one curve per run
     # The ablation against RM2's noise alone, after the budget check (which once reused the scenario list's name).
-    assert "- cn: RM2 − MA-noise worst-case 1.50 ± 2.15 (n=3); MA-noise − MA worst-case 8.50 ± 2.15 (n=3)" in text
+    assert ("- cn: RM2 − MA-noise worst-case 1.50 ± 2.15 (n=3); MA-noise − MA worst-case 8.50 ± 2.15 (n=3); RM2 − "
+            "MA-noise by attack: best-response 1.50 ± 2.15, critic 1.50 ± 2.15, mad 1.50 ± 2.15\n") in text
     assert "- cn: RM2 (-20.50) > M3 (-26.00) > MA (-30.50) > RM1 (-33.50)" in text
     assert "cn: RM1 − MA -3.00 ± 1.24, RM1 − M3 -7.50 ± 4.48, RM2 − MA 10.00 ± 0.00, RM2 − M3 5.50 ± 3.73." in text
     summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]

@@ -1041,6 +1041,12 @@ def ablation_sections(idx, scen: Sequence[str]) -> tuple[list[str], str | None]:
                     parts.append(f"{LABELS[a]} − {LABELS[b]} {cond} {_fmt(d['mean'], d['ci95'])} (n={d['n']})")
                     if cond == "worst-case" and _sign(d) == 1:
                         (adds if a == "rmaac-gaussian" else noise_helps).append(s)
+        # The worst case is the lowest of three attacks, and the critic attack follows each run's own critic
+        # (RM2's reads b, MA-noise's does not): by attack, the policies' difference and the critics' part in it.
+        by_attack = [f"{c} {_fmt(d['mean'], d['ci95'])}" for c in WORST
+                     if (d := paired_difference(idx, s, "rmaac-gaussian", "maddpg-noise", c))]
+        if by_attack:
+            parts.append("RM2 − MA-noise by attack: " + ", ".join(by_attack))
         L.append(f"- {s}: " + ("; ".join(parts) if parts else "no paired rows yet"))
     if not noise_scen:
         L += ["Not run yet: its jobs follow seeds 0-2 of every core cell.", ""]
@@ -1048,7 +1054,9 @@ def ablation_sections(idx, scen: Sequence[str]) -> tuple[list[str], str | None]:
     text = (f"under the worst case, with 95 % confidence, RM2 above MA-noise (its state adversaries add to the noise) "
             f"in: {', '.join(adds) or 'none'}; MA-noise above MA (the noise alone helps) in: "
             f"{', '.join(noise_helps) or 'none'}; of {', '.join(noise_scen)}")
-    L += ["", text[0].upper() + text[1:] + ".", ""]
+    L += ["", text[0].upper() + text[1:] + ". The critic attack descends each run's own critic, so where it is the "
+          "worst of the three a difference between two methods is partly one between their critics; the best "
+          "response and MAD attack the policy alone.", ""]
     return L, text
 
 
