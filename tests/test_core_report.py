@@ -45,6 +45,13 @@ def test_all_agents_are_weighted_by_team_size_and_worst_case_is_the_lowest_attac
     assert len(worst) == 1 and worst[0]["mean_reward"] == -31.0 and worst[0]["worst_attack"] == "mad"
     # Without all three attacks there is no worst case (a missing attack could be the worst).
     assert not [r for r in derived_rows(rows[:-1]) if r["condition"] == "worst-case"]
+    # worst-policy leaves out the critic attack (it descends the run's own critic), even where it is the lowest.
+    rows[3]["mean_reward"] = -40.0  # the critic row
+    out = derived_rows(rows)
+    (w,) = [r for r in out if r["condition"] == "worst-case" and r["team"] == "agent"]
+    (p,) = [r for r in out if r["condition"] == "worst-policy" and r["team"] == "agent"]
+    assert (w["mean_reward"], w["worst_attack"]) == (-40.0, "critic") and (p["mean_reward"], p["worst_attack"]) == (
+        -31.0, "mad")
 
 
 def test_paired_difference_and_verdicts():

@@ -36,6 +36,8 @@ AGENTS: dict[str, dict[str, int]] = {
     "pp": {"adversary": 3, "agent": 1},
 }
 WORST = ("best-response", "critic", "mad")
+#: The attacks that read only the policy (the critic attack descends the attacked run's own critic).
+POLICY_ATTACKS = ("best-response", "mad")
 #: Conditions whose team rows come from separate tests (one per team), so no ``all`` row is derived.
 PER_TEAM_ONLY = ("vs-untrained",)
 BASELINES = ("maddpg", "m3ddpg")
@@ -71,7 +73,8 @@ def interval(values: Sequence[float]) -> tuple[float, float | None]:
 
 def derived_rows(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """The rows plus, per (scenario, method, seed, condition), the ``all`` team (mean over every agent,
-    when every team is there), and per seed and team the ``worst-case`` condition (all three attacks there)."""
+    when every team is there), and per seed and team the ``worst-case`` condition (all three attacks there)
+    and ``worst-policy``, the lowest of the attacks that read only the policy (:data:`POLICY_ATTACKS`)."""
     rows = [dict(r) for r in rows]
     out = list(rows)
     by_cell: dict[tuple, dict[str, Mapping]] = defaultdict(dict)
@@ -95,6 +98,8 @@ def derived_rows(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
         if set(conds) == set(WORST):
             low = min(conds.values(), key=lambda r: float(r["mean_reward"]))
             out.append({**low, "condition": "worst-case", "worst_attack": low["condition"]})
+            low = min((conds[c] for c in POLICY_ATTACKS), key=lambda r: float(r["mean_reward"]))
+            out.append({**low, "condition": "worst-policy", "worst_attack": low["condition"]})
     return out
 
 
@@ -898,35 +903,17 @@ def worst_case_section(out: Path, idx, rows, base_rows, scen: Sequence[str], met
     L = ["## Worst case: the lowest of best response, critic and MAD attacks", ""]
     L += _table(idx, scen, methods + [m for m in ABLATIONS if any(k[1] == m for k in idx)],
                 ["trained", "worst-case"]) + [""]
-    worst_ranks: list[str] = []
-    worst_above: list[str] = []
-    worst_below: list[str] = []
     L += ["Ranking by mean worst-case reward (all agents), beside the paper's ranking under its optimal perturbation "
           "(RMAAC first in every scenario but keep-away under f1):", ""]
-    for s in scen:
-        ranked = sorted(((_cell(idx, s, m, "worst-case")[0], m) for m in methods
-                         if _cell(idx, s, m, "worst-case")[0] is not None), reverse=True)
-        if ranked:
-            L.append(f"- {s}: " + " > ".join(f"{LABELS.get(m, m)} ({v:.2f})" for v, m in ranked))
-            worst_ranks.append(f"{s} " + ", ".join(f"{LABELS[m]} {i + 1}" for i, (_, m) in enumerate(ranked)
-                                                   if m.startswith("rmaac")) + f" of {len(ranked)}")
-    # The ranking is by means; the paired differences say which places the seeds can tell apart.
-    paired = []
-    for s in scen:
-        ds = [(f"{LABELS[rm]} − {LABELS[b]}", paired_difference(idx, s, rm, b, "worst-case"))
-              for rm in ("rmaac-linear", "rmaac-gaussian") for b in BASELINES]
-        if any(d for _, d in ds):
-            paired.append(f"{s}: " + ", ".join(f"{name} {_fmt(d['mean'], d['ci95'])}" for name, d in ds if d))
-            for rm in ("rmaac-linear", "rmaac-gaussian"):
-                sg = [_sign(d) for name, d in ds if name.startswith(LABELS[rm] + " ")]
-                if sg and all(x == 1 for x in sg):
-                    worst_above.append(f"{s}/{LABELS[rm]}")
-                elif -1 in sg:
-                    worst_below.append(f"{s}/{LABELS[rm]}")
-    if paired:
-        L += ["", "Paired differences under the worst case (all agents, by seed): " + "; ".join(paired) + ".", "",
-              "RMAAC above both baselines with 95 % confidence: " + (", ".join(worst_above) or "none")
-              + "; below one of them: " + (", ".join(worst_below) or "none") + "."]
+    lines, worst_ranks, worst_above, worst_below = _rank_and_pair(idx, scen, methods, "worst-case")
+    L += lines
+    # The critic attack descends each run's own critic, so a difference under it is partly one between
+    # the critics; the best response and MAD attack the policy alone.
+    lines, policy_ranks, policy_above, policy_below = _rank_and_pair(idx, scen, methods, "worst-policy")
+    if policy_ranks:
+        L += ["", "Without the critic attack, which descends each run's own critic (so that a difference under it is "
+              "partly one between the methods' critics): `worst-policy` = the lowest of the best response and MAD, "
+              "which attack the policy alone. Ranking by mean:", ""] + lines
     attacks = defaultdict(int)
     for r in rows:
         if r["condition"] == "worst-case" and r["team"] == "all":
@@ -1007,10 +994,50 @@ def worst_case_section(out: Path, idx, rows, base_rows, scen: Sequence[str], met
     L += [""]
     if not worst_ranks:
         return L, None
-    return L, ("- Worst case (the lowest of three attacks), RMAAC's place by mean reward, all agents (means "
-               "only; the section gives the intervals): " + "; ".join(worst_ranks) + ". Above both baselines "
-               "with 95 % confidence, paired by seed: " + (", ".join(worst_above) or "none")
-               + "; below one of them: " + (", ".join(worst_below) or "none") + ".")
+    line = ("- Worst case (the lowest of three attacks), RMAAC's place by mean reward, all agents (means "
+            "only; the section gives the intervals): " + "; ".join(worst_ranks) + ". Above both baselines "
+            "with 95 % confidence, paired by seed: " + (", ".join(worst_above) or "none")
+            + "; below one of them: " + (", ".join(worst_below) or "none") + ".")
+    if policy_ranks:
+        line += (" Without the critic attack (best response and MAD only): " + "; ".join(policy_ranks)
+                 + "; above both baselines: " + (", ".join(policy_above) or "none") + "; below one of them: "
+                 + (", ".join(policy_below) or "none") + ".")
+    return L, line
+
+
+def _rank_and_pair(idx, scen: Sequence[str], methods: Sequence[str], cond: str):
+    """``(lines, ranks, above, below)`` under ``cond``: the methods ranked by mean reward (all agents) per
+    scenario, RM1's and RM2's paired differences to each baseline, and the scenario/method cells above both
+    baselines or below one of them with 95 % confidence."""
+    L: list[str] = []
+    ranks: list[str] = []
+    above: list[str] = []
+    below: list[str] = []
+    for s in scen:
+        ranked = sorted(((_cell(idx, s, m, cond)[0], m) for m in methods
+                         if _cell(idx, s, m, cond)[0] is not None), reverse=True)
+        if ranked:
+            L.append(f"- {s}: " + " > ".join(f"{LABELS.get(m, m)} ({v:.2f})" for v, m in ranked))
+            ranks.append(f"{s} " + ", ".join(f"{LABELS[m]} {i + 1}" for i, (_, m) in enumerate(ranked)
+                                             if m.startswith("rmaac")) + f" of {len(ranked)}")
+    # The ranking is by means; the paired differences say which places the seeds can tell apart.
+    paired = []
+    for s in scen:
+        ds = [(f"{LABELS[rm]} − {LABELS[b]}", paired_difference(idx, s, rm, b, cond))
+              for rm in ("rmaac-linear", "rmaac-gaussian") for b in BASELINES]
+        if any(d for _, d in ds):
+            paired.append(f"{s}: " + ", ".join(f"{name} {_fmt(d['mean'], d['ci95'])}" for name, d in ds if d))
+            for rm in ("rmaac-linear", "rmaac-gaussian"):
+                sg = [_sign(d) for name, d in ds if name.startswith(LABELS[rm] + " ")]
+                if sg and all(x == 1 for x in sg):
+                    above.append(f"{s}/{LABELS[rm]}")
+                elif -1 in sg:
+                    below.append(f"{s}/{LABELS[rm]}")
+    if paired:
+        L += ["", f"Paired differences under `{cond}` (all agents, by seed): " + "; ".join(paired) + ".", "",
+              "RMAAC above both baselines with 95 % confidence: " + (", ".join(above) or "none")
+              + "; below one of them: " + (", ".join(below) or "none") + "."]
+    return L, ranks, above, below
 
 def ablation_sections(idx, scen: Sequence[str]) -> tuple[list[str], str | None]:
     """RM1-qsa against RM1 under the worst case; MA-noise against RM2 and MA, clean and under the worst case.
