@@ -35,9 +35,10 @@ from tensordict import TensorDict
 
 from torchrl_mgspa.bench.grid import Job
 from torchrl_mgspa.bench.runner import eval_arguments
-from torchrl_mgspa.evaluation import load_run, play_episodes, team_returns
+import torchrl_mgspa.evaluation.protocol as protocol
+from torchrl_mgspa.evaluation import evaluate, load_run
 from torchrl_mgspa.evaluation.attacks import GradientAttack
-from torchrl_mgspa.training.build import build_env, build_psets
+from torchrl_mgspa.training.build import build_psets
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _store_probe  # noqa: E402  (benchmarks/_store_probe.py: the probes' command line and record)
@@ -55,18 +56,25 @@ def probe(store: Path, scen: str, method: str, seed: int) -> dict:
     if kwargs["attack"] != "none" or kwargs["epsilon"] is not None or rec["job"].get("opponents_from"):
         raise SystemExit(f"{rec['id']}: not a plain clean test")
     run = load_run(run_dir)
-    cfg = run.config.replace(num_envs=kwargs["num_envs"])
-    if cfg.history != 1:
-        raise SystemExit(f"{run_dir}: history={cfg.history}; the MAD attack supports Markov policies only")
-    # evaluate()'s clean test, step for step (its rewards are checked against the store's row below).
-    psets = build_psets(cfg, run.parts.specs)
-    torch.manual_seed(kwargs["seed"])
-    env = build_env(cfg, psets=psets, attack="none", sigma=1.0, seed=kwargs["seed"])
+    if run.config.history != 1:
+        raise SystemExit(f"{run_dir}: history={run.config.history}; the MAD attack supports Markov policies only")
+    # The grid's own clean test: evaluate(), with its episodes recorded on their way to the scores (a
+    # module-level patch, not a copy of evaluate's set-up; its rewards are checked against the store's row).
+    rollouts: list = []
+    original = protocol.play_episodes
+
+    def recording(*args, **kw):
+        for r in original(*args, **kw):
+            rollouts.append(r)
+            yield r
+
+    protocol.play_episodes = recording
+    try:
+        clean = evaluate(run_dir, **kwargs)
+    finally:
+        protocol.play_episodes = original
     groups = list(run.parts.specs)
-    rollouts = list(play_episodes(env, run.parts.policy, kwargs["episodes"], max_steps=cfg.max_steps))
-    env.close()
-    returns = {g: torch.tensor([float(team_returns(r, [g])[g]) for r in rollouts], dtype=torch.float64).mean()
-               for g in groups}
+    psets = build_psets(run.config, run.parts.specs)
     batch = torch.stack(rollouts)
     s = {g: batch.get((g, "true_observation")).reshape(-1, *batch.get((g, "true_observation")).shape[-2:])
          for g in groups}  # (states, n_agents, obs_dim)
@@ -84,7 +92,7 @@ def probe(store: Path, scen: str, method: str, seed: int) -> dict:
                 "random_change": float((_actions(actors, g, s[g] + u) - a).abs().mean()),
                 "mad_change": float((_actions(actors, g, s[g] + mad[g]) - a).abs().mean()),
                 "states": int(s[g].shape[0]),
-                "clean_reward": float(returns[g]),
+                "clean_reward": float(clean["teams"][g]["mean_reward"]),
                 "store_row": float(rec["result"]["teams"][g]["mean_reward"]),
             }
     return {"scenario": scen, "method": method, "seed": seed, "teams": teams}
