@@ -341,8 +341,9 @@ def sensitivity_section(out: Path) -> tuple[list[str], str | None]:
                 diffs = [a[k][metric] - b[k][metric] for k in sorted(set(a) & set(b))]
                 if len(diffs) > 1:
                     mean, half = interval(diffs)
-                    below += mean + half < 0
-                    above += mean - half > 0
+                    sign = _sign({"mean": mean, "ci95": half})
+                    below += sign == -1
+                    above += sign == 1
             summary.append(f"{LABELS[rm]}'s {name} below MA's in {below} of {len(cells)} scenario-teams, "
                            f"above it in {above}")
     text = "With 95 % confidence, paired by seed: " + "; ".join(summary) + "."
@@ -726,6 +727,25 @@ def price_grid(costs: Mapping[tuple[str, str], Sequence[float]], jobs: Iterable[
     return est, unknown
 
 
+def _learning_cell(idx, s: str, m: str, cond: str, team: str, ref: str, flags: list[tuple[str, str]]) -> str:
+    """One cell of a learning check: method ``m``'s reward under ``cond`` (``clean``; in a team game
+    ``vs-untrained``, team by team) with its paired difference to the reference ``ref`` tested clean. Appends
+    a finding to ``flags`` where it does not beat the reference with 95 % confidence, where the reference
+    of its seeds is missing, or where a team game's ``vs-untrained`` test has not run yet."""
+    team_game = cond == "vs-untrained"
+    mean, half, n = _cell(idx, s, m, cond, team)
+    d = paired_difference(idx, s, m, ref, cond, team, cond_b="clean")
+    name = f"{s}/{LABELS.get(m, m)}" + (f", team {team}" if team_game else "")
+    if d is not None and _sign(d) != 1:
+        flags.append((name, f"{cond} − {ref} = {_not_above(d)}"))
+    elif mean is not None and d is None:
+        flags.append((name, f"no {ref} reference of the same seed"))
+    elif mean is None and team_game and _cell(idx, s, m, "clean", team)[0] is not None:
+        flags.append((name, "trained, but its vs-untrained test has not run yet"))
+    tag = "" if d is None else f"; Δ {ref} {_fmt(d['mean'], d['ci95'])}"
+    return "–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})"
+
+
 def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[tuple[str, str]]) -> list[str]:
     """The learning check of the ablations (RM1-qsa, MA-noise, RM1 with history h), as the core methods': the clean
     test, in a team game each team against untrained opponents. A history run is compared with the untrained
@@ -742,20 +762,8 @@ def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[tuple[s
         team_game = s in TEAM_GAMES
         cond = "vs-untrained" if team_game else "clean"
         for team in sorted(AGENTS.get(s, {})) if team_game else ["all"]:
-            cells = []
-            for m in abl:
-                ref = f"untrained@h{m.split('@h')[1]}" if "@h" in m else "untrained"
-                mean, half, n = _cell(idx, s, m, cond, team)
-                d = paired_difference(idx, s, m, ref, cond, team, cond_b="clean")
-                tag = "" if d is None else f"; Δ {ref} {_fmt(d['mean'], d['ci95'])}"
-                cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
-                name = f"{s}/{LABELS.get(m, m)}" + (f", team {team}" if team_game else "")
-                if d is not None and _sign(d) != 1:
-                    flags.append((name, f"{cond} − {ref} = {_not_above(d)}"))
-                elif mean is not None and d is None:
-                    flags.append((name, f"no {ref} reference of the same seed"))
-                elif mean is None and team_game and _cell(idx, s, m, "clean", team)[0] is not None:
-                    flags.append((name, "trained, but its vs-untrained test has not run yet"))
+            cells = [_learning_cell(idx, s, m, cond, team, f"untrained@h{m.split('@h')[1]}" if "@h" in m else "untrained",
+                                    flags) for m in abl]
             if any(c != "–" for c in cells):
                 L.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
     return L + [""]
@@ -804,19 +812,7 @@ def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str]
               "|" + "---|" * (3 + len(methods))]
         for s in team_scen:
             for team in sorted(AGENTS.get(s, {})):
-                cells = []
-                for m in methods:
-                    mean, half, n = _cell(idx, s, m, "vs-untrained", team)
-                    d = paired_difference(idx, s, m, "untrained", "vs-untrained", team, cond_b="clean")
-                    tag = "" if d is None else f"; Δ untrained {_fmt(d['mean'], d['ci95'])}"
-                    cells.append("–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})")
-                    if d is not None and _sign(d) != 1:
-                        flags.append((f"{s}/{LABELS.get(m, m)}, team {team}", f"vs-untrained − untrained = {_not_above(d)}"))
-                    elif mean is not None and d is None:
-                        flags.append((f"{s}/{LABELS.get(m, m)}, team {team}", "no untrained reference of the same seed"))
-                    elif mean is None and _cell(idx, s, m, "clean", team)[0] is not None:
-                        flags.append((f"{s}/{LABELS.get(m, m)}, team {team}",
-                                      "trained, but its vs-untrained test has not run yet"))
+                cells = [_learning_cell(idx, s, m, "vs-untrained", team, "untrained", flags) for m in methods]
                 ref = _cell(idx, s, "untrained", "clean", team)
                 cells.append("–" if ref[0] is None else f"{_fmt(ref[0], ref[1])} (n={ref[2]})")
                 L.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
