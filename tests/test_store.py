@@ -33,7 +33,6 @@ def _clone(src, dst):
 def test_core_grid_order_references_and_attackers(tmp_path):
     jobs = build_grid(PROFILES["core"], tmp_path)
     ids = [j.id for j in jobs]
-    by_id_all = set(ids)
     kinds = {j.kind for j in jobs}
     assert kinds == {"train", "eval", "ref"}
     train = [j for j in jobs if j.kind == "train"]
@@ -47,7 +46,7 @@ def test_core_grid_order_references_and_attackers(tmp_path):
     noise = [j for j in ablations if j.variant == "maddpg-noise"]
     assert {(j.scenario, j.seed) for j in noise} == {(s, k) for s in ("cc", "cn", "pp") for k in range(3)}
     assert all(j.train["algo"] == "maddpg" and j.train["observation_noise"] == 1.0 for j in noise)
-    assert {c.split("__")[-1] for c in by_id_all if c.startswith("eval__cn__maddpg-noise__s0__")} == {
+    assert {c.split("__")[-1] for c in ids if c.startswith("eval__cn__maddpg-noise__s0__")} == {
         "clean", "random", "trained", "trained-f2", "best-response", "critic", "mad"}
     assert {j.seed for j in ablations if "@h4" in j.variant} == {0, 1, 2}
     assert all(last_block0 < ids.index(j.id) < min(ids.index(c.id) for c in core if c.seed >= 3) for j in ablations)
