@@ -1,6 +1,7 @@
-"""What the store probes (const_shift.py, sensitivity.py) share: their command line, the runs of the
-store they visit, and their record (machine, command, package commit and the rows), rewritten
-atomically after every row so that a stopped probe keeps what it measured."""
+"""What the store probes (const_shift.py, sensitivity.py and the dated records' probes) share: their
+command line, the runs of the store they visit, a test replayed with its episodes kept, and their
+record (machine, command, package commit and the rows), rewritten atomically after every row so that
+a stopped probe keeps what it measured."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+import torchrl_mgspa.evaluation.protocol as protocol
 from torchrl_mgspa.bench.runner import package_commit
 from torchrl_mgspa.training.checkpoint import atomic_write_text
 
@@ -35,6 +37,28 @@ def stored_runs(store: Path, scenarios: Iterable[str], methods: Iterable[str],
                 seed = int(w.name.rsplit("-s", 1)[1])
                 if all((store / "jobs" / f"eval__{scen}__{method}__s{seed}__{c}.json").is_file() for c in needs(method)):
                     yield scen, method, seed
+
+
+def recorded_evaluate(run_dir: Path, **kwargs) -> tuple[dict, list]:
+    """``evaluate(run_dir, **kwargs)`` and its test episodes, each a rollout of shape ``(T,)``.
+
+    The episodes are kept on their way to the scores by a module-level patch of ``play_episodes``
+    rather than by a copy of evaluate's set-up, so the test is the grid's own; the caller checks the
+    scores against the store's row."""
+    rollouts: list = []
+    original = protocol.play_episodes
+
+    def recording(*args, **kw):
+        for r in original(*args, **kw):
+            rollouts.append(r)
+            yield r
+
+    protocol.play_episodes = recording
+    try:
+        result = protocol.evaluate(run_dir, **kwargs)
+    finally:
+        protocol.play_episodes = original
+    return result, rollouts
 
 
 def run(description: str, methods: Iterable[str], needs: Callable[[str], Iterable[str]],

@@ -35,8 +35,7 @@ from tensordict import TensorDict
 
 from torchrl_mgspa.bench.grid import Job
 from torchrl_mgspa.bench.runner import eval_arguments
-import torchrl_mgspa.evaluation.protocol as protocol
-from torchrl_mgspa.evaluation import evaluate, load_run
+from torchrl_mgspa.evaluation import load_run
 from torchrl_mgspa.evaluation.attacks import GradientAttack
 from torchrl_mgspa.training.build import build_psets
 
@@ -58,21 +57,7 @@ def probe(store: Path, scen: str, method: str, seed: int) -> dict:
     run = load_run(run_dir)
     if run.config.history != 1:
         raise SystemExit(f"{run_dir}: history={run.config.history}; the MAD attack supports Markov policies only")
-    # The grid's own clean test: evaluate(), with its episodes recorded on their way to the scores (a
-    # module-level patch, not a copy of evaluate's set-up; its rewards are checked against the store's row).
-    rollouts: list = []
-    original = protocol.play_episodes
-
-    def recording(*args, **kw):
-        for r in original(*args, **kw):
-            rollouts.append(r)
-            yield r
-
-    protocol.play_episodes = recording
-    try:
-        clean = evaluate(run_dir, **kwargs)
-    finally:
-        protocol.play_episodes = original
+    clean, rollouts = _store_probe.recorded_evaluate(run_dir, **kwargs)  # its rewards are checked below
     groups = list(run.parts.specs)
     psets = build_psets(run.config, run.parts.specs)
     batch = torch.stack(rollouts)
