@@ -366,8 +366,11 @@ def test_an_rmaac_finding_names_its_reward_under_its_own_training_perturbation(t
         write(f"eval__cn__rmaac-linear__s{s}__trained", "eval", "rmaac-linear", s, "trained", -20.0 + 0.1 * s)
     text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
     own = interval([4.0 + 0.1 * s for s in range(3)])
+    # Seed by seed, from each row's variance (2.0 over 400 episodes: a 95 % half-width of 0.20 on a
+    # difference): +0.5 is above, -0.5 below, +0.1 neither.
     assert (f"- cn/RM1: clean − untrained = 0.03 ± {interval([0.5, -0.5, 0.1])[1]:.2f} over 3 seed(s): not above the "
-            f"untrained networks with 95 % confidence; under its own training perturbation (`trained`) − untrained "
+            f"untrained networks with 95 % confidence; seed by seed (each seed's test episodes, 95 %): above in 1, "
+            f"below in 1, of 3; under its own training perturbation (`trained`) − untrained "
             f"clean = {own[0]:.2f} ± {own[1]:.2f} (n=3)") in text
     assert "Better under its own perturbation than clean, with 95 % confidence: cn/RM1." in text
 

@@ -180,6 +180,27 @@ def _not_above(d: Mapping[str, Any]) -> str:
     return f"{_fmt(d['mean'], d['ci95'])} over {d['n']} seed(s): {why}"
 
 
+def _by_seed(idx, scen: str, a: str, b: str, cond: str, team: str = "all", *, cond_b: str = "clean") -> str:
+    """A finding's seed-by-seed tail: in how many seeds ``a`` (under ``cond``) is above or below ``b`` (under
+    ``cond_b``) with 95 % confidence over that seed's test episodes (normal, unpaired, from each row's
+    variance). The seed-level interval multiplies the seed-to-seed spread by Student's t (4.30 at n = 3),
+    so a method that learns in every seed by different amounts can still be a finding; this says which."""
+    ra, rb = idx.get((scen, a, cond, team), {}), idx.get((scen, b, cond_b, team), {})
+    signs = []
+    for seed in sorted(set(ra) & set(rb)):
+        x, y = ra[seed], rb[seed]
+        if x.get("var_reward") is None or y.get("var_reward") is None or not x.get("episodes") or not y.get("episodes"):
+            return ""
+        se = math.sqrt(float(x["var_reward"]) / max(int(x["episodes"]) - 1, 1)
+                       + float(y["var_reward"]) / max(int(y["episodes"]) - 1, 1))
+        d = float(x["mean_reward"]) - float(y["mean_reward"])
+        signs.append(_sign({"mean": d, "ci95": 1.96 * se}))
+    if not signs:
+        return ""
+    return (f"; seed by seed (each seed's test episodes, 95 %): above in {signs.count(1)}, below in "
+            f"{signs.count(-1)}, of {len(signs)}")
+
+
 def _cell(idx, scen, method, cond, team="all", what="mean_reward") -> tuple[float | None, float | None, int]:
     seeds = idx.get((scen, method, cond, team), {})
     vals = [float(r[what]) for r in seeds.values() if r.get(what) is not None]
@@ -737,7 +758,7 @@ def _learning_cell(idx, s: str, m: str, cond: str, team: str, ref: str, flags: l
     d = paired_difference(idx, s, m, ref, cond, team, cond_b="clean")
     name = f"{s}/{LABELS.get(m, m)}" + (f", team {team}" if team_game else "")
     if d is not None and _sign(d) != 1:
-        flags.append((name, f"{cond} − {ref} = {_not_above(d)}"))
+        flags.append((name, f"{cond} − {ref} = {_not_above(d)}{_by_seed(idx, s, m, ref, cond, team)}"))
     elif mean is not None and d is None:
         flags.append((name, f"no {ref} reference of the same seed"))
     elif mean is None and team_game and _cell(idx, s, m, "clean", team)[0] is not None:
@@ -794,7 +815,8 @@ def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str]
                     if m.startswith("rmaac") else None
                 tail = "" if own is None else (f"; under its own training perturbation (`{OWN_ATTACK[m]}`) − "
                                                f"untrained clean = {_fmt(own['mean'], own['ci95'])} (n={own['n']})")
-                flags.append((f"{s}/{LABELS.get(m, m)}", f"clean − untrained = {_not_above(d)}{tail}"))
+                flags.append((f"{s}/{LABELS.get(m, m)}",
+                              f"clean − untrained = {_not_above(d)}{_by_seed(idx, s, m, 'untrained', 'clean')}{tail}"))
         refs = [_cell(idx, s, r, "clean") for r in ("untrained", "random-actions", "go-to-landmark")]
         cells += [_fmt(c[0], c[1]) + (f" (n={c[2]})" if c[0] is not None else "") if c[0] is not None else "–" for c in refs]
         L.append(f"| {s} | " + " | ".join(cells) + " |")
