@@ -214,6 +214,25 @@ def test_sensitivity_section_pairs_the_action_measures_by_seed(tmp_path):
     assert "| cn | agent | 0.17 ± 0.05 (n=3) | 0.36 ± 0.02 (n=3) |" in text  # the spread: RM2, then MA
     assert summary == ("With 95 % confidence, paired by seed: RM2's spread below MA's in 1 of 1 scenario-teams, "
                        "above it in 0; RM2's change under MAD below MA's in 0 of 1 scenario-teams, above it in 1.")
+    assert "Spearman" not in text  # without the store's rows: no correlation
+    # With them: each run's clean − worst-case reward, here rising with its spread in rank (ρ = 1) but for
+    # one swapped pair.
+    spreads = {("maddpg", 0): 0.35, ("maddpg", 1): 0.36, ("maddpg", 2): 0.37, ("rmaac-gaussian", 0): 0.15,
+               ("rmaac-gaussian", 1): 0.17, ("rmaac-gaussian", 2): 0.19}
+    loss = {("maddpg", 0): 9.0, ("maddpg", 1): 10.0, ("maddpg", 2): 11.0, ("rmaac-gaussian", 0): 2.0,
+            ("rmaac-gaussian", 1): 1.0, ("rmaac-gaussian", 2): 3.0}
+    idx = {}
+    for (m, seed), v in loss.items():
+        idx.setdefault(("cn", m, "clean", "agent"), {})[seed] = {"mean_reward": -20.0}
+        idx.setdefault(("cn", m, "worst-case", "agent"), {})[seed] = {"mean_reward": -20.0 - v}
+    lines, summary = sensitivity_section(tmp_path, idx)
+    text = "\n".join(lines)
+    assert summary.endswith("; across runs, a larger spread goes with a larger worst-case loss (Spearman, p < 0.05) "
+                            "in 1 of 1 scenario-teams.")
+    from scipy.stats import spearmanr
+
+    rho, p = spearmanr([spreads[k] for k in loss], list(loss.values()))
+    assert f"| cn | agent | 6 | {rho:.2f} | {p:.3f} |" in text and 0.8 < rho < 1.0
 
 
 def test_best_response_budget_statistics():

@@ -315,11 +315,46 @@ def constant_shift_section(out: Path) -> list[str]:
     return lines
 
 
-def sensitivity_section(out: Path) -> tuple[list[str], str | None]:
+def _spread_and_loss(by: Mapping[tuple, Mapping[int, Mapping]], idx,
+                     cells: Sequence[tuple[str, str]]) -> tuple[list[str], str | None]:
+    """Across the runs of each scenario-team (every method and seed pooled): Spearman's rank correlation
+    between a run's action spread and what the worst case takes from its clean reward (clean −
+    worst-case, from the store's rows), with its two-sided p-value and the number of runs; and a
+    summary clause counting the scenario-teams where it is positive with p < 0.05."""
+    from scipy.stats import spearmanr
+
+    lines = ["Across runs, does a smaller spread go with a smaller loss under the worst case? Spearman's ρ between "
+             "each run's spread and its clean − worst-case reward (its team's rows), every method and seed of the "
+             "scenario pooled. It is an association between runs, not an experiment; MA-noise (below) is the "
+             "experiment.", "", "| scenario | team | runs | ρ | p |", "|---|---|---|---|---|"]
+    tested: list[bool] = []
+    for scen, g in cells:
+        xs, ys = [], []
+        for (s, team, m), seeds in by.items():
+            if (s, team) != (scen, g):
+                continue
+            for seed, t in seeds.items():
+                clean = idx.get((scen, m, "clean", g), {}).get(seed)
+                worst = idx.get((scen, m, "worst-case", g), {}).get(seed)
+                if clean is not None and worst is not None:
+                    xs.append(float(t["spread"]))
+                    ys.append(float(clean["mean_reward"]) - float(worst["mean_reward"]))
+        if len(xs) > 3:
+            rho, p = spearmanr(xs, ys)
+            lines.append(f"| {scen} | {g} | {len(xs)} | {rho:.2f} | {p:.3f} |")
+            tested.append(rho > 0 and p < 0.05)
+    if not tested:
+        return [], None
+    return lines + [""], (f"across runs, a larger spread goes with a larger worst-case loss (Spearman, p < 0.05) in "
+                          f"{sum(tested)} of {len(tested)} scenario-teams")
+
+
+def sensitivity_section(out: Path, idx=None) -> tuple[list[str], str | None]:
     """``(lines, summary)`` from the records of ``benchmarks/sensitivity.py`` in the store's
     ``sensitivity/`` folder (a later file's row replaces an earlier one of the same run): how much each
     policy's action depends on its observation, and how far the MAD attack moves it, per team, mean ±
-    95 % over seeds; ``summary`` counts the scenario-teams where RMAAC's is below MADDPG's."""
+    95 % over seeds; ``summary`` counts the scenario-teams where RMAAC's is below MADDPG's. With the
+    store's index ``idx``, also the rank correlation of spread and worst-case loss across runs."""
     runs: dict[tuple, dict] = {}
     for path in sorted((out / "sensitivity").glob("*.json")):
         for r in json.loads(path.read_text())["rows"]:
@@ -368,7 +403,13 @@ def sensitivity_section(out: Path) -> tuple[list[str], str | None]:
             summary.append(f"{LABELS[rm]}'s {name} below MA's in {below} of {len(cells)} scenario-teams, "
                            f"above it in {above}")
     text = "With 95 % confidence, paired by seed: " + "; ".join(summary) + "."
-    return lines + [text, ""], text
+    lines += [text, ""]
+    if idx is not None:
+        corr, clause = _spread_and_loss(by, idx, cells)
+        lines += corr
+        if clause:
+            text = f"{text[:-1]}; {clause}."
+    return lines, text
 
 
 def investigations(out: Path) -> dict[str, dict[str, str]]:
@@ -1243,7 +1284,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     summary += claim_lines
     lines, worst_line = worst_case_section(out, idx, rows, base_rows, scen, methods, pending, study, rel)
     L += lines
-    lines, sens = sensitivity_section(out)
+    lines, sens = sensitivity_section(out, idx)
     L += lines
     lines, noise_line = ablation_sections(idx, scen)
     L += lines
