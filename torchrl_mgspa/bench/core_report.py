@@ -899,6 +899,7 @@ def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str]
     L += constant_shift_section(out)
     return L, flags
 
+
 def claims_section(idx, scen: Sequence[str], methods: Sequence[str]) -> tuple[list[str], list[str]]:
     """One verdict per claim of the paper (fig_test_mean's four conditions, tab_test_var, tab_hisotry),
     with its table and paired differences; returns the lines and the summary's line of each."""
@@ -952,6 +953,7 @@ def claims_section(idx, scen: Sequence[str], methods: Sequence[str]) -> tuple[li
         L += ["**Verdict: undecided** — the h = 4 runs come after seeds 0-2 of every core cell and have not run yet.", ""]
     summary.append(f"- tab_hisotry: **{v}**.")
     return L, summary
+
 
 def worst_case_section(out: Path, idx, rows, base_rows, scen: Sequence[str], methods: Sequence[str],
                        pending: Sequence[Any], study: Mapping[str, Any] | None,
@@ -1073,8 +1075,8 @@ def _rank_and_pair(idx, scen: Sequence[str], methods: Sequence[str], cond: str):
     above: list[str] = []
     below: list[str] = []
     for s in scen:
-        ranked = sorted(((_cell(idx, s, m, cond)[0], m) for m in methods
-                         if _cell(idx, s, m, cond)[0] is not None), reverse=True)
+        means = ((_cell(idx, s, m, cond)[0], m) for m in methods)
+        ranked = sorted(((v, m) for v, m in means if v is not None), reverse=True)
         if ranked:
             L.append(f"- {s}: " + " > ".join(f"{LABELS.get(m, m)} ({v:.2f})" for v, m in ranked))
             ranks.append(f"{s} " + ", ".join(f"{LABELS[m]} {i + 1}" for i, (_, m) in enumerate(ranked)
@@ -1097,6 +1099,7 @@ def _rank_and_pair(idx, scen: Sequence[str], methods: Sequence[str], cond: str):
               "RMAAC above both baselines with 95 % confidence: " + (", ".join(above) or "none")
               + "; below one of them: " + (", ".join(below) or "none") + "."]
     return L, ranks, above, below
+
 
 def ablation_sections(idx, scen: Sequence[str]) -> tuple[list[str], str | None]:
     """RM1-qsa against RM1 under the worst case; MA-noise against RM2 and MA, clean and under the worst case.
@@ -1173,6 +1176,7 @@ def diagnostics_section(out: Path, rel: Mapping[str, str]) -> list[str]:
         if "state adversaries" in rel:
             L += [f"![state adversaries]({rel['state adversaries']})", ""]
     return L
+
 
 def reproduce_section(base_rows) -> list[str]:
     """How to replay a clean row from the committed weights, one row at a time or all of them."""
