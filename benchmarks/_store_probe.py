@@ -61,6 +61,12 @@ def recorded_evaluate(run_dir: Path, **kwargs) -> tuple[dict, list]:
     return result, rollouts
 
 
+def new_record(rows: list[dict]) -> dict:
+    """A probe's record: the machine, the command, the package commit and ``rows`` (filled as it goes)."""
+    return {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "command": " ".join(sys.argv),
+            "commit": package_commit(), "rows": rows}
+
+
 def run(description: str, methods: Iterable[str], needs: Callable[[str], Iterable[str]],
         probe: Callable[[Path, str, str, int], dict], show: Callable[[dict], None]) -> list[dict]:
     """Probes every stored run (one torch thread) and writes the record after each; returns the rows."""
@@ -68,8 +74,7 @@ def run(description: str, methods: Iterable[str], needs: Callable[[str], Iterabl
     store, out = Path(a.store), Path(a.out)
     torch.set_num_threads(1)
     rows: list[dict] = []
-    record = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "command": " ".join(sys.argv),
-              "commit": package_commit(), "rows": rows}
+    record = new_record(rows)
     out.parent.mkdir(parents=True, exist_ok=True)
     for scen, method, seed in stored_runs(store, a.scenarios.split(","), methods, needs):
         rows.append(probe(store, scen, method, seed))

@@ -24,19 +24,18 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import sys
 from pathlib import Path
 
 import torch
 
 from torchrl_mgspa.bench.grid import Job
-from torchrl_mgspa.bench.runner import eval_arguments, package_commit
+from torchrl_mgspa.bench.runner import eval_arguments
 from torchrl_mgspa.evaluation.protocol import team_returns
 from torchrl_mgspa.training.checkpoint import atomic_write_text
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[4] / "benchmarks"))
-import _store_probe  # noqa: E402  (benchmarks/_store_probe.py: a test replayed with its episodes kept)
+import _store_probe  # noqa: E402  (benchmarks/_store_probe.py: a test replayed with its episodes kept, the record)
 
 #: The findings of docs/results.md at the store of this record: (scenario, method, team).
 FINDINGS = (
@@ -93,18 +92,21 @@ def probe(store: Path, scen: str, method: str, team: str, seed: int) -> dict:
            "untrained_store_row": float(ref_rec["result"]["teams"][team]["mean_reward"])}
     row["diff"], row["half_width"] = _paired(run["per_episode"][team], ref["per_episode"][team])
     if scen == "pp":
-        for name, r in (("run", run), ("untrained", ref)):
-            prey, pred = r["per_episode"]["agent"], r["per_episode"]["adversary"]
-            row[f"{name}_collisions"] = float((pred / 10).mean())
-            row[f"{name}_boundary"] = float((-(prey + pred)).mean())
+        parts = {"run": _prey_parts(run), "untrained": _prey_parts(ref)}
+        for name, p in parts.items():
+            for part, v in p.items():
+                row[f"{name}_{part}"] = float(v.mean())
         if team == "agent":
             for part in ("collisions", "boundary"):
-                x = run["per_episode"]["adversary"] / 10 if part == "collisions" else -(run["per_episode"]["agent"]
-                                                                                          + run["per_episode"]["adversary"])
-                y = ref["per_episode"]["adversary"] / 10 if part == "collisions" else -(ref["per_episode"]["agent"]
-                                                                                          + ref["per_episode"]["adversary"])
-                row[f"{part}_diff"], row[f"{part}_half_width"] = _paired(x, y)
+                row[f"{part}_diff"], row[f"{part}_half_width"] = _paired(parts["run"][part], parts["untrained"][part])
     return row
+
+
+def _prey_parts(test: dict) -> dict[str, torch.Tensor]:
+    """simple_tag's prey reward per episode split in two: touches (every predator gains 10 per touching
+    pair, so the predators' team reward / 10) and the boundary penalty (what is left: −(prey + predators))."""
+    prey, pred = test["per_episode"]["agent"], test["per_episode"]["adversary"]
+    return {"collisions": pred / 10, "boundary": -(prey + pred)}
 
 
 def main() -> None:
@@ -116,8 +118,7 @@ def main() -> None:
     torch.set_num_threads(1)
     store, out = Path(a.store), Path(a.out)
     rows: list[dict] = []
-    record = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "command": " ".join(sys.argv),
-              "commit": package_commit(), "rows": rows}
+    record = _store_probe.new_record(rows)
     for scen, method, team in FINDINGS:
         for seed in range(a.seeds):
             r = probe(store, scen, method, team, seed)
