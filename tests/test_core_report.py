@@ -11,6 +11,7 @@ import pytest
 
 from torchrl_mgspa.bench.core_report import (
     AGENTS,
+    WORST,
     derived_rows,
     interval,
     paired_difference,
@@ -468,3 +469,32 @@ def test_a_finding_says_whether_it_is_below_or_only_not_above_the_untrained_netw
     assert "**below** the untrained networks" in _not_above({"mean": -6.54, "ci95": 3.78, "n": 2})
     assert "not above the untrained networks" in _not_above({"mean": 0.83, "ci95": 27.07, "n": 2})
     assert "no interval" in _not_above({"mean": -6.0, "ci95": None, "n": 1})
+
+
+def test_qsa_ablation_pairs_with_rm1_by_attack_and_reads_saturation_from_the_probes(tmp_path):
+    store = tmp_path / "store"
+    (store / "jobs").mkdir(parents=True)
+    # RM1-qsa below RM1 under every attack in every seed on cn (by 2, 3 and 4 ± a seed's 0.1).
+    for s in range(3):
+        for m, shift in (("rmaac-linear", 0.0), ("rmaac-linear-qsa", -1.0), ("maddpg", 0.5)):
+            for cond, v in (("clean", -18.0), ("best-response", -30.0), ("critic", -29.0), ("mad", -28.0)):
+                delta = 0.0 if cond == "clean" else shift * (2 + WORST.index(cond)) + 0.1 * s * shift
+                _write_record(store, "cn", f"eval__cn__{m}__s{s}__{cond}", "eval", m, s, cond, v + delta)
+        # The training records' state-adversary probes: RM1-qsa saturates (0.98), RM1 too (0.97).
+        for m, sat in (("rmaac-linear", 0.97), ("rmaac-linear-qsa", 0.98)):
+            probes = [{"episode": e, "frames": 25 * e, "update": e // 4,
+                       "groups": {"agent": {"mean_ratio": sat, "saturated_share": sat, "sign_flip_share": 0.1}}}
+                      for e in (0, 100)]
+            curve = {"team_reward": {"agent": [-20.0, -19.0]}, "episodes_per_point": 100, "state_adversary": probes}
+            _write_record(store, "cn", f"train__cn__{m}__s{s}", "train", m, s, "train", -19.0, curve=curve)
+    text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
+    section = text.split("## Ablation: RM1-qsa", 1)[1].split("\n## ", 1)[0]
+    # Worst case = the best response, 2 below RM1's (+ 0.1 per seed): -2.10 ± 0.25 over three seeds.
+    assert ("- cn: RM1-qsa − RM1 clean 0.00 ± 0.00 (n=3); RM1-qsa − RM1 worst-case -2.10 ± 0.25 (n=3); RM1-qsa − MA "
+            "worst-case -3.15 ± 0.37 (n=3); RM1-qsa − RM1 by attack: best-response -2.10 ± 0.25, critic -3.10 ± "
+            "0.25, mad -4.10 ± 0.25") in section
+    summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
+    assert ("- RM1-qsa, RM1 without b in its critic: under the worst case, with 95 % confidence, RM1-qsa above RM1 "
+            "in: none; below it in: cn; of cn; share of its state adversaries' features with |b|/ε > 0.95 at the end "
+            "of training: RM1-qsa 0.980-0.980 over 3 runs, RM1 0.970-0.970 over 3 runs, so they saturate without "
+            "the critic's ∂q/∂b.") in summary

@@ -1101,19 +1101,49 @@ def _rank_and_pair(idx, scen: Sequence[str], methods: Sequence[str], cond: str):
     return L, ranks, above, below
 
 
-def ablation_sections(idx, scen: Sequence[str]) -> tuple[list[str], str | None]:
-    """RM1-qsa against RM1 under the worst case; MA-noise against RM2 and MA, clean and under the worst case.
-    Returns the lines and the summary's line of MA-noise (None before its first paired row)."""
-    # The q(s, a) ablation
+def _qsa_section(idx, probes: Sequence[tuple]) -> tuple[list[str], str | None]:
+    """RM1-qsa against RM1 (and MA), clean, under the worst case and by attack, with its state adversaries'
+    saturation beside RM1's. Returns the lines and the summary's line (None before its first paired row)."""
     L = ["## Ablation: RM1-qsa (RMAAC whose critic is q(s, a), no b input)", ""]
-    if any(k[1] == "rmaac-linear-qsa" for k in idx):
-        for s in ("cn", "pd"):
-            d = paired_difference(idx, s, "rmaac-linear-qsa", "rmaac-linear", "worst-case")
-            if d:
-                L.append(f"- {s}: RM1-qsa − RM1 under the worst case = {_fmt(d['mean'], d['ci95'])} (n={d['n']})")
-        L += [""]
-    else:
-        L += ["Not run yet: its jobs follow seeds 0-2 of every core cell.", ""]
+    qsa_scen = [s for s in ("cn", "pd") if any(k[:2] == (s, "rmaac-linear-qsa") for k in idx)]
+    if not qsa_scen:
+        return L + ["Not run yet: its jobs follow seeds 0-2 of every core cell.", ""], None
+    L += ["Without b in its critic, RM1's state adversaries lose the critic's direct ∂q/∂b and follow only the "
+          "gradient through the policy. Does the policy then hold up better under attack? Paired by seed, all "
+          "agents:", ""]
+    above, below = [], []
+    for s in qsa_scen:
+        parts = []
+        for b, cond in (("rmaac-linear", "clean"), ("rmaac-linear", "worst-case"), ("maddpg", "worst-case")):
+            if d := paired_difference(idx, s, "rmaac-linear-qsa", b, cond):
+                parts.append(f"RM1-qsa − {LABELS[b]} {cond} {_fmt(d['mean'], d['ci95'])} (n={d['n']})")
+                if b == "rmaac-linear" and cond == "worst-case" and _sign(d) == 1:
+                    above.append(s)
+                elif b == "rmaac-linear" and cond == "worst-case" and _sign(d) == -1:
+                    below.append(s)
+        by_attack = [f"{c} {_fmt(d['mean'], d['ci95'])}" for c in WORST
+                     if (d := paired_difference(idx, s, "rmaac-linear-qsa", "rmaac-linear", c))]
+        if by_attack:
+            parts.append("RM1-qsa − RM1 by attack: " + ", ".join(by_attack))
+        L.append(f"- {s}: " + ("; ".join(parts) if parts else "no paired rows yet"))
+    text = (f"under the worst case, with 95 % confidence, RM1-qsa above RM1 in: {', '.join(above) or 'none'}; "
+            f"below it in: {', '.join(below) or 'none'}; of {', '.join(qsa_scen)}")
+    # Saturation, from the diagnostics' probes: the share of b's features within 5 % of ±ε at the end of training.
+    sat = {m: [p[5] for p in probes if p[1] == m and p[0] in qsa_scen] for m in ("rmaac-linear-qsa", "rmaac-linear")}
+    if sat["rmaac-linear-qsa"] and sat["rmaac-linear"]:
+        q, r = sat["rmaac-linear-qsa"], sat["rmaac-linear"]
+        text += (f"; share of its state adversaries' features with |b|/ε > 0.95 at the end of training: RM1-qsa "
+                 f"{min(q):.3f}-{max(q):.3f} over {len(q)} runs, RM1 {min(r):.3f}-{max(r):.3f} over {len(r)} runs")
+        if min(q) > 0.95:
+            text += ", so they saturate without the critic's ∂q/∂b"
+    return L + ["", text[0].upper() + text[1:] + ".", ""], text
+
+
+def ablation_sections(idx, scen: Sequence[str],
+                      probes: Sequence[tuple]) -> tuple[list[str], str | None, str | None]:
+    """RM1-qsa against RM1; MA-noise against RM2 and MA, clean and under the worst case.
+    Returns the lines and the summary's lines of RM1-qsa and of MA-noise (None before their first paired row)."""
+    L, qsa_line = _qsa_section(idx, probes)
     # The noise-only control of RM2
     L += ["## Ablation: MA-noise (MADDPG whose actors train on s + N(0, I), RM2's noise without b)", "",
           "Does RM2's robustness come from its state adversaries or from the N(0, I) noise of f2 alone? Paired by "
@@ -1139,19 +1169,19 @@ def ablation_sections(idx, scen: Sequence[str]) -> tuple[list[str], str | None]:
         L.append(f"- {s}: " + ("; ".join(parts) if parts else "no paired rows yet"))
     if not noise_scen:
         L += ["Not run yet: its jobs follow seeds 0-2 of every core cell.", ""]
-        return L, None
+        return L, qsa_line, None
     text = (f"under the worst case, with 95 % confidence, RM2 above MA-noise (its state adversaries add to the noise) "
             f"in: {', '.join(adds) or 'none'}; MA-noise above MA (the noise alone helps) in: "
             f"{', '.join(noise_helps) or 'none'}; of {', '.join(noise_scen)}")
     L += ["", text[0].upper() + text[1:] + ". The critic attack descends each run's own critic, so where it is the "
           "worst of the three a difference between two methods is partly one between their critics; the best "
           "response and MAD attack the policy alone.", ""]
-    return L, text
+    return L, qsa_line, text
 
 
-def diagnostics_section(out: Path, rel: Mapping[str, str]) -> list[str]:
-    """|b|/ε, saturation and sign flips of every RMAAC run's state adversaries over training."""
-    L = ["## State-adversary diagnostics", ""]
+def adversary_probes(out: Path) -> list[tuple]:
+    """Per RMAAC run: (scenario, variant, seed, |b|/ε first, |b|/ε last, saturated share last, sign flips over the
+    last ten probes), each the mean over the run's groups."""
     probes = []
     for rec in _training_records(out):
         pr = rec["result"]["curve"].get("state_adversary") or []
@@ -1163,6 +1193,12 @@ def diagnostics_section(out: Path, rel: Mapping[str, str]) -> list[str]:
                            sum(g["mean_ratio"] for g in last["groups"].values()) / len(last["groups"]),
                            sum(g["saturated_share"] for g in last["groups"].values()) / len(last["groups"]),
                            sum(flips[-10:]) / max(1, len(flips[-10:]))))
+    return probes
+
+
+def diagnostics_section(probes: Sequence[tuple], rel: Mapping[str, str]) -> list[str]:
+    """|b|/ε, saturation and sign flips of every RMAAC run's state adversaries over training."""
+    L = ["## State-adversary diagnostics", ""]
     if probes:
         L += ["On a fixed probe set of 1,024 true observations per group (the first a run collects), about 100 probes "
               "per run: mean |b|/ε at the first probe (before the first update round) and at the end, the share of "
@@ -1290,15 +1326,18 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     L += lines
     lines, sens = sensitivity_section(out, idx)
     L += lines
-    lines, noise_line = ablation_sections(idx, scen)
+    probes = adversary_probes(out)
+    lines, qsa_line, noise_line = ablation_sections(idx, scen, probes)
     L += lines
-    L += diagnostics_section(out, rel)
+    L += diagnostics_section(probes, rel)
     L += reproduce_section(base_rows)
     L += cost_section(out, grid_jobs, pending)
     if failures:
         L += ["## Failed or skipped jobs", ""] + [f"- {f['id']} ({f['status']}): {str(f['error'])[:200]}" for f in failures] + [""]
     if worst_line:
         summary.append(worst_line)
+    if qsa_line:
+        summary.append(f"- RM1-qsa, RM1 without b in its critic: {qsa_line}.")
     if noise_line:
         summary.append(f"- MA-noise, RM2's noise without its state adversaries: {noise_line}.")
     if sens:
