@@ -1101,6 +1101,12 @@ def _rank_and_pair(idx, scen: Sequence[str], methods: Sequence[str], cond: str):
     return L, ranks, above, below
 
 
+#: Both ablations compare methods whose critics differ (RM1-qsa's and MA-noise's read no b).
+_CRITIC_ATTACK_CAVEAT = ("The critic attack descends each run's own critic, so where it is the worst of the three a "
+                         "difference between two methods is partly one between their critics; the best response and "
+                         "MAD attack the policy alone.")
+
+
 def _qsa_section(idx, probes: Sequence[tuple]) -> tuple[list[str], str | None]:
     """RM1-qsa against RM1 (and MA), clean, under the worst case and by attack, with its state adversaries'
     saturation beside RM1's. Returns the lines and the summary's line (None before its first paired row)."""
@@ -1136,7 +1142,7 @@ def _qsa_section(idx, probes: Sequence[tuple]) -> tuple[list[str], str | None]:
                  f"{min(q):.3f}-{max(q):.3f} over {len(q)} runs, RM1 {min(r):.3f}-{max(r):.3f} over {len(r)} runs")
         if min(q) > 0.95:
             text += ", so they saturate without the critic's ∂q/∂b"
-    return L + ["", text[0].upper() + text[1:] + ".", ""], text
+    return L + ["", text[0].upper() + text[1:] + ". " + _CRITIC_ATTACK_CAVEAT, ""], text
 
 
 def ablation_sections(idx, scen: Sequence[str],
@@ -1173,9 +1179,7 @@ def ablation_sections(idx, scen: Sequence[str],
     text = (f"under the worst case, with 95 % confidence, RM2 above MA-noise (its state adversaries add to the noise) "
             f"in: {', '.join(adds) or 'none'}; MA-noise above MA (the noise alone helps) in: "
             f"{', '.join(noise_helps) or 'none'}; of {', '.join(noise_scen)}")
-    L += ["", text[0].upper() + text[1:] + ". The critic attack descends each run's own critic, so where it is the "
-          "worst of the three a difference between two methods is partly one between their critics; the best "
-          "response and MAD attack the policy alone.", ""]
+    L += ["", text[0].upper() + text[1:] + ". " + _CRITIC_ATTACK_CAVEAT, ""]
     return L, qsa_line, text
 
 

@@ -17,6 +17,8 @@ it, and MPE's boundary penalty for leaving the arena. Every predator gains 10 pe
 collisions = the predators' team reward / 10 and boundary = −(prey + predators); the probe reports both.
 
     python docs/records/2026-12-24/learning_findings/probe.py --out docs/records/2026-12-24/learning_findings/probe.json
+
+``--findings scenario/method/team,...`` probes other runs the same way (the ablations' findings).
 """
 
 from __future__ import annotations
@@ -109,17 +111,30 @@ def _prey_parts(test: dict) -> dict[str, torch.Tensor]:
     return {"collisions": pred / 10, "boundary": -(prey + pred)}
 
 
+def _findings(text: str) -> tuple[tuple[str, str, str], ...]:
+    """``--findings``: comma-separated ``scenario/method/team``, e.g. ``pp/maddpg-noise/agent``."""
+    out = []
+    for item in text.split(","):
+        parts = tuple(item.strip().split("/"))
+        if len(parts) != 3 or not all(parts):
+            raise argparse.ArgumentTypeError(f"{item!r} is not scenario/method/team (e.g. pp/maddpg-noise/agent)")
+        out.append(parts)
+    return tuple(out)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--store", default="benchmarks/results/core")
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--findings", type=_findings, default=FINDINGS,
+                   help="scenario/method/team,... (default: the nine findings of this record)")
     p.add_argument("--out", required=True)
     a = p.parse_args()
     torch.set_num_threads(1)
     store, out = Path(a.store), Path(a.out)
     rows: list[dict] = []
     record = _store_probe.new_record(rows)
-    for scen, method, team in FINDINGS:
+    for scen, method, team in a.findings:
         for seed in range(a.seeds):
             r = probe(store, scen, method, team, seed)
             rows.append(r)
