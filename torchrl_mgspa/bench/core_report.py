@@ -23,7 +23,7 @@ import re
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from torchrl_mgspa.bench.grid import PROFILES, TEAM_GAMES
 from torchrl_mgspa.bench.results import LABELS, _t975, collect_rows
@@ -1101,13 +1101,42 @@ def _rank_and_pair(idx, scen: Sequence[str], methods: Sequence[str], cond: str):
     return L, ranks, above, below
 
 
+class AdversaryProbe(NamedTuple):
+    """One RMAAC run's state adversaries over training, each figure the mean over the run's groups."""
+
+    scenario: str
+    variant: str
+    seed: int
+    first_ratio: float  # mean |b|/ε at the first probe (before the first update round)
+    last_ratio: float  # mean |b|/ε at the end
+    saturated: float  # share of features with |b|/ε > 0.95 at the end
+    sign_flips: float  # mean share of b's signs flipped between consecutive probes, over the last ten
+
+
+def adversary_probes(out: Path) -> list[AdversaryProbe]:
+    """The state-adversary probes of every RMAAC training record of the store."""
+    probes = []
+    for rec in _training_records(out):
+        pr = rec["result"]["curve"].get("state_adversary") or []
+        if pr:
+            first, last = pr[0], pr[-1]
+            flips = [sum(g["sign_flip_share"] for g in p["groups"].values()) / len(p["groups"]) for p in pr[1:]]
+            probes.append(AdversaryProbe(
+                rec["job"]["scenario"], rec["job"]["variant"], rec["job"]["seed"],
+                first_ratio=sum(g["mean_ratio"] for g in first["groups"].values()) / len(first["groups"]),
+                last_ratio=sum(g["mean_ratio"] for g in last["groups"].values()) / len(last["groups"]),
+                saturated=sum(g["saturated_share"] for g in last["groups"].values()) / len(last["groups"]),
+                sign_flips=sum(flips[-10:]) / max(1, len(flips[-10:]))))
+    return probes
+
+
 #: Both ablations compare methods whose critics differ (RM1-qsa's and MA-noise's read no b).
 _CRITIC_ATTACK_CAVEAT = ("The critic attack descends each run's own critic, so where it is the worst of the three a "
                          "difference between two methods is partly one between their critics; the best response and "
                          "MAD attack the policy alone.")
 
 
-def _qsa_section(idx, probes: Sequence[tuple]) -> tuple[list[str], str | None]:
+def _qsa_section(idx, probes: Sequence[AdversaryProbe]) -> tuple[list[str], str | None]:
     """RM1-qsa against RM1 (and MA), clean, under the worst case and by attack, with its state adversaries'
     saturation beside RM1's. Returns the lines and the summary's line (None before its first paired row)."""
     L = ["## Ablation: RM1-qsa (RMAAC whose critic is q(s, a), no b input)", ""]
@@ -1135,7 +1164,8 @@ def _qsa_section(idx, probes: Sequence[tuple]) -> tuple[list[str], str | None]:
     text = (f"under the worst case, with 95 % confidence, RM1-qsa above RM1 in: {', '.join(above) or 'none'}; "
             f"below it in: {', '.join(below) or 'none'}; of {', '.join(qsa_scen)}")
     # Saturation, from the diagnostics' probes: the share of b's features within 5 % of ±ε at the end of training.
-    sat = {m: [p[5] for p in probes if p[1] == m and p[0] in qsa_scen] for m in ("rmaac-linear-qsa", "rmaac-linear")}
+    sat = {m: [p.saturated for p in probes if p.variant == m and p.scenario in qsa_scen]
+           for m in ("rmaac-linear-qsa", "rmaac-linear")}
     if sat["rmaac-linear-qsa"] and sat["rmaac-linear"]:
         q, r = sat["rmaac-linear-qsa"], sat["rmaac-linear"]
         text += (f"; share of its state adversaries' features with |b|/ε > 0.95 at the end of training: RM1-qsa "
@@ -1146,7 +1176,7 @@ def _qsa_section(idx, probes: Sequence[tuple]) -> tuple[list[str], str | None]:
 
 
 def ablation_sections(idx, scen: Sequence[str],
-                      probes: Sequence[tuple]) -> tuple[list[str], str | None, str | None]:
+                      probes: Sequence[AdversaryProbe]) -> tuple[list[str], str | None, str | None]:
     """RM1-qsa against RM1; MA-noise against RM2 and MA, clean and under the worst case.
     Returns the lines and the summary's lines of RM1-qsa and of MA-noise (None before their first paired row)."""
     L, qsa_line = _qsa_section(idx, probes)
@@ -1183,24 +1213,7 @@ def ablation_sections(idx, scen: Sequence[str],
     return L, qsa_line, text
 
 
-def adversary_probes(out: Path) -> list[tuple]:
-    """Per RMAAC run: (scenario, variant, seed, |b|/ε first, |b|/ε last, saturated share last, sign flips over the
-    last ten probes), each the mean over the run's groups."""
-    probes = []
-    for rec in _training_records(out):
-        pr = rec["result"]["curve"].get("state_adversary") or []
-        if pr:
-            first, last = pr[0], pr[-1]
-            flips = [sum(g["sign_flip_share"] for g in p["groups"].values()) / len(p["groups"]) for p in pr[1:]]
-            probes.append((rec["job"]["scenario"], rec["job"]["variant"], rec["job"]["seed"],
-                           sum(g["mean_ratio"] for g in first["groups"].values()) / len(first["groups"]),
-                           sum(g["mean_ratio"] for g in last["groups"].values()) / len(last["groups"]),
-                           sum(g["saturated_share"] for g in last["groups"].values()) / len(last["groups"]),
-                           sum(flips[-10:]) / max(1, len(flips[-10:]))))
-    return probes
-
-
-def diagnostics_section(probes: Sequence[tuple], rel: Mapping[str, str]) -> list[str]:
+def diagnostics_section(probes: Sequence[AdversaryProbe], rel: Mapping[str, str]) -> list[str]:
     """|b|/ε, saturation and sign flips of every RMAAC run's state adversaries over training."""
     L = ["## State-adversary diagnostics", ""]
     if probes:
@@ -1211,7 +1224,8 @@ def diagnostics_section(probes: Sequence[tuple], rel: Mapping[str, str]) -> list
               "| scenario | run | seed | |b|/ε first | |b|/ε last | saturated last | sign flips (last 10) |",
               "|---|---|---|---|---|---|---|"]
         for p in sorted(probes):
-            L.append(f"| {p[0]} | {LABELS.get(p[1], p[1])} | {p[2]} | {p[3]:.3f} | {p[4]:.3f} | {p[5]:.3f} | {p[6]:.3f} |")
+            L.append(f"| {p.scenario} | {LABELS.get(p.variant, p.variant)} | {p.seed} | {p.first_ratio:.3f} | "
+                     f"{p.last_ratio:.3f} | {p.saturated:.3f} | {p.sign_flips:.3f} |")
         L += [""]
         if "state adversaries" in rel:
             L += [f"![state adversaries]({rel['state adversaries']})", ""]
