@@ -1115,18 +1115,18 @@ class AdversaryProbe(NamedTuple):
 
 def adversary_probes(out: Path) -> list[AdversaryProbe]:
     """The state-adversary probes of every RMAAC training record of the store."""
+    def group_mean(probe: Mapping[str, Any], key: str) -> float:
+        return sum(g[key] for g in probe["groups"].values()) / len(probe["groups"])
+
     probes = []
     for rec in _training_records(out):
         pr = rec["result"]["curve"].get("state_adversary") or []
         if pr:
-            first, last = pr[0], pr[-1]
-            flips = [sum(g["sign_flip_share"] for g in p["groups"].values()) / len(p["groups"]) for p in pr[1:]]
+            flips = [group_mean(p, "sign_flip_share") for p in pr[1:]][-10:]
             probes.append(AdversaryProbe(
                 rec["job"]["scenario"], rec["job"]["variant"], rec["job"]["seed"],
-                first_ratio=sum(g["mean_ratio"] for g in first["groups"].values()) / len(first["groups"]),
-                last_ratio=sum(g["mean_ratio"] for g in last["groups"].values()) / len(last["groups"]),
-                saturated=sum(g["saturated_share"] for g in last["groups"].values()) / len(last["groups"]),
-                sign_flips=sum(flips[-10:]) / max(1, len(flips[-10:]))))
+                first_ratio=group_mean(pr[0], "mean_ratio"), last_ratio=group_mean(pr[-1], "mean_ratio"),
+                saturated=group_mean(pr[-1], "saturated_share"), sign_flips=sum(flips) / max(1, len(flips))))
     return probes
 
 
@@ -1152,10 +1152,12 @@ def _qsa_section(idx, probes: Sequence[AdversaryProbe]) -> tuple[list[str], str 
         for b, cond in (("rmaac-linear", "clean"), ("rmaac-linear", "worst-case"), ("maddpg", "worst-case")):
             if d := paired_difference(idx, s, "rmaac-linear-qsa", b, cond):
                 parts.append(f"RM1-qsa − {LABELS[b]} {cond} {_fmt(d['mean'], d['ci95'])} (n={d['n']})")
-                if b == "rmaac-linear" and cond == "worst-case" and _sign(d) == 1:
-                    above.append(s)
-                elif b == "rmaac-linear" and cond == "worst-case" and _sign(d) == -1:
-                    below.append(s)
+                if b == "rmaac-linear" and cond == "worst-case":
+                    sign = _sign(d)
+                    if sign == 1:
+                        above.append(s)
+                    elif sign == -1:
+                        below.append(s)
         by_attack = [f"{c} {_fmt(d['mean'], d['ci95'])}" for c in WORST
                      if (d := paired_difference(idx, s, "rmaac-linear-qsa", "rmaac-linear", c))]
         if by_attack:
