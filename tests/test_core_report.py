@@ -498,3 +498,33 @@ def test_qsa_ablation_pairs_with_rm1_by_attack_and_reads_saturation_from_the_pro
             "in: none; below it in: cn; of cn; share of its state adversaries' features with |b|/ε > 0.95 at the end "
             "of training: RM1-qsa 0.980-0.980 over 3 runs, RM1 0.970-0.970 over 3 runs, so they saturate without "
             "the critic's ∂q/∂b.") in summary
+
+
+def test_history_claim_pairs_h4_with_rm1_by_seed_under_its_own_adversaries():
+    from torchrl_mgspa.bench.core_report import CORE_SCENARIOS, _index, claims_section
+
+    def rows_for(pp_shift):
+        rows = []
+        for scen in CORE_SCENARIOS:
+            shift = pp_shift if scen == "pp" else 1.0
+            for s in range(3):
+                for cond, v in (("clean", -20.0), ("trained", -22.0)):
+                    rows += [_row(scen, "rmaac-linear", s, cond, "all", v + 0.3 * s),
+                             _row(scen, "rmaac-linear@h4", s, cond, "all", v + 0.3 * s + shift + 0.1 * s)]
+        return rows
+
+    def history(rows):
+        lines, summary = claims_section(_index(rows), list(CORE_SCENARIOS), ["rmaac-linear"])
+        text = "\n".join(lines)
+        return text.split("### tab_hisotry", 1)[1], [x for x in summary if "tab_hisotry" in x][0]
+
+    d = interval([1.0 + 0.1 * s for s in range(3)])
+    section, summary = history(rows_for(1.0))
+    assert summary == "- tab_hisotry: **reproduced**."
+    assert f"cn: trained {d[0]:.2f} ± {d[1]:.2f} (n=3), clean {d[0]:.2f} ± {d[1]:.2f} (n=3)" in section
+    # One scenario where h = 4 is below Markov RM1 in every seed refutes "in all five scenarios".
+    section, summary = history(rows_for(-1.0))
+    assert summary.startswith("- tab_hisotry: **refuted (against it: pp; supported in: cc, cn, pd, ka")
+    # Without seeds in every scenario there is no verdict.
+    section, summary = history([r for r in rows_for(1.0) if r["scenario"] != "ka"])
+    assert "undecided" in summary and "ka: " not in section

@@ -947,7 +947,14 @@ def claims_section(idx, scen: Sequence[str], methods: Sequence[str]) -> tuple[li
         signs = {s: [_sign(paired_difference(idx, s, hist[0], "rmaac-linear", "trained"))] for s in scen
                  if (s, hist[0], "trained", "all") in idx}
         v = verdict(signs, CORE_SCENARIOS) if len(signs) == 5 else "undecided (not run yet in every scenario)"
-        L += [f"**Verdict: {v}.**", ""]
+        ev = []
+        for s in scen:
+            ds = {c: paired_difference(idx, s, hist[0], "rmaac-linear", c) for c in ("trained", "clean")}
+            if any(ds.values()):
+                ev.append(f"{s}: " + ", ".join(
+                    f"{c} {_fmt(d['mean'], d['ci95'])} (n={d['n']})" for c, d in ds.items() if d))
+        L += [f"**Verdict: {v}.**" + (f" Paired differences {LABELS.get(hist[0], hist[0])} − RM1 (all agents; "
+                                      "the verdict reads `trained`): " + "; ".join(ev) + "." if ev else ""), ""]
     else:
         v = "undecided (the h = 4 runs come after seeds 0-2 of every core cell and have not run yet)"
         L += ["**Verdict: undecided** — the h = 4 runs come after seeds 0-2 of every core cell and have not run yet.", ""]
