@@ -6,7 +6,8 @@ replays the two tests the check compares, from the store's weights and with the 
 (400 episodes, 50 side by side, test seed 10,000 + seed):
 - the run's test: `clean` in cc and cn; in a team game `vs-untrained`, the run's team against the
   untrained networks of the same seed on the other side;
-- the `untrained` reference's clean test of the same seed.
+- the `untrained` reference's clean test of the same seed (`untrained@h<h>` for a history run: networks
+  of its own input size).
 
 Both tests reset the same envs from the same seed, so episode e starts from the same state in both (the
 probe checks it on every first observation), and the difference is paired by episode: its mean and a
@@ -77,7 +78,9 @@ _REFS: dict[str, tuple] = {}  # one replay of each untrained reference, shared b
 
 
 def probe(store: Path, scen: str, method: str, team: str, seed: int) -> dict:
-    ref_id = f"ref__{scen}__untrained__s{seed}"
+    # A history run is checked against untrained networks of its own input size, as in docs/results.md.
+    ref = f"untrained@h{method.split('@h')[1]}" if "@h" in method else "untrained"
+    ref_id = f"ref__{scen}__{ref}__s{seed}"
     if ref_id not in _REFS:
         _REFS[ref_id] = _replay(store, ref_id)
     ref_rec, ref, ref_first = _REFS[ref_id]
