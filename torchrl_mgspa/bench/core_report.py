@@ -28,7 +28,8 @@ from typing import Any, NamedTuple
 from torchrl_mgspa.bench.grid import PROFILES, TEAM_GAMES
 from torchrl_mgspa.bench.results import LABELS, _t975, collect_rows
 
-__all__ = ["AGENTS", "CLAIMS", "derived_rows", "interval", "paired_difference", "verdict", "write_core_report"]
+__all__ = ["AGENTS", "CLAIMS", "derived_rows", "interval", "paired_difference", "untrained_reference", "verdict",
+           "write_core_report"]
 
 #: Agents per team of the core scenarios (tests/test_core_report.py checks it against the envs).
 AGENTS: dict[str, dict[str, int]] = {
@@ -808,6 +809,12 @@ def _learning_cell(idx, s: str, m: str, cond: str, team: str, ref: str, flags: l
     return "–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})"
 
 
+def untrained_reference(method: str) -> str:
+    """The reference a method's learning check pairs it with: the untrained networks of its own input size
+    (``untrained@h<h>`` for a history run ``…@h<h>``; Markov networks cannot read a history)."""
+    return f"untrained@h{method.split('@h')[1]}" if "@h" in method else "untrained"
+
+
 def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[tuple[str, str]]) -> list[str]:
     """The learning check of the ablations (RM1-qsa, MA-noise, RM1 with history h), as the core methods': the clean
     test, in a team game each team against untrained opponents. A history run is compared with the untrained
@@ -824,8 +831,7 @@ def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[tuple[s
         team_game = s in TEAM_GAMES
         cond = "vs-untrained" if team_game else "clean"
         for team in sorted(AGENTS.get(s, {})) if team_game else ["all"]:
-            cells = [_learning_cell(idx, s, m, cond, team, f"untrained@h{m.split('@h')[1]}" if "@h" in m else "untrained",
-                                    flags) for m in abl]
+            cells = [_learning_cell(idx, s, m, cond, team, untrained_reference(m), flags) for m in abl]
             if any(c != "–" for c in cells):
                 L.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
     return L + [""]
@@ -944,12 +950,12 @@ def claims_section(idx, scen: Sequence[str], methods: Sequence[str]) -> tuple[li
     hist = [m for m in sorted({k[1] for k in idx}) if m.startswith("rmaac-linear@h")]  # not their references
     if hist:
         L += _table(idx, scen, ["rmaac-linear", *hist], ["clean", "trained"]) + [""]
-        signs = {s: [_sign(paired_difference(idx, s, hist[0], "rmaac-linear", "trained"))] for s in scen
-                 if (s, hist[0], "trained", "all") in idx}
+        diffs = {s: {c: paired_difference(idx, s, hist[0], "rmaac-linear", c) for c in ("trained", "clean")}
+                 for s in scen}
+        signs = {s: [_sign(diffs[s]["trained"])] for s in scen if (s, hist[0], "trained", "all") in idx}
         v = verdict(signs, CORE_SCENARIOS) if len(signs) == 5 else "undecided (not run yet in every scenario)"
         ev = []
-        for s in scen:
-            ds = {c: paired_difference(idx, s, hist[0], "rmaac-linear", c) for c in ("trained", "clean")}
+        for s, ds in diffs.items():
             if any(ds.values()):
                 ev.append(f"{s}: " + ", ".join(
                     f"{c} {_fmt(d['mean'], d['ci95'])} (n={d['n']})" for c, d in ds.items() if d))

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_mgspa.bench.core_report import untrained_reference
 from torchrl_mgspa.bench.grid import Job
 from torchrl_mgspa.bench.runner import eval_arguments
 from torchrl_mgspa.evaluation.protocol import team_returns
@@ -78,9 +79,7 @@ _REFS: dict[str, tuple] = {}  # one replay of each untrained reference, shared b
 
 
 def probe(store: Path, scen: str, method: str, team: str, seed: int) -> dict:
-    # A history run is checked against untrained networks of its own input size, as in docs/results.md.
-    ref = f"untrained@h{method.split('@h')[1]}" if "@h" in method else "untrained"
-    ref_id = f"ref__{scen}__{ref}__s{seed}"
+    ref_id = f"ref__{scen}__{untrained_reference(method)}__s{seed}"  # the results page's own pairing
     if ref_id not in _REFS:
         _REFS[ref_id] = _replay(store, ref_id)
     ref_rec, ref, ref_first = _REFS[ref_id]
