@@ -330,17 +330,35 @@ def test_team_games_are_checked_per_team_against_untrained_opponents(tmp_path):
     assert "pd/MA, team agent" not in findings and "pd/MA: clean" not in findings
     assert "Investigated" not in findings
     # A finding that was looked into carries the store's conclusion and record; the others do not.
-    (store / "investigations.json").write_text(json.dumps({"findings": [
-        {"finding": "pd/MA, team adversary", "conclusion": "seed noise", "record": "docs/records/x/"},
-        {"finding": "cn/RM1", "conclusion": "no longer a finding", "record": "docs/records/y/"}]}))
-    findings = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures",
-                                 command="x").split("Findings")[1].split("\n\n")[1]
-    line = [x for x in findings.splitlines() if x.startswith("- pd/MA, team adversary")][0]
-    assert line.endswith(". Investigated: seed noise (`docs/records/x/`)")
-    assert findings.count("Investigated") == 1
-    (store / "investigations.json").write_text(json.dumps({"findings": [{"finding": "pd/MA, team adversary"}]}))
-    with pytest.raises(ValueError, match=r"lacks \['conclusion', 'record'\]"):
-        write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
+    # A finding that was looked into carries the store's conclusion, record and the seeds it covered; the
+    # others do not. A seed that finishes after the investigation is named, in the finding and the summary.
+    def investigated(seeds):
+        (store / "investigations.json").write_text(json.dumps({"findings": [
+            {"finding": "pd/MA, team adversary", "seeds": seeds, "conclusion": "seed noise", "record": "docs/records/x/"},
+            {"finding": "cn/RM1", "seeds": [0], "conclusion": "no longer a finding", "record": "docs/records/y/"}]}))
+        text = write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
+        findings = text.split("Findings")[1].split("\n\n")[1]
+        line = [x for x in findings.splitlines() if x.startswith("- pd/MA, team adversary")][0]
+        summary = [x for x in text.splitlines() if x.startswith("- Learning check:")][0]
+        assert findings.count("Investigated") == 1
+        return line, summary
+
+    line, summary = investigated([0, 1, 2])
+    assert line.endswith(". Investigated (seeds 0-2): seed noise (`docs/records/x/`)")
+    # The missing vs-untrained tests of pd/M3 want a job, not an investigation.
+    assert summary.endswith("; every one investigated in all its seeds."), summary
+    line, summary = investigated([0, 2])
+    assert line.endswith(". Investigated (seeds 0, 2): seed noise (`docs/records/x/`); seed(s) 1 finished since "
+                         "and not investigated yet")
+    assert "pd/MA, team adversary (seeds 1)" in summary
+    for bad, match in [({"finding": "pd/MA, team adversary"}, r"lacks \['conclusion', 'record', 'seeds'\]"),
+                       ({"finding": "pd/MA, team adversary", "seeds": [], "conclusion": "c", "record": "r"},
+                        "'seeds' must be a non-empty list"),
+                       ({"finding": "pd/MA, team adversary", "seeds": ["0"], "conclusion": "c", "record": "r"},
+                        "'seeds' must be a non-empty list")]:
+        (store / "investigations.json").write_text(json.dumps({"findings": [bad]}))
+        with pytest.raises(ValueError, match=match):
+            write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x")
     (store / "investigations.json").unlink()
     # No `all` row is made of two teams' separate tests.
     from torchrl_mgspa.bench.core_report import derived_rows

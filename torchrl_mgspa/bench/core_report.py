@@ -413,19 +413,40 @@ def sensitivity_section(out: Path, idx=None) -> tuple[list[str], str | None]:
     return lines, text
 
 
-def investigations(out: Path) -> dict[str, dict[str, str]]:
+def investigations(out: Path) -> dict[str, dict[str, Any]]:
     """The store's ``investigations.json``: what was found when a learning-check finding was looked
-    into, ``{"findings": [{"finding", "conclusion", "record"}]}``, keyed by the finding's name as the
-    report writes it (``"pp/RM1, team adversary"``). Hand-written; its numbers live in the record."""
+    into, ``{"findings": [{"finding", "seeds", "conclusion", "record"}]}``, keyed by the finding's name as
+    the report writes it (``"pp/RM1, team adversary"``). ``seeds`` lists the training seeds the
+    investigation looked at, so that the report can tell which seeds of a finding have finished since.
+    Hand-written; its numbers live in the record."""
     path = out / "investigations.json"
     if not path.exists():
         return {}
     entries = json.loads(path.read_text())["findings"]
     for e in entries:
-        missing = {"finding", "conclusion", "record"} - set(e)
+        missing = {"finding", "seeds", "conclusion", "record"} - set(e)
         if missing:
             raise ValueError(f"{path}: an entry lacks {sorted(missing)}: {e}")
+        if not (isinstance(e["seeds"], list) and e["seeds"]
+                and all(isinstance(s, int) and not isinstance(s, bool) for s in e["seeds"])):
+            raise ValueError(f"{path}: 'seeds' must be a non-empty list of training seeds: {e}")
     return {e["finding"]: e for e in entries}
+
+
+def _seed_span(seeds: Iterable[int]) -> str:
+    """``[0, 1, 2, 4]`` -> ``"0-2, 4"``."""
+    runs: list[list[int]] = []
+    for s in sorted(set(seeds)):
+        if runs and s == runs[-1][-1] + 1:
+            runs[-1].append(s)
+        else:
+            runs.append([s])
+    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs)
+
+
+def uninvestigated_seeds(flag_seeds: Iterable[int], entry: Mapping[str, Any] | None) -> list[int]:
+    """The seeds of a finding that its investigation (an ``investigations.json`` entry, or None) did not look at."""
+    return sorted(set(flag_seeds) - set(() if entry is None else entry["seeds"]))
 
 
 def stale_jobs(out: Path, grid_jobs: Iterable[Any], condition: str) -> list[Any]:
@@ -790,7 +811,17 @@ def price_grid(costs: Mapping[tuple[str, str], Sequence[float]], jobs: Iterable[
     return est, unknown
 
 
-def _learning_cell(idx, s: str, m: str, cond: str, team: str, ref: str, flags: list[tuple[str, str]]) -> str:
+class Finding(NamedTuple):
+    """A learning-check finding: its name as ``investigations.json`` keys it, what the store shows, and the
+    training seeds of the comparison it rests on (none where a reference or test is missing: that wants a
+    job, not an investigation)."""
+
+    name: str
+    what: str
+    seeds: list[int]
+
+
+def _learning_cell(idx, s: str, m: str, cond: str, team: str, ref: str, flags: list[Finding]) -> str:
     """One cell of a learning check: method ``m``'s reward under ``cond`` (``clean``; in a team game
     ``vs-untrained``, team by team) with its paired difference to the reference ``ref`` tested clean. Appends
     a finding to ``flags`` where it does not beat the reference with 95 % confidence, where the reference
@@ -800,11 +831,12 @@ def _learning_cell(idx, s: str, m: str, cond: str, team: str, ref: str, flags: l
     d = paired_difference(idx, s, m, ref, cond, team, cond_b="clean")
     name = f"{s}/{LABELS.get(m, m)}" + (f", team {team}" if team_game else "")
     if d is not None and _sign(d) != 1:
-        flags.append((name, f"{cond} − {ref} = {_not_above(d)}{_by_seed(idx, s, m, ref, cond, team)}"))
+        flags.append(Finding(name, f"{cond} − {ref} = {_not_above(d)}{_by_seed(idx, s, m, ref, cond, team)}",
+                             d["seeds"]))
     elif mean is not None and d is None:
-        flags.append((name, f"no {ref} reference of the same seed"))
+        flags.append(Finding(name, f"no {ref} reference of the same seed", []))
     elif mean is None and team_game and _cell(idx, s, m, "clean", team)[0] is not None:
-        flags.append((name, "trained, but its vs-untrained test has not run yet"))
+        flags.append(Finding(name, "trained, but its vs-untrained test has not run yet", []))
     tag = "" if d is None else f"; Δ {ref} {_fmt(d['mean'], d['ci95'])}"
     return "–" if mean is None else f"{_fmt(mean, half)} (n={n}{tag})"
 
@@ -815,7 +847,7 @@ def untrained_reference(method: str) -> str:
     return f"untrained@h{method.split('@h')[1]}" if "@h" in method else "untrained"
 
 
-def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[tuple[str, str]]) -> list[str]:
+def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[Finding]) -> list[str]:
     """The learning check of the ablations (RM1-qsa, MA-noise, RM1 with history h), as the core methods': the clean
     test, in a team game each team against untrained opponents. A history run is compared with the untrained
     networks of its own input size (reference ``untrained@h<h>``): Markov networks cannot read a history.
@@ -838,12 +870,12 @@ def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[tuple[s
 
 
 def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str],
-                     rel: Mapping[str, str]) -> tuple[list[str], list[tuple[str, str]]]:
+                     rel: Mapping[str, str]) -> tuple[list[str], list[Finding]]:
     """"Do the methods learn?": each method's clean test beside the references, per team in a team game,
     the ablations, the findings (with what investigating them found), the learning curves, and how the
-    policies fare under their own training perturbation. Returns the lines and the findings, each
-    ``(name, what was found)`` with the name as ``investigations.json`` keys it."""
-    flags: list[tuple[str, str]] = []
+    policies fare under their own training perturbation. Returns the lines and the findings, each named as
+    ``investigations.json`` keys it."""
+    flags: list[Finding] = []
     L = ["## Do the methods learn? Clean test reward beside the references", "",
           "References, tested clean on the same test seeds: `untrained` (the networks a run of that seed starts from), "
           "`random-actions` (uniform in the action box) and, on cn, `go-to-landmark` (a hand-written controller, "
@@ -862,8 +894,9 @@ def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str]
                     if m.startswith("rmaac") else None
                 tail = "" if own is None else (f"; under its own training perturbation (`{OWN_ATTACK[m]}`) − "
                                                f"untrained clean = {_fmt(own['mean'], own['ci95'])} (n={own['n']})")
-                flags.append((f"{s}/{LABELS.get(m, m)}",
-                              f"clean − untrained = {_not_above(d)}{_by_seed(idx, s, m, 'untrained', 'clean')}{tail}"))
+                flags.append(Finding(f"{s}/{LABELS.get(m, m)}",
+                                     f"clean − untrained = {_not_above(d)}{_by_seed(idx, s, m, 'untrained', 'clean')}"
+                                     f"{tail}", d["seeds"]))
         refs = [_cell(idx, s, r, "clean") for r in ("untrained", "random-actions", "go-to-landmark")]
         cells += [_fmt(c[0], c[1]) + (f" (n={c[2]})" if c[0] is not None else "") if c[0] is not None else "–" for c in refs]
         L.append(f"| {s} | " + " | ".join(cells) + " |")
@@ -891,9 +924,15 @@ def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str]
         L += ["Findings (a method whose clean reward, in a team game each team's reward against untrained "
               "opponents, does not beat the untrained networks with 95 % confidence):", ""]
         looked_into = investigations(out)
-        for name, what in flags:
-            e = looked_into.get(name)
-            L.append(f"- {name}: {what}" + ("" if e is None else f". Investigated: {e['conclusion']} (`{e['record']}`)"))
+        for f in flags:
+            e = looked_into.get(f.name)
+            line = f"- {f.name}: {f.what}"
+            if e is not None:
+                line += f". Investigated (seeds {_seed_span(e['seeds'])}): {e['conclusion']} (`{e['record']}`)"
+            new = uninvestigated_seeds(f.seeds, e)
+            if e is not None and new:
+                line += f"; seed(s) {_seed_span(new)} finished since and not investigated yet"
+            L.append(line)
         L += [""]
     if "learning curves" in rel:
         L += ["Training curves: the mean episode reward of all agents per 100 training episodes, mean ± 95 % interval "
@@ -1376,7 +1415,11 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     if sens:
         summary.append(f"- How much the actions depend on the observation (spread over the visited states; change "
                        f"under the MAD attack): {sens[0].lower()}{sens[1:]}")
-    summary.append(f"- Learning check: {len(flags)} finding(s) (listed under \"Do the methods learn?\").")
+    looked_into = investigations(out)
+    open_ = [f"{f.name} (seeds {_seed_span(new)})" for f in flags
+             if (new := uninvestigated_seeds(f.seeds, looked_into.get(f.name)))]
+    summary.append(f"- Learning check: {len(flags)} finding(s) (listed under \"Do the methods learn?\"); "
+                   + (f"not yet investigated: {'; '.join(open_)}." if open_ else "every one investigated in all its seeds."))
     L[summary_at:summary_at] = ["## Summary", "", "Each line is worked out in its section below, from the same "
                                 "store; a verdict with a scenario still open can change as seeds finish.", "",
                                 *summary, ""]
