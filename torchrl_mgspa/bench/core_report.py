@@ -444,11 +444,6 @@ def _seed_span(seeds: Iterable[int]) -> str:
     return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs)
 
 
-def uninvestigated_seeds(flag_seeds: Iterable[int], entry: Mapping[str, Any] | None) -> list[int]:
-    """The seeds of a finding that its investigation (an ``investigations.json`` entry, or None) did not look at."""
-    return sorted(set(flag_seeds) - set(() if entry is None else entry["seeds"]))
-
-
 def stale_jobs(out: Path, grid_jobs: Iterable[Any], condition: str) -> list[Any]:
     """The grid's jobs of test ``condition`` whose finished record in the store was made for another job
     of the same id (other options, e.g. another best-response budget): the runner's skip test fails for
@@ -870,11 +865,11 @@ def ablation_learning_section(idx, scenarios: Sequence[str], flags: list[Finding
 
 
 def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str],
-                     rel: Mapping[str, str]) -> tuple[list[str], list[Finding]]:
+                     rel: Mapping[str, str]) -> tuple[list[str], str]:
     """"Do the methods learn?": each method's clean test beside the references, per team in a team game,
     the ablations, the findings (with what investigating them found), the learning curves, and how the
-    policies fare under their own training perturbation. Returns the lines and the findings, each named as
-    ``investigations.json`` keys it."""
+    policies fare under their own training perturbation. Returns the lines and the summary's line: how many
+    findings, and which of their seeds no investigation has looked at yet."""
     flags: list[Finding] = []
     L = ["## Do the methods learn? Clean test reward beside the references", "",
           "References, tested clean on the same test seeds: `untrained` (the networks a run of that seed starts from), "
@@ -920,18 +915,21 @@ def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str]
                 L.append(f"| {s} | {team} | " + " | ".join(cells) + " |")
         L += [""]
     L += ablation_learning_section(idx, scen, flags)
+    looked_into = investigations(out)
+    open_ = []  # the findings with seeds that no investigation has looked at, for the summary
     if flags:
         L += ["Findings (a method whose clean reward, in a team game each team's reward against untrained "
               "opponents, does not beat the untrained networks with 95 % confidence):", ""]
-        looked_into = investigations(out)
         for f in flags:
             e = looked_into.get(f.name)
             line = f"- {f.name}: {f.what}"
+            new = sorted(set(f.seeds) - set(() if e is None else e["seeds"]))
             if e is not None:
                 line += f". Investigated (seeds {_seed_span(e['seeds'])}): {e['conclusion']} (`{e['record']}`)"
-            new = uninvestigated_seeds(f.seeds, e)
-            if e is not None and new:
-                line += f"; seed(s) {_seed_span(new)} finished since and not investigated yet"
+                if new:
+                    line += f"; seed(s) {_seed_span(new)} finished since and not investigated yet"
+            if new:
+                open_.append(f"{f.name} (seeds {_seed_span(new)})")
             L.append(line)
         L += [""]
     if "learning curves" in rel:
@@ -942,7 +940,9 @@ def learning_section(out: Path, idx, scen: Sequence[str], methods: Sequence[str]
               "above).", "", f"![learning curves]({rel['learning curves']})", ""]
     L += own_attack_section(idx, scen, methods)
     L += constant_shift_section(out)
-    return L, flags
+    summary = (f"- Learning check: {len(flags)} finding(s) (listed under \"Do the methods learn?\"); "
+               + (f"not yet investigated: {'; '.join(open_)}." if open_ else "every one investigated in all its seeds."))
+    return L, summary
 
 
 def claims_section(idx, scen: Sequence[str], methods: Sequence[str]) -> tuple[list[str], list[str]]:
@@ -1389,7 +1389,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
           "excludes 0.", ""]
     summary_at, summary = len(L), []  # the summary goes here once the sections below have computed it
 
-    lines, flags = learning_section(out, idx, scen, methods, rel)
+    lines, learning_line = learning_section(out, idx, scen, methods, rel)
     L += lines
     lines, claim_lines = claims_section(idx, scen, methods)
     L += lines
@@ -1415,11 +1415,7 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
     if sens:
         summary.append(f"- How much the actions depend on the observation (spread over the visited states; change "
                        f"under the MAD attack): {sens[0].lower()}{sens[1:]}")
-    looked_into = investigations(out)
-    open_ = [f"{f.name} (seeds {_seed_span(new)})" for f in flags
-             if (new := uninvestigated_seeds(f.seeds, looked_into.get(f.name)))]
-    summary.append(f"- Learning check: {len(flags)} finding(s) (listed under \"Do the methods learn?\"); "
-                   + (f"not yet investigated: {'; '.join(open_)}." if open_ else "every one investigated in all its seeds."))
+    summary.append(learning_line)
     L[summary_at:summary_at] = ["## Summary", "", "Each line is worked out in its section below, from the same "
                                 "store; a verdict with a scenario still open can change as seeds finish.", "",
                                 *summary, ""]
