@@ -531,7 +531,7 @@ def run_workload(workload: str, algo: str, *, frames: int | None = None, batch_s
         interleave = alone_fraction if alone_method == "interleaved" else 0.0
         run = _instrumented_run(cfg, Path(tmp) / "run", interleaved_fraction=interleave)
         trainer = run.pop("_trainer")
-        per_round = cfg.critic_steps + cfg.iterations * (2 if "adversary" in trainer.parts.optimizers else 1)
+        per_round = cfg.critic_steps + cfg.iterations * (2 if "state_adversary" in trainer.parts.optimizers else 1)
         # (simultaneous: 2 optimizer steps from one backward, still counted as 2)
         alone = run.pop("parts_alone_interleaved")
         if alone is None and alone_fraction > 0:

@@ -357,6 +357,30 @@ def test_resume_with_more_episodes_extends_the_run(tmp_path, capsys):
     assert same_params(ref, run) and logged_episodes(run) == list(range(16))
 
 
+def test_update_record_names_the_state_adversaries_optimiser_apart_from_mpe_groups(tmp_path):
+    # On simple_tag "adversary" is MPE's predator group; the update record's optimiser keys must not
+    # reuse that name for the paper's state adversaries.
+    run = tmp_path / "pp"
+    Trainer(toy("rmaac", scenario="pp", episodes=4, checkpoint_every=0), run).run()
+    ups = read_mcap(run).records("/train/update")
+    assert ups and all(set(u["grad_norms"]) == set(u["learning_rates"]) == {"critic", "actor", "state_adversary"}
+                       for u in ups)
+    assert {k.split("__")[0] for k in ups[0]["critic_values"]} == {"adversary", "agent"}  # MPE's groups
+    assert set(load_checkpoint(run / "checkpoint.pt")["optimizers"]) == {"critic", "actor", "state_adversary"}
+
+
+def test_checkpoint_with_the_earlier_optimiser_key_resumes_bit_for_bit(tmp_path):
+    # Checkpoints written before the rename keyed the state adversaries' optimiser "adversary".
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    Trainer(toy("rmaac", episodes=16), ref).run()
+    Trainer(toy("rmaac", episodes=8), run).run()
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    ckpt["optimizers"]["adversary"] = ckpt["optimizers"].pop("state_adversary")
+    atomic_torch_save(ckpt, run / "checkpoint.pt")
+    assert main(["train", "--resume", str(run), "--episodes", "16", "--no-progress"]) == 0
+    assert same_params(ref, run) and logged_episodes(run) == list(range(16))
+
+
 def test_resume_refuses_any_other_changed_flag(tmp_path, capsys):
     run = tmp_path / "run"
     Trainer(toy("maddpg", episodes=4), run).run()

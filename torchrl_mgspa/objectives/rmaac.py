@@ -178,7 +178,7 @@ class RMAACLoss(MultiGroupLoss):
     target_adversary_network_params: TensorDictParams
 
     _LOSS_KEYS = ("loss_actor", "loss_adversary", "loss_value")
-    _GROUP_DIAGNOSTICS = (*MultiGroupLoss._GROUP_DIAGNOSTICS, "adversary_value", "perturbation_size")
+    _GROUP_DIAGNOSTICS = (*MultiGroupLoss._GROUP_DIAGNOSTICS, "state_adversary_value", "perturbation_size")
 
     def __init__(
         self,
@@ -404,7 +404,7 @@ class RMAACLoss(MultiGroupLoss):
         for g in self.groups:
             q = self._q(self._cached_detached_value_params, g, tensordict, self._own_inputs(g, tensordict, a[g], b[g]))
             total = total + self._reduce_per_agent(q, nb)
-            meta[g] = {"adversary_value": q.detach().mean()}
+            meta[g] = {"state_adversary_value": q.detach().mean()}
             if diagnostics:
                 meta[g]["perturbation_size"] = _perturbation_size(b[g])
         return total, meta
@@ -456,7 +456,7 @@ class RMAACLoss(MultiGroupLoss):
         Returns:
             ``(loss_actor, metadata)``: call ``backward`` on ``loss_actor`` only, once. The metadata
             holds ``loss_adversary`` (``-loss_actor`` without the regulariser, detached, for logging)
-            and per group ``actor_value``, ``adversary_value`` (and ``perturbation_size``).
+            and per group ``actor_value``, ``state_adversary_value`` (and ``perturbation_size``).
 
         Raises:
             ValueError: with ``reduction="none"``: one backward of a per-sample loss would need the
@@ -511,7 +511,7 @@ class RMAACLoss(MultiGroupLoss):
             q = self._q(self._cached_detached_value_params, g, tensordict, self._own_inputs(g, tensordict, a[g], b_rev[g]))
             total = total - self._reduce_per_agent(q, nb)
             value = q.detach().mean()
-            meta[g] = {"actor_value": value, "adversary_value": value}
+            meta[g] = {"actor_value": value, "state_adversary_value": value}
             if diagnostics:
                 meta[g]["perturbation_size"] = _perturbation_size(b[g])
         meta["loss_adversary"] = -total.detach()

@@ -195,7 +195,10 @@ def build_components(config: TrainConfig, *, env: EnvBase | None = None) -> Comp
         "actor": torch.optim.Adam(list(loss.actor_parameters()), lr=config.lr, **fused),
     }
     if adversaries:
-        optimizers["adversary"] = torch.optim.Adam(list(loss.adversary_parameters()), lr=config.adv_lr, **fused)
+        # "state_adversary", not "adversary": these keys name the update record's grad_norms and
+        # learning_rates, beside per-group entries where "adversary" is MPE's own group (simple_tag's
+        # predators, simple_push's pusher).
+        optimizers["state_adversary"] = torch.optim.Adam(list(loss.adversary_parameters()), lr=config.adv_lr, **fused)
     updater = FlatSoftUpdate(loss, tau=config.tau)
     return Components(env=env, specs=base_specs, psets=psets, actors=actors, adversaries=adversaries,
                       exploration=exploration, policy=policy, loss=loss, optimizers=optimizers, updater=updater)

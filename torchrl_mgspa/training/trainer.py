@@ -64,6 +64,9 @@ SUMMARY_FILE = "summary.json"
 LOCK_FILE = ".lock"
 #: config fields that ``--resume`` may change: a larger ``episodes`` extends the run
 RESUMABLE_CHANGES = ("episodes",)
+#: Optimiser keys that checkpoints of earlier releases used: the state adversaries' optimiser was
+#: "adversary", which reads as MPE's own group of that name. A run started before the rename resumes.
+_OPTIMIZER_RENAMED = {"adversary": "state_adversary"}
 #: true observations per group in the state-adversary probe set
 PROBE_ROWS = 1024
 #: the topic of the state-adversary probes
@@ -406,7 +409,7 @@ class Trainer:
         for g, sd in ckpt["exploration"].items():
             p.exploration[g].load_state_dict(sd)
         for k, sd in ckpt["optimizers"].items():
-            p.optimizers[k].load_state_dict(sd)
+            p.optimizers[_OPTIMIZER_RENAMED.get(k, k)].load_state_dict(sd)
         c = ckpt["counters"]
         self.frames, self.episodes, self.rounds = c["frames"], c["episodes"], c["rounds"]
         self.best_reward = c["best_reward"]
@@ -659,19 +662,7 @@ class Trainer:
 
     def _step(self, name: str, loss: torch.Tensor, params_of: str) -> float:
         """One optimiser step, refusing to apply a non-finite loss or gradient."""
-        if not torch.isfinite(loss):
-            raise NonFiniteError(f"{name} is {loss.item()} at update round {self.rounds}")
-        opt = self.parts.optimizers[params_of]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        params = [q for g in opt.param_groups for q in g["params"]]
-        max_norm = self.config.max_grad_norm if self.config.max_grad_norm > 0 else math.inf
-        norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
-        if not torch.isfinite(norm):
-            opt.zero_grad(set_to_none=True)
-            raise NonFiniteError(f"the gradient of {name} is {norm.item()} at update round {self.rounds}")
-        opt.step()
-        return float(norm)
+        return self._joint_step(name, loss, (params_of,))[0]
 
     def _joint_step(self, name: str, loss: torch.Tensor, params_of: tuple[str, ...]) -> list[float]:
         """One backward, then one step of each optimiser in ``params_of`` (RMAAC's simultaneous
@@ -706,7 +697,7 @@ class Trainer:
             value, meta = loss.loss_value(batch)
             grad_norms["critic"] = self._step("loss_value", value, "critic")
             losses["loss_value"] = float(value.detach())
-        has_adversary = "adversary" in self.parts.optimizers
+        has_adversary = "state_adversary" in self.parts.optimizers
         simultaneous = has_adversary and cfg.adversary_update == "simultaneous"
         # The critics stay fixed for the actor steps on this minibatch: their products with its
         # fixed entries are made once for the round (MultiGroupLoss.frozen_critic).
@@ -714,8 +705,8 @@ class Trainer:
             for _ in range(cfg.iterations):
                 if simultaneous:
                     actor, joint_meta = loss.loss_actor_and_adversary(batch, diagnostics=False)
-                    grad_norms["actor"], grad_norms["adversary"] = self._joint_step(
-                        "loss_actor", actor, ("actor", "adversary"))
+                    grad_norms["actor"], grad_norms["state_adversary"] = self._joint_step(
+                        "loss_actor", actor, ("actor", "state_adversary"))
                     losses["loss_actor"], losses["loss_adversary"] = float(actor.detach()), float(joint_meta["loss_adversary"])
                     continue
                 actor, _ = loss.loss_actor(batch)
@@ -723,7 +714,7 @@ class Trainer:
                 losses["loss_actor"] = float(actor.detach())
                 if has_adversary:
                     adv, _ = loss.loss_adversary(batch, diagnostics=False)
-                    grad_norms["adversary"] = self._step("loss_adversary", adv, "adversary")
+                    grad_norms["state_adversary"] = self._step("loss_adversary", adv, "state_adversary")
                     losses["loss_adversary"] = float(adv.detach())
         self.parts.updater.step()
         return losses, grad_norms, meta
