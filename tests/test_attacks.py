@@ -195,6 +195,28 @@ def test_bad_input_is_a_value_error(crafted_run):
     assert {"best-response", "critic", "mad"} <= set(ATTACK_CHOICES)
 
 
+def test_restated_choice_lists_match_their_source():
+    """The torch-free modules (the CLI, the config, the report) restate a choice list; each equals the
+    one the computation checks against, and importing them does not import torch."""
+    import subprocess
+    import sys
+
+    from torchrl_mgspa.bench.core_report import WORST
+    from torchrl_mgspa.evaluation import WORST_CASE_ATTACKS, attacks
+    from torchrl_mgspa.loggers import records
+    from torchrl_mgspa.perturbations import NORMS
+    from torchrl_mgspa.training import config
+
+    assert attacks.WORST_CASE_ATTACKS is WORST_CASE_ATTACKS
+    assert ATTACK_CHOICES[-len(WORST_CASE_ATTACKS):] == WORST_CASE_ATTACKS
+    assert tuple(WORST) == WORST_CASE_ATTACKS
+    assert tuple(config.NORMS) == tuple(NORMS) and records.NORMS is NORMS
+    code = ("import sys; import torchrl_mgspa.bench.core_report, torchrl_mgspa.training.config, "
+            "torchrl_mgspa.cli.evaluate; print('torch' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.split() == ["False"], (r.stdout, r.stderr)
+
+
 def test_cli_attack_choices_match_and_history_refused(crafted_run, tmp_path):
     from torchrl_mgspa.cli import evaluate as cli_eval
     from torchrl_mgspa.cli import main

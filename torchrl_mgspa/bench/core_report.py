@@ -36,6 +36,8 @@ AGENTS: dict[str, dict[str, int]] = {
     "cc": {"agent": 2}, "cn": {"agent": 3}, "pd": {"adversary": 1, "agent": 2}, "ka": {"adversary": 1, "agent": 1},
     "pp": {"adversary": 3, "agent": 1},
 }
+#: The worst case's attacks: torchrl_mgspa.evaluation.WORST_CASE_ATTACKS, restated (a test checks) so that the
+#: report reads the store without importing torch.
 WORST = ("best-response", "critic", "mad")
 #: The attacks that read only the policy (the critic attack descends the attacked run's own critic).
 POLICY_ATTACKS = ("best-response", "mad")

@@ -45,12 +45,13 @@ from torchrl_mgspa.objectives.common import as_rows, replace_own
 from torchrl_mgspa.perturbations import PerturbationSet
 
 __all__ = [
-    "ATTACK_CHOICES", "BestResponseOptions", "GRADIENT_OBJECTIVES", "GradientAttack", "build_attack_env",
+    "BestResponseOptions", "GRADIENT_OBJECTIVES", "GradientAttack", "WORST_CASE_ATTACKS", "build_attack_env",
     "critic_value", "train_best_response",
 ]
 
-#: The attacks this module adds to ``mgspa eval --attack``.
-ATTACK_CHOICES = ("best-response", "critic", "mad")
+#: The worst-case attacks this module adds to ``mgspa eval --attack`` (the same ε-set, no one trained
+#: against them); :data:`torchrl_mgspa.evaluation.ATTACK_CHOICES` is every attack.
+WORST_CASE_ATTACKS = ("best-response", "critic", "mad")
 GRADIENT_OBJECTIVES = ("critic", "mad")
 
 
@@ -440,7 +441,7 @@ def build_attack_env(run, config, attack: str, *, seed: int, options: Mapping[st
     Args:
         run: the :class:`~torchrl_mgspa.evaluation.LoadedRun` under test.
         config: its TrainConfig with the evaluation's ε and env count.
-        attack: one of :data:`ATTACK_CHOICES`.
+        attack: one of :data:`WORST_CASE_ATTACKS`.
 
     Keyword Args:
         seed: seeds the env and the attack.
@@ -450,8 +451,8 @@ def build_attack_env(run, config, attack: str, *, seed: int, options: Mapping[st
     """
     from torchrl_mgspa.training.build import build_env, build_psets
 
-    if attack not in ATTACK_CHOICES:
-        raise ValueError(f"attack must be one of {', '.join(ATTACK_CHOICES)}; got {attack!r}")
+    if attack not in WORST_CASE_ATTACKS:
+        raise ValueError(f"attack must be one of {', '.join(WORST_CASE_ATTACKS)}; got {attack!r}")
     options = dict(options or {})
     if attack == "best-response":
         advs, info = train_best_response(run, config, options=BestResponseOptions(**options), seed=seed,

@@ -35,6 +35,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_mgspa.evaluation.attacks import WORST_CASE_ATTACKS, build_attack_env
 from torchrl_mgspa.training.build import build_components, build_env, build_psets
 from torchrl_mgspa.training.checkpoint import (
     WEIGHTS_FILE, check_finite, is_network_entry, load_checkpoint, load_weights, safe_torch_load,
@@ -45,8 +46,6 @@ __all__ = ["ATTACK_CHOICES", "LoadedRun", "PAPER_ATTACKS", "WORST_CASE_ATTACKS",
            "play_episodes", "team_returns"]
 
 PAPER_ATTACKS = ("none", "random", "trained", "trained-gaussian", "uniform", "fixed-gaussian", "laplace", "non-optimal")
-#: The worst-case attacks of :mod:`torchrl_mgspa.evaluation.attacks` (same ε-set, no one trained against them).
-WORST_CASE_ATTACKS = ("best-response", "critic", "mad")
 ATTACK_CHOICES = PAPER_ATTACKS + WORST_CASE_ATTACKS
 _USES_ADVERSARY = ("trained", "trained-gaussian", "laplace", "non-optimal")
 
@@ -285,8 +284,6 @@ def evaluate(
     bar = None
     try:
         if attack in WORST_CASE_ATTACKS:
-            from torchrl_mgspa.evaluation.attacks import build_attack_env
-
             env, attack_info = build_attack_env(run, cfg, attack, seed=seed, options=attack_options, logger=logger)
         else:
             psets = build_psets(cfg, run.parts.specs)

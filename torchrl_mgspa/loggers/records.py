@@ -13,10 +13,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["episode_record", "episode_record_from_tensordict", "episode_records_from_tensordict", "update_record",
-           "PERTURBATION_NORMS"]
+from torchrl_mgspa.perturbations.sets import NORMS
 
-PERTURBATION_NORMS = ("l2", "linf")
+__all__ = ["episode_record", "episode_record_from_tensordict", "episode_records_from_tensordict", "update_record"]
 
 
 def _f(x: Any) -> float:
@@ -62,8 +61,8 @@ def episode_record(
         >>> r["team_reward"], r["state_adversary_reward"]
         ({'agent': -3.0}, {'agent_0': 2.0, 'agent_1': 4.0})
     """
-    if perturbation_norm not in PERTURBATION_NORMS:
-        raise ValueError(f"perturbation_norm must be one of {PERTURBATION_NORMS}; got {perturbation_norm!r}")
+    if perturbation_norm not in NORMS:
+        raise ValueError(f"perturbation_norm must be one of {NORMS}; got {perturbation_norm!r}")
     reward = {str(a): _f(r) for a, r in rewards.items()}
     team = {}
     for g, agents in groups.items():
@@ -149,8 +148,8 @@ def episode_records_from_tensordict(
     """
     if rollouts.batch_dims != 2:
         raise ValueError(f"rollouts must have batch shape (episodes, T); got batch_size {tuple(rollouts.batch_size)}")
-    if perturbation_norm not in PERTURBATION_NORMS:
-        raise ValueError(f"perturbation_norm must be one of {PERTURBATION_NORMS}; got {perturbation_norm!r}")
+    if perturbation_norm not in NORMS:
+        raise ValueError(f"perturbation_norm must be one of {NORMS}; got {perturbation_norm!r}")
     n_ep, steps = rollouts.shape
     rewards: list[dict[str, float]] = [{} for _ in range(n_ep)]
     names: dict[str, list[str]] = {}

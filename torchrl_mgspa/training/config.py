@@ -22,6 +22,8 @@ __all__ = ["ALGOS", "BACKENDS", "NORMS", "OTHER_ACTIONS", "PERTURBATIONS", "Trai
 ALGOS = ("rmaac", "maddpg", "m3ddpg")
 BACKENDS = ("mpe2", "vmas")
 PERTURBATIONS = ("linear", "gaussian")
+# NORMS is torchrl_mgspa.perturbations.NORMS, restated (a test checks) so that the config and
+# `mgspa train --help` do not import torch.
 NORMS = ("linf", "l2")
 ADVERSARY_UPDATES = ("sequential", "simultaneous")
 OTHER_ACTIONS = ("buffer", "policy")
