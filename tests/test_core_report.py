@@ -546,3 +546,36 @@ def test_history_claim_pairs_h4_with_rm1_by_seed_under_its_own_adversaries():
     # Without seeds in every scenario there is no verdict.
     section, summary = history([r for r in rows_for(1.0) if r["scenario"] != "ka"])
     assert "undecided" in summary and "ka: " not in section
+
+
+def test_the_page_says_when_the_grid_is_complete(tmp_path):
+    from torchrl_mgspa.bench.grid import Job
+
+    store = tmp_path / "store"
+    (store / "jobs").mkdir(parents=True)
+    jobs = []
+    for s in range(3):
+        _write_record(store, "cn", f"ref__cn__untrained__s{s}", "ref", "untrained", s, "clean", -24.0)
+        for m in ("rmaac-linear", "maddpg"):
+            jid = f"eval__cn__{m}__s{s}__clean"
+            job = Job(id=jid, kind="eval", scenario="cn", variant=m, seed=s, run_dir=f"runs/cn/{m}-s{s}",
+                      train={"algo": "maddpg"}, condition={"name": "clean", "attack": "none"}, episodes=400)
+            jobs.append(job)
+            _write_record(store, "cn", jid, "eval", m, s, "clean", -19.0 + 0.1 * s)
+            rec = json.loads((store / "jobs" / f"{jid}.json").read_text())
+            rec["job"] = job.to_dict()  # the runner's skip test: the record is exactly this job's
+            (store / "jobs" / f"{jid}.json").write_text(json.dumps(rec))
+
+    def page():
+        return write_core_report(store, tmp_path / "results.md", fig_dir=tmp_path / "figures", command="x",
+                                 grid_jobs=jobs)
+
+    text = page()
+    assert "finished at its current options: 6 of 6." in text
+    assert "every job of the grid is finished: these are the complete grid's verdicts." in text
+    assert "Left to run: nothing;" in text and "still open can change" not in text
+    (store / "jobs" / "eval__cn__maddpg__s2__clean.json").unlink()
+    text = page()
+    assert "finished at its current options: 5 of 6." in text
+    assert "a verdict with a scenario still open can change as seeds finish." in text
+    assert "Left to run (1 jobs" in text and "Left to run: nothing" not in text

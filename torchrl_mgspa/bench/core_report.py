@@ -1335,9 +1335,12 @@ def cost_section(out: Path, grid_jobs: Sequence[Any] | None, pending: Sequence[A
               f"{est / 3600 / 16:.1f} h on 16 Ray workers, {est / 3600 / 64:.1f} h on 64 (each job is one core). "
               "Most of these are wall times of jobs that shared the 2 cores with other work (the load changed from "
               "session to session), so they overstate a job alone; docs/performance.md times runs alone."]
-        est_left, _ = price_grid(costs, kinds(pending))
-        L += ["", f"Left to run ({len(pending)} jobs, the stale best-response rows included): about "
-              f"**{est_left / 3600:.1f} core-hours**, {est_left / 3600 / 2:.1f} h with two workers.", ""]
+        if pending:
+            est_left, _ = price_grid(costs, kinds(pending))
+            L += ["", f"Left to run ({len(pending)} jobs, the stale best-response rows included): about "
+                  f"**{est_left / 3600:.1f} core-hours**, {est_left / 3600 / 2:.1f} h with two workers.", ""]
+        else:
+            L += ["", "Left to run: nothing; every job of the grid has its record at the grid's current options.", ""]
     return L
 
 
@@ -1418,9 +1421,11 @@ def write_core_report(out_dir: str | Path, md_path: str | Path, *, fig_dir: str 
         summary.append(f"- How much the actions depend on the observation (spread over the visited states; change "
                        f"under the MAD attack): {sens[0].lower()}{sens[1:]}")
     summary.append(learning_line)
-    L[summary_at:summary_at] = ["## Summary", "", "Each line is worked out in its section below, from the same "
-                                "store; a verdict with a scenario still open can change as seeds finish.", "",
-                                *summary, ""]
+    complete = grid_jobs is not None and not pending
+    state = ("every job of the grid is finished: these are the complete grid's verdicts" if complete
+             else "a verdict with a scenario still open can change as seeds finish")
+    L[summary_at:summary_at] = ["## Summary", "", f"Each line is worked out in its section below, from the same "
+                                f"store; {state}.", "", *summary, ""]
     text = "\n".join(L)
     md_path.parent.mkdir(parents=True, exist_ok=True)
     md_path.write_text(text)
